@@ -1,0 +1,245 @@
+//! Device-clock model: device ticks → host time, fitted to `(ticks, arrival)` pairs.
+//!
+//! The arrival time of a sample is its acquisition time plus a delay that is never negative and is
+//! often large: USB-serial adapters hold bytes for their latency timer and deliver them in bursts,
+//! and the host schedules the reader late. The acquisition time is therefore best seen in the
+//! *lower envelope* of the arrivals. Over a sliding window the model takes the straight line that
+//! lies below every point and is as high as possible at the window's mean tick (the linear
+//! programme of Moon, Skelly and Towsley's skew estimation); that line is an edge of the points'
+//! lower convex hull, found in O(n). Its slope follows the device's clock drift (Xsens devices drift
+//! by up to ms per s); its offset is the minimum delay, which a temporal calibration absorbs.
+//!
+//! Real-time: after construction, [`ClockModel::push`] allocates nothing; it is O(window).
+
+use crate::HostTime;
+use std::collections::VecDeque;
+
+/// A straight-line map from device ticks to host time.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClockFit {
+    origin_ticks: u64,
+    origin_ns: u64,
+    /// Host ns (relative to `origin_ns`) at `origin_ticks`.
+    intercept_ns: f64,
+    /// Host ns per device tick.
+    pub ns_per_tick: f64,
+}
+
+impl ClockFit {
+    /// The host time of a device tick count.
+    pub fn host_time(&self, ticks: u64) -> HostTime {
+        let dx = ticks as f64 - self.origin_ticks as f64;
+        let y = self.intercept_ns + self.ns_per_tick * dx;
+        HostTime::from_nanos(self.origin_ns).offset_nanos(y.round() as i64)
+    }
+
+    /// Device clock rate relative to nominal, as parts per million (positive: device slow, so each
+    /// tick takes more host time than nominal).
+    pub fn rate_error_ppm(&self, nominal_ns_per_tick: f64) -> f64 {
+        (self.ns_per_tick / nominal_ns_per_tick - 1.0) * 1e6
+    }
+}
+
+/// Robust sliding-window clock model. See the module documentation.
+#[derive(Clone, Debug)]
+pub struct ClockModel {
+    nominal_ns_per_tick: f64,
+    max_rate_error: f64,
+    min_points: usize,
+    capacity: usize,
+    window: VecDeque<(u64, u64)>,
+    hull: Vec<(f64, f64)>,
+    fit: Option<ClockFit>,
+}
+
+impl ClockModel {
+    /// `nominal_ns_per_tick`: the device's nominal tick (for a sample counter, the sample period).
+    /// `window`: how many recent pairs the fit uses (at least 2).
+    pub fn new(nominal_ns_per_tick: f64, window: usize) -> ClockModel {
+        let capacity = window.max(2);
+        ClockModel {
+            nominal_ns_per_tick,
+            // A fitted rate further than 2% from nominal is not drift but a bad window (too short,
+            // or a stall): fall back to the nominal rate.
+            max_rate_error: 0.02,
+            min_points: 8.min(capacity),
+            capacity,
+            window: VecDeque::with_capacity(capacity),
+            hull: Vec::with_capacity(capacity),
+            fit: None,
+        }
+    }
+
+    /// Forgets every pair: the device clock restarted (reconnect, counter reset).
+    pub fn reset(&mut self) {
+        self.window.clear();
+        self.fit = None;
+    }
+
+    /// The current fit, once at least one pair was pushed.
+    pub fn fit(&self) -> Option<ClockFit> {
+        self.fit
+    }
+
+    pub fn nominal_ns_per_tick(&self) -> f64 {
+        self.nominal_ns_per_tick
+    }
+
+    /// Adds a pair and returns the estimated host time of `ticks`. Ticks must not decrease
+    /// (a decrease resets the model first).
+    pub fn push(&mut self, ticks: u64, arrival: HostTime) -> HostTime {
+        if let Some(&(last, _)) = self.window.back() {
+            if ticks < last {
+                self.reset();
+            }
+        }
+        if self.window.len() == self.capacity {
+            self.window.pop_front();
+        }
+        self.window.push_back((ticks, arrival.as_nanos()));
+        self.refit();
+        match self.fit {
+            Some(fit) => fit.host_time(ticks).min(arrival),
+            None => arrival,
+        }
+    }
+
+    fn refit(&mut self) {
+        let (x0, y0) = self.window[0];
+        let rel = |&(x, y): &(u64, u64)| ((x - x0) as f64, y as f64 - y0 as f64);
+
+        let nominal = self.nominal_ns_per_tick;
+        let mut slope = nominal;
+        let mut intercept = None;
+        if self.window.len() >= self.min_points {
+            // Lower convex hull, monotone chain (ticks are non-decreasing).
+            self.hull.clear();
+            for p in self.window.iter().map(rel) {
+                if let Some(&last) = self.hull.last() {
+                    if last.0 == p.0 {
+                        if p.1 < last.1 {
+                            self.hull.pop();
+                        } else {
+                            continue;
+                        }
+                    }
+                }
+                while self.hull.len() >= 2 {
+                    let a = self.hull[self.hull.len() - 2];
+                    let b = self.hull[self.hull.len() - 1];
+                    // Keep b only if it turns left (a, b, p counter-clockwise).
+                    let cross = (b.0 - a.0) * (p.1 - a.1) - (b.1 - a.1) * (p.0 - a.0);
+                    if cross <= 0.0 {
+                        self.hull.pop();
+                    } else {
+                        break;
+                    }
+                }
+                self.hull.push(p);
+            }
+            let n = self.window.len() as f64;
+            let mean_x = self.window.iter().map(|p| rel(p).0).sum::<f64>() / n;
+            if let Some(edge) = self
+                .hull
+                .windows(2)
+                .find(|e| e[0].0 <= mean_x && mean_x <= e[1].0)
+            {
+                let s = (edge[1].1 - edge[0].1) / (edge[1].0 - edge[0].0);
+                if (s / nominal - 1.0).abs() <= self.max_rate_error {
+                    slope = s;
+                    intercept = Some(edge[0].1 - s * edge[0].0);
+                }
+            }
+        }
+        // Nominal rate (short window, implausible fit): the lowest line of that slope.
+        let intercept = intercept.unwrap_or_else(|| {
+            self.window
+                .iter()
+                .map(rel)
+                .map(|(x, y)| y - slope * x)
+                .fold(f64::INFINITY, f64::min)
+        });
+        self.fit = Some(ClockFit {
+            origin_ticks: x0,
+            origin_ns: y0,
+            intercept_ns: intercept,
+            ns_per_tick: slope,
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Exp};
+
+    /// A device sampling every 10 ms on a clock 1 ms/s slow, delivered through a USB adapter that
+    /// flushes every 16 ms, plus exponential scheduling jitter.
+    fn bursty_stream(n: usize, seed: u64) -> Vec<(u64, u64, u64)> {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let jitter = Exp::new(1.0 / 300_000.0).unwrap(); // mean 0.3 ms
+        let period = 10_000_000.0 * 1.001;
+        let t0 = 5_000_000_000u64;
+        (0..n)
+            .map(|k| {
+                let truth = t0 + (k as f64 * period) as u64;
+                let on_wire = truth + 2_000_000; // transmission of the message
+                let flush = on_wire.div_ceil(16_000_000) * 16_000_000;
+                let arrival = flush + jitter.sample(&mut rng) as u64 + rng.gen_range(0..50_000);
+                (k as u64, truth, arrival)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn lower_envelope_recovers_acquisition_times_through_usb_bursts() {
+        let stream = bursty_stream(3000, 7);
+        let mut model = ClockModel::new(10_000_000.0, 1000);
+        let mut errors = Vec::new();
+        let mut raw = Vec::new();
+        for &(k, truth, arrival) in &stream {
+            let est = model.push(k, HostTime::from_nanos(arrival));
+            if k >= 500 {
+                errors.push(est.as_nanos() as f64 - truth as f64);
+                raw.push(arrival as f64 - truth as f64);
+            }
+        }
+        let stats = |v: &[f64]| {
+            let m = v.iter().sum::<f64>() / v.len() as f64;
+            let sd = (v.iter().map(|e| (e - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt();
+            (m, sd)
+        };
+        let (mean, sd) = stats(&errors);
+        let (_, raw_sd) = stats(&raw);
+        // The offset is the minimum delay (2 ms on the wire); the spread is what matters.
+        assert!((mean - 2.0e6).abs() < 0.5e6, "mean offset {mean} ns");
+        assert!(sd < 0.2e6, "estimate spread {sd} ns");
+        assert!(raw_sd > 10.0 * sd, "raw spread {raw_sd} ns vs {sd} ns");
+        let ppm = model.fit().unwrap().rate_error_ppm(10_000_000.0);
+        assert!((ppm - 1000.0).abs() < 50.0, "rate error {ppm} ppm");
+    }
+
+    #[test]
+    fn estimate_never_after_arrival_and_resets_on_counter_decrease() {
+        let mut model = ClockModel::new(10_000_000.0, 100);
+        for k in 0..50u64 {
+            let arrival =
+                HostTime::from_nanos(1_000_000_000 + k * 10_000_000 + (k % 3) * 1_000_000);
+            assert!(model.push(k, arrival) <= arrival);
+        }
+        let before = model.fit().unwrap();
+        model.push(3, HostTime::from_nanos(9_000_000_000));
+        assert_ne!(model.fit().unwrap(), before);
+        assert_eq!(model.window.len(), 1);
+    }
+
+    #[test]
+    fn short_window_uses_nominal_rate() {
+        let mut model = ClockModel::new(10_000_000.0, 100);
+        model.push(0, HostTime::from_nanos(1_000_000_000));
+        let est = model.push(1, HostTime::from_nanos(1_030_000_000));
+        // Nominal 10 ms per tick from the lowest line: tick 1 is at 1.010 s.
+        assert_eq!(est.as_nanos(), 1_010_000_000);
+    }
+}

@@ -1,0 +1,367 @@
+//! The serial transport: a thin tokio adapter between a serial port and a [`Session`].
+//!
+//! A reader thread per open port does the blocking reads (serialport has no async API) and stamps
+//! each chunk with the host time at which the read returned; the async driver feeds the chunks,
+//! and the timers the session asks for, to the session as [`LinkEvent`]s, writes what the session
+//! sends, and passes the session's events on. Every link event also goes to an optional
+//! [`LinkObserver`] — the capture recorder — so that a recorded session replays exactly.
+//!
+//! Never blocking on a consumer: events go out with `try_send`; when the consumer's queue is full
+//! the event is dropped and counted. Opening fails or the line drops: the driver reopens with
+//! exponential backoff; a failed handshake with nothing intelligible heard moves baud
+//! autodetection to the next rate.
+
+use crate::session::{Event, LinkEvent, Session, SessionStats, Step};
+use freehand_clock::HostTime;
+use serde::{Deserialize, Serialize};
+use serialport::SerialPort;
+use std::io::{ErrorKind, Read};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+
+/// Baud rates tried by autodetection, most likely first.
+pub const AUTODETECT_BAUDS: [u32; 8] = [
+    115_200, 460_800, 230_400, 921_600, 57_600, 38_400, 19_200, 9_600,
+];
+
+/// Baud rate: fixed, or found by trying [`AUTODETECT_BAUDS`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Baud {
+    Auto,
+    Fixed(u32),
+}
+
+/// Stop bits: MTi/MTx devices made before 2008 need two.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum StopBits {
+    One,
+    Two,
+}
+
+/// Where and how to open the port.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PortSettings {
+    pub path: PathBuf,
+    pub baud: Baud,
+    pub stop_bits: StopBits,
+    /// First and longest wait between reconnection attempts.
+    pub reconnect_min: Duration,
+    pub reconnect_max: Duration,
+}
+
+impl PortSettings {
+    pub fn new(path: impl Into<PathBuf>) -> PortSettings {
+        PortSettings {
+            path: path.into(),
+            baud: Baud::Auto,
+            stop_bits: StopBits::One,
+            reconnect_min: Duration::from_millis(100),
+            reconnect_max: Duration::from_millis(500),
+        }
+    }
+}
+
+/// Receives every link event, in order (the capture recorder).
+pub trait LinkObserver: Send {
+    fn observe(&mut self, event: &LinkEvent<'_>);
+}
+
+/// Counters of the transport, with the session's.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct DriverStats {
+    #[serde(flatten)]
+    pub session: SessionStats,
+    /// Events dropped because the consumer's queue was full.
+    pub dropped_events: u64,
+    pub open_failures: u64,
+    pub link_losses: u64,
+    /// Baud rate of the current connection (0 while closed).
+    pub baud: u32,
+    pub clock_rate_error_ppm: Option<f64>,
+}
+
+const CHUNK: usize = 512;
+
+enum Chunk {
+    Data {
+        at: HostTime,
+        len: usize,
+        bytes: [u8; CHUNK],
+    },
+    Closed {
+        at: HostTime,
+        reason: String,
+    },
+}
+
+/// The serial driver: owns the session and the port.
+pub struct Driver {
+    settings: PortSettings,
+    session: Session,
+    observer: Option<Box<dyn LinkObserver>>,
+    stats: watch::Sender<DriverStats>,
+    counters: DriverStats,
+    last_good_baud: Option<u32>,
+}
+
+/// Why a connection attempt ended.
+enum Ended {
+    Shutdown,
+    /// Nothing intelligible was heard at this baud rate: try the next.
+    WrongBaud,
+    Lost,
+}
+
+impl Driver {
+    pub fn new(settings: PortSettings, session: Session) -> Driver {
+        Driver {
+            settings,
+            session,
+            observer: None,
+            stats: watch::channel(DriverStats::default()).0,
+            counters: DriverStats::default(),
+            last_good_baud: None,
+        }
+    }
+
+    /// Sends every link event to `observer` too.
+    pub fn with_observer(mut self, observer: Box<dyn LinkObserver>) -> Driver {
+        self.observer = Some(observer);
+        self
+    }
+
+    /// The driver's counters, updated as they change.
+    pub fn stats(&self) -> watch::Receiver<DriverStats> {
+        self.stats.subscribe()
+    }
+
+    /// Runs until `shutdown` turns true (or its sender is dropped); returns the session.
+    pub async fn run(
+        mut self,
+        events: mpsc::Sender<Event>,
+        mut shutdown: watch::Receiver<bool>,
+    ) -> Session {
+        let mut backoff = self.settings.reconnect_min;
+        'reconnect: loop {
+            if *shutdown.borrow() {
+                break;
+            }
+            for baud in self.baud_candidates() {
+                match self.connect(baud, &events, &mut shutdown).await {
+                    Ok(Ended::Shutdown) => break 'reconnect,
+                    Ok(Ended::WrongBaud) => continue,
+                    Ok(Ended::Lost) => {
+                        self.counters.link_losses += 1;
+                        if self.session.stats().samples > 0 {
+                            backoff = self.settings.reconnect_min;
+                        }
+                        break;
+                    }
+                    Err(e) => {
+                        self.counters.open_failures += 1;
+                        tracing::debug!(port = %self.settings.path.display(), %e, "cannot open the MT port");
+                        break;
+                    }
+                }
+            }
+            self.publish_stats();
+            tokio::select! {
+                _ = tokio::time::sleep(backoff) => {}
+                _ = shutdown.changed() => break,
+            }
+            backoff = (backoff * 2).min(self.settings.reconnect_max);
+        }
+        self.publish_stats();
+        self.session
+    }
+
+    fn baud_candidates(&self) -> Vec<u32> {
+        match self.settings.baud {
+            Baud::Fixed(b) => vec![b],
+            Baud::Auto => {
+                let mut v: Vec<u32> = self.last_good_baud.into_iter().collect();
+                v.extend(
+                    AUTODETECT_BAUDS
+                        .iter()
+                        .filter(|&&b| Some(b) != self.last_good_baud),
+                );
+                v
+            }
+        }
+    }
+
+    fn observe(&mut self, event: &LinkEvent<'_>) {
+        if let Some(o) = self.observer.as_mut() {
+            o.observe(event);
+        }
+        self.session.handle(event);
+    }
+
+    fn publish_stats(&mut self) {
+        self.counters.session = self.session.stats();
+        self.counters.clock_rate_error_ppm = self.session.clock_rate_error_ppm();
+        self.stats.send_replace(self.counters);
+    }
+
+    async fn connect(
+        &mut self,
+        baud: u32,
+        events: &mpsc::Sender<Event>,
+        shutdown: &mut watch::Receiver<bool>,
+    ) -> Result<Ended, serialport::Error> {
+        let stop_bits = match self.settings.stop_bits {
+            StopBits::One => serialport::StopBits::One,
+            StopBits::Two => serialport::StopBits::Two,
+        };
+        let path = self.settings.path.to_string_lossy().into_owned();
+        let mut port = serialport::new(&path, baud)
+            .stop_bits(stop_bits)
+            .timeout(Duration::from_millis(50))
+            .open()?;
+        let reader = port.try_clone()?;
+        let (tx, mut rx) = mpsc::channel::<Chunk>(256);
+        let stop = Arc::new(AtomicBool::new(false));
+        let reader_thread = {
+            let stop = stop.clone();
+            std::thread::Builder::new()
+                .name("mt-serial-reader".into())
+                .spawn(move || read_loop(reader, tx, stop))
+                .map_err(|e| {
+                    serialport::Error::new(serialport::ErrorKind::Io(e.kind()), e.to_string())
+                })?
+        };
+        tracing::info!(port = %path, baud, "MT port open");
+        self.counters.baud = baud;
+        let frames_at_open = self.session.stats().decoder.frames;
+        self.observe(&LinkEvent::Opened {
+            at: HostTime::now(),
+            baud,
+        });
+        let mut out = Vec::with_capacity(256);
+        let mut link_closed = false;
+
+        let ended = loop {
+            self.flush(&mut *port, &mut out);
+            self.forward(events);
+            if self.session.has_failed() {
+                let heard = self.session.stats().decoder.frames > frames_at_open;
+                let at_first_step = self
+                    .session
+                    .awaiting()
+                    .is_none_or(|s| s == Step::EnterConfig);
+                break if !heard && at_first_step && self.settings.baud == Baud::Auto {
+                    Ended::WrongBaud
+                } else {
+                    Ended::Lost
+                };
+            }
+            if self.session.is_measuring() {
+                self.last_good_baud = Some(baud);
+            }
+            let deadline = self.session.poll_timeout();
+            let sleep = async {
+                match deadline {
+                    Some(d) => {
+                        tokio::time::sleep(d.saturating_duration_since(HostTime::now())).await
+                    }
+                    None => std::future::pending().await,
+                }
+            };
+            tokio::select! {
+                biased;
+                _ = shutdown.changed() => break Ended::Shutdown,
+                chunk = rx.recv() => match chunk {
+                    Some(Chunk::Data { at, len, bytes }) => {
+                        self.observe(&LinkEvent::Received { at, bytes: &bytes[..len] });
+                    }
+                    Some(Chunk::Closed { at, reason }) => {
+                        tracing::warn!(port = %path, %reason, "MT link lost");
+                        self.observe(&LinkEvent::Closed { at, reason: &reason });
+                        self.forward(events);
+                        link_closed = true;
+                        break Ended::Lost;
+                    }
+                    None => break Ended::Lost,
+                },
+                _ = sleep => self.observe(&LinkEvent::Timer { at: HostTime::now() }),
+            }
+            if self.session.stats().samples % 50 == 0 {
+                self.publish_stats();
+            }
+        };
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        let _ = tokio::task::spawn_blocking(move || reader_thread.join()).await;
+        if !link_closed {
+            let reason = match ended {
+                Ended::Shutdown => "shutdown",
+                Ended::WrongBaud => "no reply at this baud rate",
+                Ended::Lost => "session failed",
+            };
+            self.observe(&LinkEvent::Closed {
+                at: HostTime::now(),
+                reason,
+            });
+        }
+        self.counters.baud = 0;
+        self.publish_stats();
+        Ok(ended)
+    }
+
+    /// Writes what the session wants sent, and records it.
+    fn flush(&mut self, port: &mut dyn SerialPort, out: &mut Vec<u8>) {
+        out.clear();
+        if self.session.poll_transmit(out) {
+            if let Err(e) = port.write_all(out) {
+                tracing::warn!(%e, "MT port write failed");
+            }
+            let at = HostTime::now();
+            if let Some(o) = self.observer.as_mut() {
+                o.observe(&LinkEvent::Sent { at, bytes: out });
+            }
+        }
+    }
+
+    fn forward(&mut self, events: &mpsc::Sender<Event>) {
+        while let Some(event) = self.session.poll_event() {
+            if events.try_send(event).is_err() {
+                self.counters.dropped_events += 1;
+            }
+        }
+    }
+}
+
+fn read_loop(mut port: Box<dyn SerialPort>, tx: mpsc::Sender<Chunk>, stop: Arc<AtomicBool>) {
+    let mut bytes = [0u8; CHUNK];
+    while !stop.load(Ordering::Relaxed) {
+        let closed = match port.read(&mut bytes) {
+            Ok(0) => Some("end of file".to_string()),
+            Ok(len) => {
+                let at = HostTime::now();
+                if tx.blocking_send(Chunk::Data { at, len, bytes }).is_err() {
+                    return;
+                }
+                None
+            }
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    ErrorKind::TimedOut | ErrorKind::WouldBlock | ErrorKind::Interrupted
+                ) =>
+            {
+                None
+            }
+            Err(e) => Some(e.to_string()),
+        };
+        if let Some(reason) = closed {
+            let _ = tx.blocking_send(Chunk::Closed {
+                at: HostTime::now(),
+                reason,
+            });
+            return;
+        }
+    }
+}
