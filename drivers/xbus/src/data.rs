@@ -139,12 +139,17 @@ fn is_zero(n: &u16) -> bool {
     *n == 0
 }
 
+/// How far a quaternion's norm, or a matrix's orthogonality, may be off. Devices send normalised
+/// values: the coarsest format (fixed 12.20) is off by ~2e-6. A looser bound would let through
+/// corruptions that the 8-bit checksum misses (two bit flips that cancel in the sum).
+const NORM_TOLERANCE: f64 = 1e-4;
+
 /// Why an orientation could not be turned into q_GS.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum OrientationError {
     #[error("the data message carries no orientation")]
     Missing,
-    #[error("the orientation is not a rotation (norm or orthogonality off by more than 5%)")]
+    #[error("the orientation is not a rotation (norm or orthogonality off by more than 1e-4)")]
     NotARotation,
 }
 
@@ -154,14 +159,14 @@ impl DataPacket {
     pub fn orientation(&self) -> Result<UnitQuaternion<f64>, OrientationError> {
         let in_frame = if let Some([w, x, y, z]) = self.quaternion {
             let q = Quaternion::new(w, x, y, z);
-            if (q.norm() - 1.0).abs() > 0.05 {
+            if (q.norm() - 1.0).abs() > NORM_TOLERANCE {
                 return Err(OrientationError::NotARotation);
             }
             UnitQuaternion::from_quaternion(q)
         } else if let Some(m) = self.rotation_matrix {
             let m = Matrix3::from_row_slice(&m);
             let off = (m.transpose() * m - Matrix3::identity()).abs().max();
-            if off > 0.05 || !m.iter().all(|v| v.is_finite()) {
+            if off > NORM_TOLERANCE || !m.iter().all(|v| v.is_finite()) {
                 return Err(OrientationError::NotARotation);
             }
             UnitQuaternion::from_matrix(&m)

@@ -23,13 +23,15 @@ use crate::message::{
 };
 use crate::mtdata::MtDataLayout;
 use crate::mtdata2;
-use crate::timing::{SampleTime, SampleTimer, Timed};
+use crate::timing::{Continuity, SampleTime, SampleTimer};
 use freehand_clock::HostTime;
 use nalgebra::UnitQuaternion;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
 use std::fmt;
 use std::time::Duration;
+
+const MAX_SESSION_PAYLOAD: usize = 254;
 
 /// What the session asks of the device. Serialisable: a capture stores it, so that its replay
 /// decodes with the configuration it was recorded with.
@@ -257,7 +259,8 @@ pub struct SessionStats {
     pub decoder: DecoderStats,
     pub samples: u64,
     pub dropped_samples: u64,
-    pub duplicate_samples: u64,
+    /// Samples whose counter contradicted their neighbours (corruption the checksum missed).
+    pub rejected_counters: u64,
     /// Data messages skipped while a reply was awaited.
     pub skipped_while_configuring: u64,
     /// Data messages that did not fit the configuration or held no valid rotation.
@@ -285,6 +288,28 @@ enum State {
     Failed,
 }
 
+/// A decoded sample waiting for its neighbour check.
+#[derive(Clone, Copy, Debug)]
+struct Measured {
+    packet: DataPacket,
+    q_gs: UnitQuaternion<f64>,
+}
+
+/// Fastest rotation of a hand-held probe, with the sensor's noise and disturbances on top: a
+/// sample further than this from both neighbours is corrupt.
+const MAX_ROTATION_DEG_PER_S: f64 = 400.0;
+const ROTATION_FLOOR_DEG: f64 = 5.0;
+
+impl Continuity for Measured {
+    fn distance(&self, other: &Measured) -> f64 {
+        self.q_gs.angle_to(&other.q_gs).to_degrees()
+    }
+
+    fn allowed(seconds: f64) -> f64 {
+        ROTATION_FLOOR_DEG + MAX_ROTATION_DEG_PER_S * seconds
+    }
+}
+
 /// The device session. See the module documentation.
 #[derive(Debug)]
 pub struct Session {
@@ -298,7 +323,7 @@ struct Core {
     layout: MtDataLayout,
     state: State,
     epoch: u32,
-    timer: SampleTimer,
+    timer: SampleTimer<Measured>,
     device: DeviceInfo,
     /// Acquisition time of the last sample, and whether a gap is to be reported before the next.
     last_sample: Option<HostTime>,
@@ -313,7 +338,10 @@ impl Session {
         let layout = MtDataLayout::new(config.output_mode, config.output_settings);
         let timer = SampleTimer::new(config.output_period_ns(), config.clock_window);
         Session {
-            decoder: Decoder::default(),
+            // The MT9-B's longest message is its 118-byte configuration: a tight bound lets a
+            // false frame start be ruled out after a few bytes, instead of holding real frames
+            // back while up to 2 KiB of "payload" arrive.
+            decoder: Decoder::new(MAX_SESSION_PAYLOAD.max(layout.payload_len())),
             core: Core {
                 config,
                 layout,
@@ -338,7 +366,7 @@ impl Session {
         let mut s = self.core.stats;
         s.decoder = self.decoder.stats();
         s.dropped_samples = self.core.timer.dropped();
-        s.duplicate_samples = self.core.timer.duplicates();
+        s.rejected_counters = self.core.timer.rejected();
         s
     }
 
@@ -661,9 +689,12 @@ impl Core {
         };
         self.state = State::Measuring { last_data: at };
         let frame_len = frame.payload.len() + if frame.payload.len() < 255 { 5 } else { 7 };
-        let time = match self.timer.on_sample(packet.packet_counter, at, frame_len) {
-            Timed::Sample(t) => t,
-            Timed::Duplicate => return,
+        let measured = Measured { packet, q_gs };
+        let Some((time, Measured { packet, q_gs })) =
+            self.timer
+                .on_sample(packet.packet_counter, at, frame_len, measured)
+        else {
+            return;
         };
         if self.gap_pending {
             if let Some(last_before) = self.last_sample {

@@ -277,6 +277,8 @@ impl VirtualMt9b {
                 self.power_on(now);
             }
             (Mode::WakingUp { .. }, Message::WakeUpAck) => self.mode = Mode::Config,
+            // A late acknowledgement of the wake-up changes nothing.
+            (_, Message::WakeUpAck) => {}
             (Mode::Config, msg) => self.on_config_message(msg, now),
             (_, _) => self.send(Message::Error(ErrorCode::InvalidMessage)),
         }

@@ -1,0 +1,245 @@
+//! The session against the virtual MT9-B, both sans-IO, in virtual time: configuration,
+//! streaming, corrupted lines, device errors and power cycles, deterministically and fast.
+
+use freehand_clock::HostTime;
+use freehand_xbus::emulator::{
+    DeviceSpec, EmittedSample, LineFaults, ProbeWobble, SensorErrors, VirtualMt9b,
+};
+use freehand_xbus::message::{DataFormat, ErrorCode, OrientationMode};
+use freehand_xbus::session::{Event, LinkEvent, Session, SessionConfig, SessionError, Step};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+struct Bench {
+    device: VirtualMt9b,
+    session: Session,
+    faults: LineFaults,
+    now: HostTime,
+    emitted: Arc<Mutex<Vec<EmittedSample>>>,
+    events: Vec<Event>,
+}
+
+impl Bench {
+    fn new(spec: DeviceSpec, config: SessionConfig, corrupt_rate: f64) -> Bench {
+        let now = HostTime::from_nanos(10_000_000_000);
+        let mut device = VirtualMt9b::new(spec, Box::new(ProbeWobble::default()), now);
+        let emitted = Arc::new(Mutex::new(Vec::new()));
+        let log = emitted.clone();
+        device.on_sample(move |s| log.lock().unwrap().push(*s));
+        device.power_on(now);
+        let mut session = Session::new(config);
+        session.handle(&LinkEvent::Opened {
+            at: now,
+            baud: 115_200,
+        });
+        Bench {
+            device,
+            session,
+            faults: LineFaults::new(corrupt_rate, 0.0, 11),
+            now,
+            emitted,
+            events: Vec::new(),
+        }
+    }
+
+    /// Advances virtual time in 1 ms steps, the USB adapter delivering every 4 ms.
+    fn run_for(&mut self, duration: Duration) {
+        let end = self.now + duration;
+        let mut wire = Vec::new();
+        let mut to_device = Vec::new();
+        while self.now < end {
+            self.now = self.now + Duration::from_millis(1);
+            self.device.handle_timeout(self.now);
+            if self.now.as_nanos() / 1_000_000 % 4 == 0 {
+                self.device.take_output(&mut wire);
+                self.faults.apply(&mut wire);
+                if !wire.is_empty() {
+                    self.session.handle(&LinkEvent::Received {
+                        at: self.now,
+                        bytes: &wire,
+                    });
+                    wire.clear();
+                }
+            }
+            if self.session.poll_timeout().is_some_and(|t| t <= self.now) {
+                self.session.handle(&LinkEvent::Timer { at: self.now });
+            }
+            if self.session.poll_transmit(&mut to_device) {
+                self.device.handle_input(&to_device, self.now);
+                to_device.clear();
+            }
+            while let Some(e) = self.session.poll_event() {
+                self.events.push(e);
+            }
+        }
+    }
+
+    fn samples(&self) -> Vec<freehand_xbus::Sample> {
+        self.events
+            .iter()
+            .filter_map(|e| match e {
+                Event::Sample(s) => Some(*s),
+                _ => None,
+            })
+            .collect()
+    }
+}
+
+fn quiet_spec() -> DeviceSpec {
+    DeviceSpec {
+        errors: SensorErrors::none(),
+        ..DeviceSpec::default()
+    }
+}
+
+#[test]
+fn configures_and_streams_every_representation_and_format() {
+    for orientation in [
+        OrientationMode::Quaternion,
+        OrientationMode::Euler,
+        OrientationMode::Matrix,
+    ] {
+        for format in [
+            DataFormat::Float32,
+            DataFormat::Fixed1220,
+            DataFormat::Fixed1632,
+            DataFormat::Float64,
+        ] {
+            // 6- and 8-byte values with calibrated data do not fit 100 Hz at 115200 baud: the
+            // device would answer GoToMeasurement with a timer overflow.
+            let rate = if format.size() > 4 { 50.0 } else { 100.0 };
+            let config = SessionConfig::orientation(rate, orientation, format, true, true);
+            let mut bench = Bench::new(quiet_spec(), config, 0.0);
+            bench.run_for(Duration::from_secs(3));
+            assert!(
+                matches!(&bench.events[0], Event::Identified(d) if d.product_code == "MT9-B" && d.device_id == 0x0050_0123),
+                "{:?}",
+                bench.events.first()
+            );
+            assert!(bench
+                .events
+                .iter()
+                .any(|e| matches!(e, Event::Measuring(_))));
+            let samples = bench.samples();
+            assert!(
+                samples.len() as f64 > 2.8 * rate,
+                "{orientation:?} {format:?}: {} samples",
+                samples.len()
+            );
+            let emitted = bench.emitted.lock().unwrap();
+            for s in &samples {
+                let sent = emitted
+                    .iter()
+                    .rev()
+                    .find(|e| e.counter as u64 == s.time.counter % 65536)
+                    .unwrap();
+                let err = s.q_gs.angle_to(&sent.measured).to_degrees();
+                assert!(err < 1e-3, "{orientation:?} {format:?}: {err}°");
+                assert!(s.packet.acceleration.is_some() && s.packet.temperature.is_some());
+            }
+            // Consecutive counters, no drops on a clean line.
+            assert!(samples
+                .windows(2)
+                .all(|w| w[1].time.counter == w[0].time.counter + 1));
+            assert_eq!(bench.session.stats().dropped_samples, 0);
+        }
+    }
+}
+
+#[test]
+fn estimated_acquisition_times_track_the_device_clock() {
+    let spec = DeviceSpec {
+        clock_drift_ppm: 1000.0,
+        ..quiet_spec()
+    };
+    let mut bench = Bench::new(spec, SessionConfig::default(), 0.0);
+    bench.run_for(Duration::from_secs(20));
+    let samples = bench.samples();
+    let emitted = bench.emitted.lock().unwrap();
+    let errors: Vec<f64> = samples[500..]
+        .iter()
+        .map(|s| {
+            let sent = emitted
+                .iter()
+                .rev()
+                .find(|e| e.counter as u64 == s.time.counter % 65536)
+                .unwrap();
+            s.time.acquired.signed_nanos_since(sent.acquired) as f64 * 1e-6
+        })
+        .collect();
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    let spread = errors.iter().map(|e| (e - mean).abs()).fold(0.0, f64::max);
+    // Arrival jitter is 0–4 ms from the adapter's bursts; the estimate is within ±0.5 ms of a
+    // constant offset, and the offset is below one burst.
+    assert!(spread < 0.5, "max deviation {spread} ms");
+    assert!(mean.abs() < 4.0, "offset {mean} ms");
+    let ppm = bench.session.clock_rate_error_ppm().unwrap();
+    assert!((ppm - 1000.0).abs() < 30.0, "{ppm} ppm");
+}
+
+#[test]
+fn corrupted_line_never_yields_a_corrupt_sample() {
+    // 1e-3 of the bytes corrupted, for 20 minutes (120 000 frames, past a counter wrap).
+    let (rate, seconds) = (1e-3, 1200);
+    let mut bench = Bench::new(DeviceSpec::default(), SessionConfig::default(), rate);
+    bench.run_for(Duration::from_secs(seconds));
+    let samples = bench.samples();
+    let emitted = bench.emitted.lock().unwrap();
+    assert!(samples.len() as u64 > seconds * 70, "{}", samples.len());
+    // What the device sent, to a fifth of its angular resolution (0.05°): flips of the lowest
+    // mantissa bits that cancel in the checksum are below anything a receiver could tell.
+    // One measurement epoch: the unwrapped counter indexes what the device sent.
+    for s in &samples {
+        let sent = &emitted[s.time.counter as usize];
+        assert_eq!(s.packet.packet_counter, Some(sent.counter));
+        assert!(
+            s.q_gs.angle_to(&sent.measured).to_degrees() < 0.01,
+            "corrupt sample {s:?} sent {sent:?} err {}",
+            s.q_gs.angle_to(&sent.measured).to_degrees()
+        );
+    }
+    let stats = bench.session.stats();
+    assert!(stats.decoder.checksum_errors > 0);
+    let span = samples.last().unwrap().time.counter - samples[0].time.counter + 1;
+    assert_eq!(stats.dropped_samples + stats.samples, span);
+    assert!(stats.dropped_samples > 0);
+}
+
+#[test]
+fn invalid_period_fails_at_the_set_period_step() {
+    let mut config = SessionConfig::default();
+    config.period = 100;
+    let mut bench = Bench::new(quiet_spec(), config, 0.0);
+    bench.run_for(Duration::from_secs(1));
+    let failure = bench.events.iter().find_map(|e| match e {
+        Event::Failed(f) => Some(f.clone()),
+        _ => None,
+    });
+    assert_eq!(
+        failure,
+        Some(SessionError::Device {
+            step: Step::SetPeriod,
+            code: ErrorCode::InvalidPeriod
+        })
+    );
+}
+
+#[test]
+fn power_cycle_while_measuring_reconfigures_and_reports_the_gap() {
+    let mut bench = Bench::new(quiet_spec(), SessionConfig::default(), 0.0);
+    bench.run_for(Duration::from_secs(2));
+    let before = bench.samples().len();
+    bench.device.power_off();
+    bench.run_for(Duration::from_millis(300));
+    bench.device.power_on(bench.now);
+    bench.run_for(Duration::from_secs(2));
+    let gap = bench.events.iter().find_map(|e| match e {
+        Event::Gap(g) => Some(*g),
+        _ => None,
+    });
+    let gap = gap.expect("a gap is reported");
+    assert!(gap.duration() >= Duration::from_millis(300), "{gap:?}");
+    assert!(gap.missed_samples >= 29, "{gap:?}");
+    assert!(bench.samples().len() > before + 100);
+    assert_eq!(bench.samples().last().unwrap().epoch, 2);
+}
