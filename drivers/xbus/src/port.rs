@@ -84,6 +84,8 @@ pub struct DriverStats {
 }
 
 const CHUNK: usize = 512;
+/// Bytes of garbage, with no valid frame among them, after which autodetection moves on.
+const GARBAGE_BEFORE_NEXT_BAUD: usize = 600;
 
 enum Chunk {
     Data {
@@ -242,6 +244,7 @@ impl Driver {
         });
         let mut out = Vec::with_capacity(256);
         let mut link_closed = false;
+        let mut bytes_heard = 0usize;
 
         let ended = loop {
             self.flush(&mut *port, &mut out);
@@ -261,6 +264,15 @@ impl Driver {
             if self.session.is_measuring() {
                 self.last_good_baud = Some(baud);
             }
+            // A device streaming at another rate sends garbage: no need to wait out the
+            // handshake's timeouts to know.
+            if self.settings.baud == Baud::Auto
+                && bytes_heard > GARBAGE_BEFORE_NEXT_BAUD
+                && self.session.stats().decoder.frames == frames_at_open
+            {
+                tracing::debug!(baud, "only garbage at this baud rate");
+                break Ended::WrongBaud;
+            }
             let deadline = self.session.poll_timeout();
             let sleep = async {
                 match deadline {
@@ -275,6 +287,7 @@ impl Driver {
                 _ = shutdown.changed() => break Ended::Shutdown,
                 chunk = rx.recv() => match chunk {
                     Some(Chunk::Data { at, len, bytes }) => {
+                        bytes_heard += len;
                         self.observe(&LinkEvent::Received { at, bytes: &bytes[..len] });
                     }
                     Some(Chunk::Closed { at, reason }) => {

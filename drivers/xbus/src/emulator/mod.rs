@@ -191,19 +191,18 @@ impl Drop for EmulatorHandle {
     }
 }
 
-/// The device's end of a plugged-in pty.
+/// The device's end of a plugged-in pty. The host's end is closed at once: the host opens it by
+/// path (with its own exclusive lock). While no host has it open, reads on the master fail (EIO)
+/// and what the device sends is lost, as on a cable with nobody listening.
 struct Plug {
     master: TTYPort,
-    // The emulator holds the host's end open too, so the master never sees a hang-up while no
-    // host is connected (a real device keeps sending into the void).
-    _slave: TTYPort,
 }
 
 impl Plug {
     fn open(link: &Path) -> Result<(Plug, String), EmulatorError> {
-        let (master, mut slave) = TTYPort::pair()?;
-        slave.set_exclusive(false)?;
+        let (master, slave) = TTYPort::pair()?;
         let name = slave.name().unwrap_or_default();
+        drop(slave);
         let tmp = link.with_extension("new");
         let _ = std::fs::remove_file(&tmp);
         std::os::unix::fs::symlink(&name, &tmp)
@@ -212,13 +211,7 @@ impl Plug {
                 path: link.to_path_buf(),
                 source,
             })?;
-        Ok((
-            Plug {
-                master,
-                _slave: slave,
-            },
-            name,
-        ))
+        Ok((Plug { master }, name))
     }
 }
 
@@ -333,8 +326,8 @@ fn run(options: EmulatorOptions, mut device: VirtualMt9b, plug: Plug, control: A
             {
                 0
             }
-            Err(e) => {
-                tracing::debug!(%e, "emulator read");
+            Err(_) => {
+                // No host has the pty open (EIO): wait for one.
                 std::thread::sleep(Duration::from_millis(1));
                 0
             }
