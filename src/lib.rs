@@ -1,1 +1,18 @@
+//! freehand: the acquisition daemon of a hybrid freehand 3D ultrasound cart.
+//!
+//! This library holds everything the `freehand` binary runs, so that the daemon, the replay of
+//! recorded captures, the calibration tools and the tests share one code path:
+//! - [`config`]: the typed, validated TOML configuration;
+//! - [`capture`]: append-only, checksummed capture files, and serial capture record/replay;
+//! - [`logging`]: tracing set-up.
+//!
+//! The hardware interfaces are crates of their own under `drivers/`: `freehand-xbus` (the MT9-B
+//! orientation sensor: protocol, session, serial transport, emulator) and `freehand-clock` (host
+//! time and device-clock models).
 
+pub mod capture;
+pub mod config;
+pub mod logging;
+
+pub use freehand_clock as clock;
+pub use freehand_xbus as xbus;

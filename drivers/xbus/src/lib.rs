@@ -14,6 +14,7 @@
 
 pub mod data;
 pub mod frame;
+pub mod inspect;
 pub mod message;
 pub mod mtdata;
 pub mod mtdata2;

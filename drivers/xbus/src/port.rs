@@ -84,6 +84,8 @@ pub struct DriverStats {
 }
 
 const CHUNK: usize = 512;
+/// How often the counters are published while connected.
+const STATS_EVERY: Duration = Duration::from_millis(100);
 /// Bytes of garbage, with no valid frame among them, after which autodetection moves on.
 const GARBAGE_BEFORE_NEXT_BAUD: usize = 600;
 
@@ -245,6 +247,7 @@ impl Driver {
         let mut out = Vec::with_capacity(256);
         let mut link_closed = false;
         let mut bytes_heard = 0usize;
+        let mut last_publish = std::time::Instant::now();
 
         let ended = loop {
             self.flush(&mut *port, &mut out);
@@ -301,7 +304,8 @@ impl Driver {
                 },
                 _ = sleep => self.observe(&LinkEvent::Timer { at: HostTime::now() }),
             }
-            if self.session.stats().samples % 50 == 0 {
+            if last_publish.elapsed() >= STATS_EVERY {
+                last_publish = std::time::Instant::now();
                 self.publish_stats();
             }
         };

@@ -1,0 +1,337 @@
+//! Typed, validated configuration (TOML).
+//!
+//! Owns the configuration's shape, its defaults (`config/freehand.toml` lists the same values, and
+//! a test keeps the two equal) and its validation. Every error names the file and the key: an
+//! unknown key, a value of the wrong type, a value out of range.
+
+use freehand_xbus::emulator::PERIOD_RANGE;
+use freehand_xbus::message::{baud_code, DataFormat, OrientationMode, PERIOD_CLOCK_HZ};
+use freehand_xbus::{Baud, PortSettings, SessionConfig, StopBits};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Why a configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{file}: cannot read: {source}")]
+    Read {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{file}: line {line}: {reason}")]
+    Syntax {
+        file: PathBuf,
+        line: usize,
+        reason: String,
+    },
+    #[error("{file}: key `{key}`: {reason}")]
+    Invalid {
+        file: PathBuf,
+        key: String,
+        reason: String,
+    },
+}
+
+/// The whole configuration.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub log: LogConfig,
+    pub sensor: SensorConfig,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// A tracing filter; `RUST_LOG` wins when set.
+    pub level: String,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        LogConfig {
+            level: "info".into(),
+        }
+    }
+}
+
+/// `"auto"` or a baud rate.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum BaudValue {
+    Rate(u32),
+    Word(String),
+}
+
+/// The MT9-B and its serial line.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    pub port: PathBuf,
+    pub baud: BaudValue,
+    pub stop_bits: u8,
+    pub rate_hz: f64,
+    pub orientation: OrientationMode,
+    pub format: DataFormat,
+    pub calibrated: bool,
+    pub temperature: bool,
+    pub reply_timeout_ms: u64,
+    pub retries: u32,
+    pub stall_timeout_ms: u64,
+    pub reconnect_min_ms: u64,
+    pub reconnect_max_ms: u64,
+    pub clock_window: usize,
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        SensorConfig {
+            port: "/dev/serial/by-id/usb-Xsens_MT9-B-if00-port0".into(),
+            baud: BaudValue::Word("auto".into()),
+            stop_bits: 1,
+            rate_hz: 100.0,
+            orientation: OrientationMode::Quaternion,
+            format: DataFormat::Float32,
+            calibrated: false,
+            temperature: false,
+            reply_timeout_ms: 500,
+            retries: 3,
+            stall_timeout_ms: 1000,
+            reconnect_min_ms: 100,
+            reconnect_max_ms: 500,
+            clock_window: 1000,
+        }
+    }
+}
+
+impl SensorConfig {
+    /// The session this configuration asks for (valid once [`Config::validate`] passed).
+    pub fn session_config(&self) -> SessionConfig {
+        let mut c = SessionConfig::orientation(
+            self.rate_hz,
+            self.orientation,
+            self.format,
+            self.calibrated,
+            self.temperature,
+        );
+        c.reply_timeout = Duration::from_millis(self.reply_timeout_ms);
+        c.retries = self.retries;
+        c.stall_timeout = Duration::from_millis(self.stall_timeout_ms);
+        c.clock_window = self.clock_window;
+        c
+    }
+
+    pub fn port_settings(&self) -> PortSettings {
+        PortSettings {
+            path: self.port.clone(),
+            baud: match self.baud {
+                BaudValue::Rate(b) => Baud::Fixed(b),
+                BaudValue::Word(_) => Baud::Auto,
+            },
+            stop_bits: if self.stop_bits == 2 {
+                StopBits::Two
+            } else {
+                StopBits::One
+            },
+            reconnect_min: Duration::from_millis(self.reconnect_min_ms),
+            reconnect_max: Duration::from_millis(self.reconnect_max_ms),
+        }
+    }
+}
+
+impl Config {
+    /// Reads and validates a configuration file.
+    pub fn load(file: &Path) -> Result<Config, ConfigError> {
+        let text = std::fs::read_to_string(file).map_err(|source| ConfigError::Read {
+            file: file.into(),
+            source,
+        })?;
+        Config::parse(&text, file)
+    }
+
+    /// Parses and validates configuration text; `file` names it in errors.
+    pub fn parse(text: &str, file: &Path) -> Result<Config, ConfigError> {
+        let de = toml::Deserializer::new(text);
+        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            let inner = e.into_inner();
+            let line = inner.span().map_or(0, |s| {
+                text[..s.start.min(text.len())].lines().count().max(1)
+            });
+            if key.is_empty() || key == "." {
+                ConfigError::Syntax {
+                    file: file.into(),
+                    line,
+                    reason: inner.message().to_string(),
+                }
+            } else {
+                ConfigError::Invalid {
+                    file: file.into(),
+                    key,
+                    reason: format!("{} (line {line})", inner.message()),
+                }
+            }
+        })?;
+        config.validate(file)?;
+        Ok(config)
+    }
+
+    /// Checks every value that the types alone do not.
+    pub fn validate(&self, file: &Path) -> Result<(), ConfigError> {
+        let invalid = |key: &str, reason: String| ConfigError::Invalid {
+            file: file.into(),
+            key: key.into(),
+            reason,
+        };
+        if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log.level) {
+            return Err(invalid("log.level", format!("not a log filter: {e}")));
+        }
+        let s = &self.sensor;
+        match &s.baud {
+            BaudValue::Word(w) if w == "auto" => {}
+            BaudValue::Word(w) => {
+                return Err(invalid(
+                    "sensor.baud",
+                    format!("expected \"auto\" or a baud rate, found \"{w}\""),
+                ))
+            }
+            BaudValue::Rate(b) if baud_code(*b).is_none() => {
+                return Err(invalid(
+                    "sensor.baud",
+                    format!("{b} is not a baud rate the device supports"),
+                ))
+            }
+            BaudValue::Rate(_) => {}
+        }
+        if !matches!(s.stop_bits, 1 | 2) {
+            return Err(invalid(
+                "sensor.stop_bits",
+                format!("expected 1 or 2, found {}", s.stop_bits),
+            ));
+        }
+        let period = PERIOD_CLOCK_HZ as f64 / s.rate_hz;
+        let (lo, hi) = (*PERIOD_RANGE.start() as f64, *PERIOD_RANGE.end() as f64);
+        if !s.rate_hz.is_finite() || !(lo..=hi).contains(&period.round()) {
+            return Err(invalid(
+                "sensor.rate_hz",
+                format!(
+                    "{} Hz is outside the device's {:.0}–{:.0} Hz",
+                    s.rate_hz,
+                    PERIOD_CLOCK_HZ as f64 / hi,
+                    PERIOD_CLOCK_HZ as f64 / lo
+                ),
+            ));
+        }
+        if !(1..=60_000).contains(&s.reply_timeout_ms) {
+            return Err(invalid(
+                "sensor.reply_timeout_ms",
+                format!("expected 1 to 60000 ms, found {}", s.reply_timeout_ms),
+            ));
+        }
+        let period_ms = 1000.0 / s.rate_hz;
+        if (s.stall_timeout_ms as f64) < 5.0 * period_ms {
+            return Err(invalid(
+                "sensor.stall_timeout_ms",
+                format!(
+                    "{} ms is shorter than 5 sample periods ({:.0} ms)",
+                    s.stall_timeout_ms,
+                    5.0 * period_ms
+                ),
+            ));
+        }
+        if s.reconnect_min_ms == 0 || s.reconnect_min_ms > s.reconnect_max_ms {
+            return Err(invalid(
+                "sensor.reconnect_min_ms",
+                format!(
+                    "expected 1 ms to reconnect_max_ms ({} ms), found {}",
+                    s.reconnect_max_ms, s.reconnect_min_ms
+                ),
+            ));
+        }
+        if s.clock_window < 2 {
+            return Err(invalid(
+                "sensor.clock_window",
+                format!("expected at least 2 samples, found {}", s.clock_window),
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(text: &str) -> String {
+        Config::parse(text, Path::new("cart.toml"))
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn shipped_file_is_the_default() {
+        let shipped = include_str!("../config/freehand.toml");
+        assert_eq!(
+            Config::parse(shipped, Path::new("config/freehand.toml")).unwrap(),
+            Config::default()
+        );
+    }
+
+    #[test]
+    fn values_override_key_by_key() {
+        let c = Config::parse(
+            "[sensor]\nport = \"/dev/ttyUSB3\"\nbaud = 460800\n",
+            Path::new("x.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.sensor.port, PathBuf::from("/dev/ttyUSB3"));
+        assert_eq!(c.sensor.port_settings().baud, Baud::Fixed(460_800));
+        assert_eq!(c.sensor.rate_hz, 100.0);
+        assert_eq!(c.sensor.session_config().period, 1152);
+    }
+
+    #[test]
+    fn errors_name_the_file_and_the_key() {
+        let e = err("[sensor]\nprot = \"/dev/ttyUSB0\"\n");
+        assert!(
+            e.starts_with("cart.toml: key `sensor.prot`: unknown field `prot`"),
+            "{e}"
+        );
+        let e = err("[sensor]\nrate_hz = \"fast\"\n");
+        assert!(
+            e.starts_with("cart.toml: key `sensor.rate_hz`: invalid type"),
+            "{e}"
+        );
+        assert!(e.contains("line 2"), "{e}");
+        assert_eq!(
+            err("[sensor]\nrate_hz = 1000\n"),
+            "cart.toml: key `sensor.rate_hz`: 1000 Hz is outside the device's 10–512 Hz"
+        );
+        // Rates round to the nearest whole period (at most 0.22% off in the valid range).
+        let c = Config::parse("[sensor]\nrate_hz = 70\n", Path::new("x.toml")).unwrap();
+        assert_eq!(c.sensor.session_config().period, 1646);
+        assert_eq!(
+            err("[sensor]\nbaud = \"fast\"\n"),
+            "cart.toml: key `sensor.baud`: expected \"auto\" or a baud rate, found \"fast\""
+        );
+        assert_eq!(
+            err("[sensor]\nbaud = 12345\n"),
+            "cart.toml: key `sensor.baud`: 12345 is not a baud rate the device supports"
+        );
+        assert_eq!(
+            err("[sensor]\nstop_bits = 3\n"),
+            "cart.toml: key `sensor.stop_bits`: expected 1 or 2, found 3"
+        );
+        assert!(err("[sensor]\nformat = \"half\"\n")
+            .starts_with("cart.toml: key `sensor.format`: unknown variant `half`"));
+        assert!(err("[log]\nlevel = \"loud=[\"\n")
+            .starts_with("cart.toml: key `log.level`: not a log filter"));
+        assert!(
+            err("[sensor\n").starts_with("cart.toml: line 1:"),
+            "{}",
+            err("[sensor\n")
+        );
+        assert!(err("[sensor]\nstall_timeout_ms = 20\n").contains("shorter than 5 sample periods"));
+    }
+}

@@ -1,0 +1,194 @@
+//! The `freehand` binary as its users run it: decode a raw byte file, emulate a sensor in one
+//! process and stream / record / replay / probe it from others, refuse a bad configuration.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+
+fn freehand() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_freehand"))
+}
+
+#[test]
+fn xbus_decode_prints_one_object_per_message_and_a_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("raw.bin");
+    let mut bytes = vec![0x13, 0x37]; // garbage
+    bytes.extend_from_slice(&[0xFA, 0xFF, 0x30, 0x00, 0xD1]); // GoToConfig
+    bytes.extend_from_slice(&[0xFA, 0xFF, 0x42, 0x01, 0x04, 0xBA]); // Error 0x04
+                                                                    // MTData2: PacketCounter 7, SampleTimeFine 1000, Quaternion (1, 0, 0, 0), StatusWord 3.
+    let mut payload = vec![
+        0x10, 0x20, 0x02, 0x00, 0x07, 0x10, 0x60, 0x04, 0x00, 0x00, 0x03, 0xE8, 0x20, 0x10, 0x10,
+    ];
+    payload.extend_from_slice(&[0x3F, 0x80, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0]);
+    payload.extend_from_slice(&[0xE0, 0x20, 0x04, 0, 0, 0, 3]);
+    let mut frame = vec![0xFA, 0xFF, 0x36, payload.len() as u8];
+    frame.extend_from_slice(&payload);
+    let sum = frame[1..].iter().fold(0u8, |s, &b| s.wrapping_add(b));
+    frame.push(sum.wrapping_neg());
+    bytes.extend_from_slice(&frame);
+    bytes.extend_from_slice(&[0xFA, 0xFF, 0x30, 0x00, 0xD2]); // bad checksum
+    std::fs::write(&file, &bytes).unwrap();
+
+    let out = freehand()
+        .args(["xbus", "decode"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    assert_eq!(lines[0]["name"], "GoToConfig");
+    assert_eq!(lines[1]["name"], "Error");
+    assert_eq!(lines[1]["error"], "0x04 (invalid message)");
+    assert_eq!(lines[2]["mid"], 0x36);
+    assert_eq!(lines[2]["packet_counter"], 7);
+    assert_eq!(lines[2]["sample_time_fine"], 1000);
+    assert_eq!(
+        lines[2]["quaternion"],
+        serde_json::json!([1.0, 0.0, 0.0, 0.0])
+    );
+    assert_eq!(lines[2]["status_word"], 3);
+    let summary = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        summary.contains("3 frames, 1 checksum failures"),
+        "{summary}"
+    );
+    assert!(summary.contains("unknown items"), "{summary}");
+
+    let missing = freehand()
+        .args(["xbus", "decode", "/nonexistent/raw.bin"])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/raw.bin"));
+}
+
+#[test]
+fn bad_configuration_is_refused_naming_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("cart.toml");
+    std::fs::write(&file, "[sensor]\nrate_hz = 2000\n").unwrap();
+    let out = freehand()
+        .arg("--config")
+        .arg(&file)
+        .args(["sensor", "probe"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8(out.stderr).unwrap();
+    assert!(
+        err.contains("cart.toml: key `sensor.rate_hz`: 2000 Hz is outside"),
+        "{err}"
+    );
+}
+
+/// A `freehand sensor emulate` process; killed on drop.
+struct Emulator(std::process::Child);
+
+impl Drop for Emulator {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn emulate(link: &Path) -> Emulator {
+    let mut child = freehand()
+        .args(["sensor", "emulate", "--link"])
+        .arg(link)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut pty = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut pty)
+        .unwrap();
+    assert!(pty.starts_with("/dev/pts/"), "{pty}");
+    Emulator(child)
+}
+
+#[test]
+fn emulate_then_probe_stream_record_and_replay() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("mt9b");
+    let _emulator = emulate(&link);
+
+    let probe = freehand()
+        .args(["sensor", "probe", "--port"])
+        .arg(&link)
+        .output()
+        .unwrap();
+    assert!(
+        probe.status.success(),
+        "{}",
+        String::from_utf8_lossy(&probe.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
+    assert_eq!(report["device"]["product_code"], "MT9-B");
+    assert_eq!(report["configuration"]["period"], 1152);
+
+    let stream = freehand()
+        .args(["sensor", "stream", "--seconds", "1.5", "--port"])
+        .arg(&link)
+        .output()
+        .unwrap();
+    assert!(stream.status.success());
+    let samples: Vec<serde_json::Value> = String::from_utf8(stream.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(samples.len() > 80, "{} samples", samples.len());
+    let q = samples[0]["q_gs"].as_array().unwrap();
+    let norm: f64 = q.iter().map(|v| v.as_f64().unwrap().powi(2)).sum();
+    assert!((norm - 1.0).abs() < 1e-9);
+    assert!(samples[0]["acquired"].as_u64().unwrap() <= samples[0]["arrival"].as_u64().unwrap());
+
+    let capture = dir.path().join("mt9b.cap");
+    let record = freehand()
+        .args(["sensor", "record", "--seconds", "1.5", "--port"])
+        .arg(&link)
+        .arg("--out")
+        .arg(&capture)
+        .output()
+        .unwrap();
+    assert!(
+        record.status.success(),
+        "{}",
+        String::from_utf8_lossy(&record.stderr)
+    );
+    let again = freehand()
+        .args(["sensor", "record", "--seconds", "0.1", "--port"])
+        .arg(&link)
+        .arg("--out")
+        .arg(&capture)
+        .output()
+        .unwrap();
+    assert!(
+        !again.status.success(),
+        "an existing capture is never overwritten"
+    );
+
+    let replays: Vec<String> = (0..2)
+        .map(|_| {
+            let out = freehand()
+                .args(["sensor", "replay"])
+                .arg(&capture)
+                .output()
+                .unwrap();
+            assert!(out.status.success());
+            String::from_utf8(out.stdout).unwrap()
+        })
+        .collect();
+    assert!(replays[0].lines().count() > 80);
+    assert_eq!(
+        replays[0], replays[1],
+        "the same capture gives the same samples"
+    );
+}

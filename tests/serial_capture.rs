@@ -1,0 +1,116 @@
+//! Recording a live MT9-B session (emulated, over a pty) and replaying the capture through the
+//! same session code: the replay gives the live samples, every time; a capture cut short by a
+//! crash replays up to its last complete record.
+
+use freehand::capture::serial::{replay, SerialRecorder};
+use freehand::xbus::emulator::{self, EmulatorOptions};
+use freehand::xbus::{
+    Driver, Event, LinkEvent, LinkObserver, PortSettings, Sample, Session, SessionConfig,
+};
+use std::path::Path;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+
+/// Shares the recorder with the test, to finish it after the run.
+struct Shared(Arc<Mutex<Option<SerialRecorder>>>);
+
+impl LinkObserver for Shared {
+    fn observe(&mut self, event: &LinkEvent<'_>) {
+        if let Some(r) = self.0.lock().unwrap().as_mut() {
+            r.observe(event);
+        }
+    }
+}
+
+fn record_live(capture: &Path, link: &Path, seconds: u64) -> Vec<Sample> {
+    let mut options = EmulatorOptions::new(link);
+    options.corrupt_rate = 1e-3;
+    let emulator = emulator::spawn(options).unwrap();
+    let config = SessionConfig::default();
+    let recorder = Arc::new(Mutex::new(Some(
+        SerialRecorder::create(capture, link, &config).unwrap(),
+    )));
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let samples = rt.block_on(async {
+        let (tx, mut rx) = mpsc::channel(100_000);
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let driver = Driver::new(PortSettings::new(link), Session::new(config))
+            .with_observer(Box::new(Shared(recorder.clone())));
+        let task = tokio::spawn(driver.run(tx, stop_rx));
+        tokio::time::sleep(Duration::from_millis(1200)).await;
+        emulator.unplug(Duration::from_millis(400));
+        tokio::time::sleep(Duration::from_secs(seconds)).await;
+        stop_tx.send(true).unwrap();
+        task.await.unwrap();
+        let mut samples = Vec::new();
+        while let Ok(e) = rx.try_recv() {
+            if let Event::Sample(s) = e {
+                samples.push(s);
+            }
+        }
+        samples
+    });
+    recorder.lock().unwrap().take().unwrap().finish().unwrap();
+    samples
+}
+
+fn replayed(capture: &Path) -> (Vec<Sample>, freehand::capture::serial::ReplaySummary) {
+    let mut samples = Vec::new();
+    let summary = replay(
+        capture,
+        false,
+        |e| {
+            if let Event::Sample(s) = e {
+                samples.push(s)
+            }
+        },
+        |damage| panic!("{damage}"),
+    )
+    .unwrap();
+    (samples, summary)
+}
+
+#[test]
+fn replay_gives_the_live_samples_and_the_same_every_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let capture = dir.path().join("mt9b.cap");
+    let live = record_live(&capture, &dir.path().join("mt9b"), 2);
+    assert!(live.len() > 150, "{}", live.len());
+    assert!(
+        live.iter().any(|s| s.epoch >= 2),
+        "the unplug is in the capture"
+    );
+
+    let (first, summary) = replayed(&capture);
+    let (second, _) = replayed(&capture);
+    assert_eq!(first, live, "replay differs from the live session");
+    assert_eq!(first, second);
+    assert_eq!(summary.diverged, 0);
+    assert_eq!(summary.truncated_at, None);
+    assert!(summary.stats.gaps >= 1);
+}
+
+#[test]
+fn truncated_capture_replays_up_to_its_last_complete_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let capture = dir.path().join("cut.cap");
+    record_live(&capture, &dir.path().join("mt9b-cut"), 1);
+    let (full, _) = replayed(&capture);
+    let bytes = std::fs::read(&capture).unwrap();
+    let cut = dir.path().join("cut-short.cap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3 + 3]).unwrap();
+    let (partial, summary) = replayed(&cut);
+    assert!(summary.truncated_at.is_some());
+    assert!(
+        partial.len() > 10 && partial.len() < full.len(),
+        "{} of {}",
+        partial.len(),
+        full.len()
+    );
+    // What was read is exactly what the whole capture gives up to there.
+    assert_eq!(partial[..], full[..partial.len()]);
+}
