@@ -89,6 +89,8 @@ const STATS_EVERY: Duration = Duration::from_millis(100);
 /// Bytes of garbage, with no valid frame among them, after which autodetection moves on.
 const GARBAGE_BEFORE_NEXT_BAUD: usize = 600;
 
+// Chunks carry their bytes inline: the reader thread allocates nothing per read.
+#[allow(clippy::large_enum_variant)]
 enum Chunk {
     Data {
         at: HostTime,

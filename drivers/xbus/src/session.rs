@@ -214,6 +214,8 @@ impl Gap {
 }
 
 /// What the session reports.
+// Samples travel by value through bounded channels: boxing them would allocate per sample.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Debug, PartialEq)]
 pub enum Event {
     Identified(DeviceInfo),

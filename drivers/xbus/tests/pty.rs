@@ -14,13 +14,16 @@ struct Run {
     session: Session,
 }
 
-/// Runs the driver against `emulator` for `duration`, calling `during` once after `at`.
+/// Something to do to the emulator part way through a run.
+type Intervention<'a> = (Duration, &'a dyn Fn(&emulator::EmulatorHandle));
+
+/// Runs the driver against `emulator` for `duration`, calling `during` once after its time.
 fn drive(
     emulator: &emulator::EmulatorHandle,
     port: PortSettings,
     config: SessionConfig,
     duration: Duration,
-    during: Option<(Duration, &dyn Fn(&emulator::EmulatorHandle))>,
+    during: Option<Intervention<'_>>,
 ) -> Run {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())

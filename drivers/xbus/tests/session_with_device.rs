@@ -207,8 +207,7 @@ fn corrupted_line_never_yields_a_corrupt_sample() {
 
 #[test]
 fn invalid_period_fails_at_the_set_period_step() {
-    let mut config = SessionConfig::default();
-    config.period = 100;
+    let config = SessionConfig { period: 100, ..Default::default() };
     let mut bench = Bench::new(quiet_spec(), config, 0.0);
     bench.run_for(Duration::from_secs(1));
     let failure = bench.events.iter().find_map(|e| match e {

@@ -86,6 +86,9 @@ pub struct EmittedSample {
     pub measured: UnitQuaternion<f64>,
 }
 
+/// Receives every sample the device sends.
+pub type SampleObserver = Box<dyn FnMut(&EmittedSample) + Send>;
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Mode {
     Off,
@@ -107,7 +110,7 @@ pub struct VirtualMt9b {
     decoder: Decoder,
     out: Vec<u8>,
     scratch: Vec<u8>,
-    on_sample: Option<Box<dyn FnMut(&EmittedSample) + Send>>,
+    on_sample: Option<SampleObserver>,
     last_truth: Option<(f64, UnitQuaternion<f64>)>,
 }
 

@@ -11,7 +11,7 @@
 mod device;
 mod motion;
 
-pub use device::{DeviceSpec, EmittedSample, StoredSettings, VirtualMt9b, PERIOD_RANGE};
+pub use device::{DeviceSpec, EmittedSample, SampleObserver, StoredSettings, VirtualMt9b, PERIOD_RANGE};
 pub use motion::{ErrorState, OrientationScript, ProbeWobble, SensorErrors};
 
 use freehand_clock::HostTime;
@@ -86,7 +86,7 @@ pub struct EmulatorOptions {
     pub unplug_every: Option<Duration>,
     pub unplug_for: Duration,
     /// Called for every sample the device sends (ground truth).
-    pub on_sample: Option<Box<dyn FnMut(&EmittedSample) + Send>>,
+    pub on_sample: Option<SampleObserver>,
 }
 
 impl EmulatorOptions {
