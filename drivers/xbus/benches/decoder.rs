@@ -10,7 +10,7 @@ use freehand_xbus::message::{DataFormat, Message, OutputMode, OutputSettings};
 use freehand_xbus::mtdata::MtDataLayout;
 use freehand_xbus::mtdata2::{self, id, Mtdata2Writer};
 use rand::{Rng, SeedableRng};
-use xsens_mti::prelude::{MessageDecode, MTData2 as XsMtData2};
+use xsens_mti::prelude::{MTData2 as XsMtData2, MessageDecode};
 
 const STREAM_BYTES: usize = 10 << 20;
 
@@ -21,10 +21,30 @@ fn mtdata2_frame(k: u32, out: &mut Vec<u8>) {
     let t = k as f64 * 0.01;
     w.raw(id::PACKET_COUNTER, &(k as u16).to_be_bytes())
         .raw(id::SAMPLE_TIME_FINE, &(k * 100).to_be_bytes())
-        .values(id::QUATERNION, CoordinateFrame::Enu, DataFormat::Float32, &[t.cos(), 0.0, 0.0, t.sin()])
-        .values(id::ACCELERATION, CoordinateFrame::Enu, DataFormat::Float32, &[0.1, -0.2, 9.81])
-        .values(id::RATE_OF_TURN, CoordinateFrame::Enu, DataFormat::Float32, &[0.01, 0.02, 0.03])
-        .values(id::MAGNETIC_FIELD, CoordinateFrame::Enu, DataFormat::Float32, &[0.4, 0.1, -0.8])
+        .values(
+            id::QUATERNION,
+            CoordinateFrame::Enu,
+            DataFormat::Float32,
+            &[t.cos(), 0.0, 0.0, t.sin()],
+        )
+        .values(
+            id::ACCELERATION,
+            CoordinateFrame::Enu,
+            DataFormat::Float32,
+            &[0.1, -0.2, 9.81],
+        )
+        .values(
+            id::RATE_OF_TURN,
+            CoordinateFrame::Enu,
+            DataFormat::Float32,
+            &[0.01, 0.02, 0.03],
+        )
+        .values(
+            id::MAGNETIC_FIELD,
+            CoordinateFrame::Enu,
+            DataFormat::Float32,
+            &[0.4, 0.1, -0.8],
+        )
         .raw(id::STATUS_WORD, &3u32.to_be_bytes());
     encode(0xFF, 0x36, &w.payload, out).unwrap();
 }
@@ -152,12 +172,22 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("decode-10MB");
     g.sample_size(20);
     g.throughput(Throughput::Bytes(mt2.len() as u64));
-    g.bench_function(BenchmarkId::new("freehand", "mtdata2-frames"), |b| b.iter(|| ours_frames(black_box(&mt2))));
-    g.bench_function(BenchmarkId::new("freehand", "mtdata2-frames+items"), |b| b.iter(|| ours_mtdata2_items(black_box(&mt2))));
-    g.bench_function(BenchmarkId::new("xsens-mti", "mtdata2-frames"), |b| b.iter(|| xsens_frames(black_box(&mt2), false)));
-    g.bench_function(BenchmarkId::new("xsens-mti", "mtdata2-frames+items"), |b| b.iter(|| xsens_frames(black_box(&mt2), true)));
+    g.bench_function(BenchmarkId::new("freehand", "mtdata2-frames"), |b| {
+        b.iter(|| ours_frames(black_box(&mt2)))
+    });
+    g.bench_function(BenchmarkId::new("freehand", "mtdata2-frames+items"), |b| {
+        b.iter(|| ours_mtdata2_items(black_box(&mt2)))
+    });
+    g.bench_function(BenchmarkId::new("xsens-mti", "mtdata2-frames"), |b| {
+        b.iter(|| xsens_frames(black_box(&mt2), false))
+    });
+    g.bench_function(BenchmarkId::new("xsens-mti", "mtdata2-frames+items"), |b| {
+        b.iter(|| xsens_frames(black_box(&mt2), true))
+    });
     g.throughput(Throughput::Bytes(mt1.len() as u64));
-    g.bench_function(BenchmarkId::new("freehand", "mtdata-frames+items"), |b| b.iter(|| ours_mtdata_items(black_box(&mt1), &layout)));
+    g.bench_function(BenchmarkId::new("freehand", "mtdata-frames+items"), |b| {
+        b.iter(|| ours_mtdata_items(black_box(&mt1), &layout))
+    });
     g.finish();
     eprintln!("frames per stream: MTData2 {mt2_frames}, MTData {mt1_frames} (divide by the time for samples/s)");
 }

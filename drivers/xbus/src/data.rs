@@ -275,7 +275,14 @@ mod tests {
             (DataFormat::Fixed1632, 1e-9),
             (DataFormat::Float64, 0.0),
         ] {
-            let values = [0.5, -0.25, std::f64::consts::FRAC_1_SQRT_2, -1.0, 123.456, -2047.9];
+            let values = [
+                0.5,
+                -0.25,
+                std::f64::consts::FRAC_1_SQRT_2,
+                -1.0,
+                123.456,
+                -2047.9,
+            ];
             let mut bytes = Vec::new();
             write_values(&values, format, &mut bytes);
             assert_eq!(bytes.len(), values.len() * format.size());

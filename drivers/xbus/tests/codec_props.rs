@@ -18,7 +18,10 @@ fn frame_strategy() -> impl Strategy<Value = (u8, u8, Vec<u8>)> {
 /// Garbage that cannot start a frame: the decoder may legitimately find a frame inside garbage
 /// that happens to be one, so the property uses garbage without preamble bytes.
 fn garbage() -> impl Strategy<Value = Vec<u8>> {
-    proptest::collection::vec(any::<u8>().prop_filter("no preamble", |b| *b != 0xFA), 0..40)
+    proptest::collection::vec(
+        any::<u8>().prop_filter("no preamble", |b| *b != 0xFA),
+        0..40,
+    )
 }
 
 fn decode_in_chunks(bytes: &[u8], cuts: &[usize]) -> Vec<(u8, u8, Vec<u8>)> {
@@ -27,10 +30,14 @@ fn decode_in_chunks(bytes: &[u8], cuts: &[usize]) -> Vec<(u8, u8, Vec<u8>)> {
     let mut at = 0;
     for &c in cuts {
         let end = (at + c).min(bytes.len());
-        d.decode(&bytes[at..end], |f| out.push((f.bid, f.mid, f.payload.to_vec())));
+        d.decode(&bytes[at..end], |f| {
+            out.push((f.bid, f.mid, f.payload.to_vec()))
+        });
         at = end;
     }
-    d.decode(&bytes[at..], |f| out.push((f.bid, f.mid, f.payload.to_vec())));
+    d.decode(&bytes[at..], |f| {
+        out.push((f.bid, f.mid, f.payload.to_vec()))
+    });
     out
 }
 

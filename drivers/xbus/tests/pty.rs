@@ -211,3 +211,35 @@ fn baud_rate_is_autodetected() {
         run.events.iter().take(5).collect::<Vec<_>>()
     );
 }
+
+#[test]
+fn a_stalled_device_is_reopened_and_the_gap_reported() {
+    let emulator = emulator::spawn(EmulatorOptions::new(link("stall"))).unwrap();
+    let run = drive(
+        &emulator,
+        PortSettings::new(emulator.link()),
+        SessionConfig::default(),
+        Duration::from_secs(6),
+        Some((
+            Duration::from_millis(1500),
+            &|e: &emulator::EmulatorHandle| e.stall(Duration::from_millis(1500)),
+        )),
+    );
+    assert!(
+        run.events
+            .iter()
+            .any(|(_, e)| matches!(e, Event::Failed(freehand_xbus::SessionError::Stalled(_)))),
+        "the stall is detected"
+    );
+    let gap = run.events.iter().find_map(|(_, e)| match e {
+        Event::Gap(g) => Some(*g),
+        _ => None,
+    });
+    assert!(
+        gap.is_some_and(|g| g.duration() >= Duration::from_millis(1400)),
+        "{gap:?}"
+    );
+    let s = samples(&run);
+    let after = s.iter().filter(|x| x.epoch >= 2).count();
+    assert!(after > 150, "{after} samples after the stall");
+}

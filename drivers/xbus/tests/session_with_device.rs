@@ -21,6 +21,10 @@ struct Bench {
 
 impl Bench {
     fn new(spec: DeviceSpec, config: SessionConfig, corrupt_rate: f64) -> Bench {
+        Bench::with_faults(spec, config, LineFaults::new(corrupt_rate, 0.0, 11))
+    }
+
+    fn with_faults(spec: DeviceSpec, config: SessionConfig, faults: LineFaults) -> Bench {
         let now = HostTime::from_nanos(10_000_000_000);
         let mut device = VirtualMt9b::new(spec, Box::new(ProbeWobble::default()), now);
         let emitted = Arc::new(Mutex::new(Vec::new()));
@@ -35,7 +39,7 @@ impl Bench {
         Bench {
             device,
             session,
-            faults: LineFaults::new(corrupt_rate, 0.0, 11),
+            faults,
             now,
             emitted,
             events: Vec::new(),
@@ -206,8 +210,32 @@ fn corrupted_line_never_yields_a_corrupt_sample() {
 }
 
 #[test]
+fn dropped_bytes_lose_samples_but_never_corrupt_one() {
+    let mut bench = Bench::with_faults(
+        DeviceSpec::default(),
+        SessionConfig::default(),
+        LineFaults::new(0.0, 1e-3, 23),
+    );
+    bench.run_for(Duration::from_secs(300));
+    let samples = bench.samples();
+    let emitted = bench.emitted.lock().unwrap();
+    for s in &samples {
+        let sent = &emitted[s.time.counter as usize];
+        assert_eq!(s.packet.packet_counter, Some(sent.counter));
+        assert!(s.q_gs.angle_to(&sent.measured).to_degrees() < 0.01, "{s:?}");
+    }
+    let stats = bench.session.stats();
+    // 23-byte frames: about 2.3% of them lose a byte.
+    let lost = stats.dropped_samples as f64 / (stats.samples + stats.dropped_samples) as f64;
+    assert!((0.01..0.05).contains(&lost), "{lost}");
+}
+
+#[test]
 fn invalid_period_fails_at_the_set_period_step() {
-    let config = SessionConfig { period: 100, ..Default::default() };
+    let config = SessionConfig {
+        period: 100,
+        ..Default::default()
+    };
     let mut bench = Bench::new(quiet_spec(), config, 0.0);
     bench.run_for(Duration::from_secs(1));
     let failure = bench.events.iter().find_map(|e| match e {

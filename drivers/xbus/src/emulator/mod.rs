@@ -11,7 +11,9 @@
 mod device;
 mod motion;
 
-pub use device::{DeviceSpec, EmittedSample, SampleObserver, StoredSettings, VirtualMt9b, PERIOD_RANGE};
+pub use device::{
+    DeviceSpec, EmittedSample, SampleObserver, StoredSettings, VirtualMt9b, PERIOD_RANGE,
+};
 pub use motion::{ErrorState, OrientationScript, ProbeWobble, SensorErrors};
 
 use freehand_clock::HostTime;
