@@ -140,11 +140,9 @@ fn xsens_frames(bytes: &[u8], items: bool) -> u64 {
         if let Ok(Some(frame)) = d.decode(b) {
             if items {
                 if let Ok(msg) = XsMtData2::decode(&frame) {
-                    for item in msg {
-                        if let Ok(item) = item {
-                            black_box((item.data_id(), item.payload()));
-                            n += 1;
-                        }
+                    for item in msg.into_iter().map_while(Result::ok) {
+                        black_box((item.data_id(), item.payload()));
+                        n += 1;
                     }
                 }
             } else {
