@@ -1,0 +1,324 @@
+//! The consumer's end: attach to a ring, read frames without ever returning a torn one, report
+//! every frame lost, follow a restarted producer.
+//!
+//! Reading frame n: its slot's sequence must read 2n+2 before the payload is copied (atomic word
+//! loads into the caller's buffer) and still read 2n+2 after; otherwise the writer has lapped the
+//! reader and the copy is discarded. A reader more than a ring behind jumps to the newest frame
+//! and reports the indices it skipped. Waiting sleeps on the ring's futex word, so a blocked
+//! reader burns no CPU and wakes within microseconds of a commit.
+
+use crate::frame::RfFrame;
+use crate::layout::*;
+use crate::ring::{futex_wait, SharedMap};
+use crate::RingError;
+use freehand_clock::HostTime;
+use serde::Serialize;
+use std::fs::OpenOptions;
+use std::os::unix::fs::MetadataExt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{fence, Ordering};
+use std::time::{Duration, Instant};
+
+/// Frames lost between two frames read: ring indices `first .. first + count`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct Lost {
+    pub first: u64,
+    pub count: u64,
+}
+
+/// What [`RingReader::read`] got.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ReadEvent {
+    /// A frame, with the frames lost just before it (if any).
+    Frame { lost: Option<Lost> },
+    /// No frame within the timeout.
+    TimedOut,
+    /// The producer restarted (new epoch, or the file was replaced): the reader attached to the
+    /// new ring and goes on from its newest frame. The geometry may have changed.
+    Reattached { epoch: u64 },
+}
+
+/// Counters over the reader's life.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct ReaderStats {
+    pub frames: u64,
+    pub lost: u64,
+    /// Copies discarded because the writer overwrote the slot meanwhile.
+    pub torn: u64,
+    /// Times the reader was lapped.
+    pub overruns: u64,
+    pub reattached: u64,
+}
+
+/// How often a waiting reader checks whether the ring file was replaced.
+const IDENTITY_CHECK: Duration = Duration::from_millis(50);
+
+pub struct RingReader {
+    path: PathBuf,
+    map: SharedMap,
+    identity: (u64, u64),
+    geometry: Geometry,
+    slot_count: u32,
+    stride: u64,
+    epoch: u64,
+    next: u64,
+    pending_loss: Option<Lost>,
+    last_identity_check: Instant,
+    stats: ReaderStats,
+}
+
+impl RingReader {
+    /// Attaches to the ring at `path`, positioned at its newest committed frame.
+    pub fn open(path: &Path) -> Result<RingReader, RingError> {
+        let io = |source| RingError::Io {
+            path: path.into(),
+            source,
+        };
+        let file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(path)
+            .map_err(io)?;
+        let meta = file.metadata().map_err(io)?;
+        let map = SharedMap::map(&file).map_err(|e| match e.kind() {
+            std::io::ErrorKind::InvalidData => RingError::Geometry {
+                path: path.into(),
+                reason: format!("file of {} bytes: {e}", meta.len()),
+            },
+            _ => io(e),
+        })?;
+        let (geometry, slot_count, stride, epoch) = validate(&map, path)?;
+        let newest = map
+            .header()
+            .write_seq
+            .load(Ordering::Acquire)
+            .saturating_sub(1);
+        Ok(RingReader {
+            path: path.into(),
+            map,
+            identity: (meta.dev(), meta.ino()),
+            geometry,
+            slot_count,
+            stride,
+            epoch,
+            next: newest,
+            pending_loss: None,
+            last_identity_check: Instant::now(),
+            stats: ReaderStats::default(),
+        })
+    }
+
+    pub fn geometry(&self) -> &Geometry {
+        &self.geometry
+    }
+
+    pub fn epoch(&self) -> u64 {
+        self.epoch
+    }
+
+    pub fn stats(&self) -> ReaderStats {
+        self.stats
+    }
+
+    /// Reads the next frame into `out` (which must have the ring's geometry; after a
+    /// [`ReadEvent::Reattached`] make a new one if the geometry changed), waiting up to `timeout`.
+    pub fn read(&mut self, out: &mut RfFrame, timeout: Duration) -> Result<ReadEvent, RingError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(event) = self.check_producer()? {
+                return Ok(event);
+            }
+            let h = self.map.header();
+            let written = h.write_seq.load(Ordering::Acquire);
+            if written > self.next {
+                if written - self.next > self.slot_count as u64 {
+                    // Lapped: everything from `next` up to the newest frame is gone.
+                    self.stats.overruns += 1;
+                    self.lose(written - 1 - self.next);
+                }
+                if self.try_copy(out) {
+                    return Ok(ReadEvent::Frame {
+                        lost: self.pending_loss.take(),
+                    });
+                }
+                continue;
+            }
+            let now = Instant::now();
+            if now >= deadline {
+                return Ok(ReadEvent::TimedOut);
+            }
+            // Sleep until a commit, the deadline, or the next identity check.
+            let seen = h.notify.load(Ordering::SeqCst);
+            h.waiters.fetch_add(1, Ordering::SeqCst);
+            if h.write_seq.load(Ordering::SeqCst) <= self.next {
+                futex_wait(&h.notify, seen, (deadline - now).min(IDENTITY_CHECK));
+            }
+            h.waiters.fetch_sub(1, Ordering::SeqCst);
+        }
+    }
+
+    /// Counts `count` frames from `next` as lost and moves past them.
+    fn lose(&mut self, count: u64) {
+        if count == 0 {
+            return;
+        }
+        self.stats.lost += count;
+        match &mut self.pending_loss {
+            Some(l) => l.count += count,
+            None => {
+                self.pending_loss = Some(Lost {
+                    first: self.next,
+                    count,
+                })
+            }
+        }
+        self.next += count;
+    }
+
+    /// Copies frame `next` if it is intact; false when it was overwritten (it is then lost).
+    fn try_copy(&mut self, out: &mut RfFrame) -> bool {
+        let n = self.next;
+        let offset = HEADER_SIZE + (n % self.slot_count as u64) * self.stride;
+        let words = out.words_mut();
+        let Some((slot, payload)) = self.map.slot(offset, words.len()) else {
+            // Validated at attach: unreachable unless the geometry of `out` is wrong.
+            self.lose(1);
+            return false;
+        };
+        let expected = 2 * n + 2;
+        let before = slot.seq.load(Ordering::Acquire);
+        if before != expected {
+            if before > expected {
+                // Overwritten by a later frame before we got to it.
+                self.lose(1);
+            }
+            // Below: the writer is committing it right now; look again.
+            return false;
+        }
+        for (dst, src) in words.iter_mut().zip(payload) {
+            *dst = src.load(Ordering::Relaxed);
+        }
+        let frame_number = slot.frame_number.load(Ordering::Relaxed);
+        let ticks = slot.digitiser_ticks.load(Ordering::Relaxed);
+        let host_ns = slot.host_ns.load(Ordering::Relaxed);
+        fence(Ordering::Acquire);
+        if slot.seq.load(Ordering::Relaxed) != expected {
+            self.stats.torn += 1;
+            self.lose(1);
+            return false;
+        }
+        out.ring_index = n;
+        out.frame_number = frame_number;
+        out.digitiser_ticks = ticks;
+        out.committed = HostTime::from_nanos(host_ns);
+        self.next = n + 1;
+        self.stats.frames += 1;
+        true
+    }
+
+    /// Re-attaches when the producer restarted; `None` while the ring is the same.
+    fn check_producer(&mut self) -> Result<Option<ReadEvent>, RingError> {
+        let h = self.map.header();
+        let epoch = h.epoch.load(Ordering::Acquire);
+        let closed = h.state.load(Ordering::Acquire) == STATE_CLOSED;
+        let mut replaced = false;
+        if closed || self.last_identity_check.elapsed() >= IDENTITY_CHECK {
+            self.last_identity_check = Instant::now();
+            replaced = match std::fs::metadata(&self.path) {
+                Ok(m) => (m.dev(), m.ino()) != self.identity,
+                Err(_) => false,
+            };
+        }
+        if epoch == self.epoch && !replaced {
+            return Ok(None);
+        }
+        let stats = self.stats;
+        match RingReader::open(&self.path) {
+            Ok(fresh) if fresh.epoch != self.epoch || replaced => {
+                tracing::info!(ring = %self.path.display(), epoch = fresh.epoch, "RF ring producer restarted: re-attached");
+                *self = fresh;
+                self.stats = stats;
+                self.stats.reattached += 1;
+                // Start before the newest frame is fine: read it.
+                Ok(Some(ReadEvent::Reattached { epoch: self.epoch }))
+            }
+            Ok(_) => Ok(None),
+            // The new ring is still being made, or not there yet: keep waiting on the old one.
+            Err(RingError::Io { .. }) | Err(RingError::NotReady { .. }) => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// Checks a mapped header; returns geometry, slot count, stride and epoch.
+fn validate(map: &SharedMap, path: &Path) -> Result<(Geometry, u32, u64, u64), RingError> {
+    let h = map.header();
+    let a = Ordering::Acquire;
+    let magic = h.magic.load(a);
+    if magic != MAGIC {
+        return Err(RingError::Magic {
+            path: path.into(),
+            found: magic,
+        });
+    }
+    let version = h.version.load(a);
+    if version != LAYOUT_VERSION {
+        return Err(RingError::Version {
+            path: path.into(),
+            found: version,
+        });
+    }
+    if h.state.load(a) == STATE_INITIALISING {
+        return Err(RingError::NotReady { path: path.into() });
+    }
+    let bad = |reason: String| RingError::Geometry {
+        path: path.into(),
+        reason,
+    };
+    if h.header_size.load(a) as u64 != HEADER_SIZE {
+        return Err(bad(format!(
+            "header size {} (expected {HEADER_SIZE})",
+            h.header_size.load(a)
+        )));
+    }
+    if h.sample_type.load(a) != SAMPLE_INT16 {
+        return Err(bad(format!(
+            "sample type {} (only 1 = int16 is defined)",
+            h.sample_type.load(a)
+        )));
+    }
+    let geometry = Geometry {
+        vectors: h.vectors.load(a),
+        samples: h.samples.load(a),
+        sample_bits: h.sample_bits.load(a),
+        sample_rate_hz: f64::from_bits(h.sample_rate_hz.load(a)),
+        vector_pitch_mm: f64::from_bits(h.vector_pitch_mm.load(a)),
+        axial_spacing_mm: f64::from_bits(h.axial_spacing_mm.load(a)),
+    };
+    geometry.check().map_err(|r| bad(r.to_string()))?;
+    let payload = h.payload_bytes.load(a);
+    if payload != geometry.payload_bytes() {
+        return Err(bad(format!(
+            "payload of {payload} bytes for {} int16 samples",
+            geometry.len()
+        )));
+    }
+    let slot_count = h.slot_count.load(a);
+    if slot_count < 2 {
+        return Err(bad(format!("{slot_count} slots (at least 2)")));
+    }
+    let stride = h.slot_stride.load(a);
+    if stride < SLOT_HEADER_SIZE + payload.div_ceil(8) * 8 || stride % 8 != 0 {
+        return Err(bad(format!(
+            "slot stride {stride} too small for a {payload}-byte payload, or not a multiple of 8"
+        )));
+    }
+    let needed = HEADER_SIZE + stride * slot_count as u64;
+    if map.len() < needed {
+        return Err(bad(format!(
+            "file of {} bytes, {slot_count} slots of {stride} need {needed}",
+            map.len()
+        )));
+    }
+    Ok((geometry, slot_count, stride, h.epoch.load(a)))
+}

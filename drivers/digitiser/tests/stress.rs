@@ -1,0 +1,103 @@
+//! Concurrent writer and reader over more than a million small frames with checksummed payloads,
+//! the writer faster than the reader: no torn frame is ever accepted, and every frame the reader
+//! did not get is reported lost.
+
+use freehand_digitiser::{Geometry, ReadEvent, RfFrame, RingReader, RingWriter};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+const FRAMES: u64 = 1_200_000;
+const SAMPLES: usize = 32;
+
+/// Frame k: its index in the first four samples, a CRC of the rest in the next two, then data.
+fn payload(k: u64, out: &mut [i16]) {
+    let mut x = k.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    for s in out[6..].iter_mut() {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        *s = x as i16;
+    }
+    for i in 0..4 {
+        out[i] = (k >> (16 * i)) as i16;
+    }
+    let crc = crc32fast::hash(bytemuck::cast_slice(&out[6..]));
+    out[4] = crc as i16;
+    out[5] = (crc >> 16) as i16;
+}
+
+#[test]
+fn a_million_frames_no_torn_frame_every_loss_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("stress-ring");
+    let g = Geometry::new(1, SAMPLES as u32, 14, 66.67e6, 0.3);
+    let mut writer = RingWriter::create(&path, g, 8).unwrap();
+    let mut reader = RingReader::open(&path).unwrap();
+    let done = Arc::new(AtomicBool::new(false));
+    let writer_done = done.clone();
+    let producer = std::thread::spawn(move || {
+        let mut buf = vec![0i16; SAMPLES];
+        for k in 0..FRAMES {
+            payload(k, &mut buf);
+            writer.commit(k, k * 10, &buf);
+        }
+        writer_done.store(true, Ordering::SeqCst);
+        // Keep the ring open until the reader has drained it.
+        std::thread::sleep(Duration::from_millis(300));
+        writer.committed()
+    });
+
+    let mut frame = RfFrame::new(g);
+    let mut expect_next = 0u64;
+    let (mut read, mut lost) = (0u64, 0u64);
+    let mut expected = vec![0i16; SAMPLES];
+    loop {
+        match reader.read(&mut frame, Duration::from_millis(100)).unwrap() {
+            ReadEvent::Frame { lost: gap } => {
+                if let Some(gap) = gap {
+                    assert_eq!(
+                        gap.first, expect_next,
+                        "a loss is reported where it happened"
+                    );
+                    lost += gap.count;
+                    expect_next += gap.count;
+                }
+                assert_eq!(
+                    frame.ring_index, expect_next,
+                    "no frame skipped without a loss report"
+                );
+                let s = frame.samples();
+                let k = (0..4).fold(0u64, |acc, i| acc | ((s[i] as u16 as u64) << (16 * i)));
+                assert_eq!(k, frame.ring_index, "payload of another frame");
+                assert_eq!(frame.frame_number, k);
+                payload(k, &mut expected);
+                assert_eq!(s, &expected[..], "torn frame {k} accepted");
+                read += 1;
+                expect_next += 1;
+                // The reader is slower than the writer: a little work per frame.
+                if read % 64 == 0 {
+                    std::thread::yield_now();
+                }
+            }
+            ReadEvent::TimedOut if done.load(Ordering::SeqCst) => break,
+            ReadEvent::TimedOut => {}
+            ReadEvent::Reattached { .. } => panic!("no restart in this test"),
+        }
+    }
+    let committed = producer.join().unwrap();
+    assert_eq!(committed, FRAMES);
+    // The reader started at the newest frame when it attached (frame 0 here).
+    assert_eq!(read + lost, FRAMES, "read {read} + lost {lost}");
+    let stats = reader.stats();
+    assert_eq!(stats.frames, read);
+    assert_eq!(stats.lost, lost);
+    eprintln!(
+        "read {read}, lost {lost} in {} overruns, {} torn copies discarded",
+        stats.overruns, stats.torn
+    );
+    assert!(
+        lost > 0,
+        "the writer was faster: some frames must have been lapped"
+    );
+}
