@@ -19,8 +19,8 @@ fn payload(k: u64, out: &mut [i16]) {
         x ^= x << 17;
         *s = x as i16;
     }
-    for i in 0..4 {
-        out[i] = (k >> (16 * i)) as i16;
+    for (i, s) in out[..4].iter_mut().enumerate() {
+        *s = (k >> (16 * i)) as i16;
     }
     let crc = crc32fast::hash(bytemuck::cast_slice(&out[6..]));
     out[4] = crc as i16;
