@@ -4,7 +4,8 @@
 //! recorded captures, the calibration tools and the tests share one code path:
 //! - [`config`]: the typed, validated TOML configuration;
 //! - [`capture`]: append-only, checksummed capture files, and serial capture record/replay;
-//! - [`logging`]: tracing set-up.
+//! - [`logging`]: tracing set-up;
+//! - [`signal`]: bandpass filtering and envelope detection of RF frames.
 //!
 //! The hardware interfaces are crates of their own under `drivers/`: `freehand-xbus` (the MT9-B
 //! orientation sensor: protocol, session, serial transport, emulator) and `freehand-clock` (host
@@ -13,6 +14,8 @@
 pub mod capture;
 pub mod config;
 pub mod logging;
+pub mod signal;
 
 pub use freehand_clock as clock;
+pub use freehand_digitiser as digitiser;
 pub use freehand_xbus as xbus;
