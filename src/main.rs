@@ -2,8 +2,11 @@
 //! the hardware interfaces (emulate, probe, stream, record, replay, decode).
 
 use clap::{Args, Parser, Subcommand};
+use freehand::capture::rf::{RfCaptureSource, RfRecorder};
 use freehand::capture::serial::{self, SerialRecorder};
 use freehand::config::Config;
+use freehand::digitiser::emulator::{self as digitiser_emulator, FrameSource, TestPattern};
+use freehand::digitiser::{Geometry, ReadEvent, RfFrame, RingReader, RingWriter};
 use freehand::xbus::emulator::{self, EmulatorOptions, SensorErrors, StoredSettings};
 use freehand::xbus::inspect::Inspector;
 use freehand::xbus::message::baud_code;
@@ -11,6 +14,8 @@ use freehand::xbus::{Driver, DriverStats, Event, LinkObserver, Sample, Session};
 use std::error::Error;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
 
@@ -46,6 +51,56 @@ enum Command {
     /// Xbus protocol tools.
     #[command(subcommand)]
     Xbus(XbusCommand),
+    /// The digitiser's shared-memory RF ring.
+    #[command(subcommand)]
+    Digitiser(DigitiserCommand),
+}
+
+#[derive(Subcommand)]
+enum DigitiserCommand {
+    /// Create a ring and commit frames into it at a frame rate, as the digitiser does.
+    Emulate {
+        /// The ring file (e.g. /dev/shm/freehand-rf).
+        #[arg(long)]
+        ring: PathBuf,
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// "pattern" (synthetic point targets) or an RF capture file (played at --fps).
+        #[arg(long, default_value = "pattern")]
+        source: String,
+        /// Slots in the ring.
+        #[arg(long, default_value_t = 32)]
+        slots: u32,
+        /// Stop after this many frames.
+        #[arg(long)]
+        frames: Option<u64>,
+        /// Geometry of the test pattern (defaults: the cart's 127 × 3818).
+        #[arg(long, default_value_t = 127)]
+        vectors: u32,
+        #[arg(long, default_value_t = 3818)]
+        samples: u32,
+    },
+    /// Record the frames of a ring to an RF capture (losses included).
+    Record {
+        #[arg(long)]
+        ring: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        seconds: Option<f64>,
+        #[arg(long)]
+        frames: Option<u64>,
+    },
+    /// Commit the frames of an RF capture into a ring, at the recorded pace or at --fps.
+    Replay {
+        file: PathBuf,
+        #[arg(long)]
+        ring: PathBuf,
+        #[arg(long)]
+        fps: Option<f64>,
+        #[arg(long, default_value_t = 32)]
+        slots: u32,
+    },
 }
 
 #[derive(Args, Clone)]
@@ -179,6 +234,27 @@ fn main() {
             quiet,
         }) => replay(&file, realtime, quiet),
         Command::Xbus(XbusCommand::Decode { file }) => decode(&file),
+        Command::Digitiser(DigitiserCommand::Emulate {
+            ring,
+            fps,
+            source,
+            slots,
+            frames,
+            vectors,
+            samples,
+        }) => digitiser_emulate(&ring, fps, &source, slots, frames, vectors, samples),
+        Command::Digitiser(DigitiserCommand::Record {
+            ring,
+            out,
+            seconds,
+            frames,
+        }) => digitiser_record(&ring, &out, seconds.map(secs), frames),
+        Command::Digitiser(DigitiserCommand::Replay {
+            file,
+            ring,
+            fps,
+            slots,
+        }) => digitiser_replay(&file, &ring, fps, slots),
     };
     if let Err(e) = result {
         eprintln!("freehand: {e}");
@@ -573,6 +649,131 @@ fn decode(file: &Path) -> CliResult {
         s.decoder.oversize_frames,
         s.unknown_items,
         s.malformed_items
+    );
+    Ok(())
+}
+
+/// A flag set on Ctrl-C or SIGTERM, for the commands that do not run on tokio.
+fn stop_flag() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let set = flag.clone();
+    std::thread::spawn(move || {
+        if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+        {
+            rt.block_on(async {
+                let mut stop = shutdown_on_signal(None);
+                let _ = stop.changed().await;
+            });
+            set.store(true, Ordering::SeqCst);
+        }
+    });
+    flag
+}
+
+fn digitiser_emulate(
+    ring: &Path,
+    fps: f64,
+    source: &str,
+    slots: u32,
+    frames: Option<u64>,
+    vectors: u32,
+    samples: u32,
+) -> CliResult {
+    if !(fps > 0.0 && fps <= 10_000.0) {
+        return Err(format!("--fps {fps}: expected a rate in (0, 10000] frames/s").into());
+    }
+    let mut source: Box<dyn FrameSource> = if source == "pattern" {
+        Box::new(TestPattern::new(
+            Geometry {
+                vectors,
+                samples,
+                ..Geometry::linear_probe()
+            },
+            fps,
+        ))
+    } else {
+        Box::new(RfCaptureSource::open(Path::new(source))?)
+    };
+    let mut writer = RingWriter::create(ring, source.geometry(), slots)?;
+    let g = source.geometry();
+    eprintln!("emulated digitiser: {} × {} frames at {fps} frames/s into {} ({slots} slots); Ctrl-C stops it", g.vectors, g.samples, ring.display());
+    let stop = stop_flag();
+    let stats = digitiser_emulator::run(&mut writer, source.as_mut(), Some(fps), frames, &stop);
+    eprintln!("{} frames committed, {} late", stats.frames, stats.late);
+    Ok(())
+}
+
+fn digitiser_record(
+    ring: &Path,
+    out: &Path,
+    limit: Option<Duration>,
+    frames: Option<u64>,
+) -> CliResult {
+    let stop = stop_flag();
+    let start = Instant::now();
+    let mut reader = loop {
+        match RingReader::open(ring) {
+            Ok(r) => break r,
+            Err(e) if start.elapsed() < Duration::from_secs(10) && !stop.load(Ordering::SeqCst) => {
+                tracing::debug!(%e, "waiting for the ring");
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Err(e) => return Err(e.into()),
+        }
+    };
+    let geometry = *reader.geometry();
+    let mut recorder = RfRecorder::create(out, geometry)?;
+    let mut frame = RfFrame::new(geometry);
+    let mut recorded = 0u64;
+    while !stop.load(Ordering::SeqCst)
+        && limit.is_none_or(|l| start.elapsed() < l)
+        && frames.is_none_or(|f| recorded < f)
+    {
+        match reader.read(&mut frame, Duration::from_millis(200))? {
+            ReadEvent::Frame { lost } => {
+                if let Some(lost) = lost {
+                    tracing::warn!(first = lost.first, count = lost.count, "frames lost");
+                    recorder.append_loss(frame.committed, lost)?;
+                }
+                recorder.append(&frame)?;
+                recorded += 1;
+            }
+            ReadEvent::TimedOut => {}
+            ReadEvent::Reattached { epoch } => {
+                if *reader.geometry() != geometry {
+                    return Err(format!(
+                        "{}: the producer restarted with another geometry; recording stops",
+                        ring.display()
+                    )
+                    .into());
+                }
+                tracing::info!(epoch, "producer restarted; recording goes on");
+            }
+        }
+    }
+    recorder.finish()?;
+    let s = reader.stats();
+    eprintln!(
+        "{recorded} frames recorded to {}; {} lost, {} torn copies discarded",
+        out.display(),
+        s.lost,
+        s.torn
+    );
+    Ok(())
+}
+
+fn digitiser_replay(file: &Path, ring: &Path, fps: Option<f64>, slots: u32) -> CliResult {
+    let mut source = RfCaptureSource::open(file)?;
+    let mut writer = RingWriter::create(ring, source.geometry(), slots)?;
+    let stop = stop_flag();
+    let stats = digitiser_emulator::run(&mut writer, &mut source, fps, None, &stop);
+    eprintln!(
+        "{}: {} frames committed into {}",
+        file.display(),
+        stats.frames,
+        ring.display()
     );
     Ok(())
 }

@@ -192,3 +192,99 @@ fn emulate_then_probe_stream_record_and_replay() {
         "the same capture gives the same samples"
     );
 }
+
+#[test]
+fn digitiser_emulate_record_and_replay() {
+    use freehand::capture::rf::{RfReader, RfRecord};
+    use freehand::digitiser::{ReadEvent, RfFrame, RingReader};
+    use std::time::{Duration, Instant};
+
+    let dir = tempfile::tempdir().unwrap();
+    let ring = dir.path().join("rf-ring");
+    let mut emulator = freehand()
+        .args([
+            "digitiser",
+            "emulate",
+            "--fps",
+            "200",
+            "--frames",
+            "600",
+            "--vectors",
+            "16",
+            "--samples",
+            "500",
+            "--ring",
+        ])
+        .arg(&ring)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let capture = dir.path().join("rf.cap");
+    let record = freehand()
+        .args(["digitiser", "record", "--frames", "100", "--ring"])
+        .arg(&ring)
+        .arg("--out")
+        .arg(&capture)
+        .output()
+        .unwrap();
+    assert!(
+        record.status.success(),
+        "{}",
+        String::from_utf8_lossy(&record.stderr)
+    );
+    let _ = emulator.kill();
+    let _ = emulator.wait();
+
+    let mut reader = RfReader::open(&capture).unwrap();
+    let g = *reader.geometry();
+    assert_eq!((g.vectors, g.samples), (16, 500));
+    let mut frame = RfFrame::new(g);
+    let mut recorded = Vec::new();
+    while let Some(r) = reader.next(&mut frame) {
+        if r.unwrap() == RfRecord::Frame {
+            recorded.push(frame.clone());
+        }
+    }
+    assert_eq!(recorded.len(), 100);
+    assert!(
+        recorded
+            .windows(2)
+            .all(|w| w[1].frame_number == w[0].frame_number + 1),
+        "a reader keeping up at 200 fps loses nothing"
+    );
+
+    // Replay into a second ring and read it back: the same frames.
+    let ring2 = dir.path().join("rf-ring-2");
+    let mut replay = freehand()
+        .args(["digitiser", "replay", "--fps", "100", "--ring"])
+        .arg(&ring2)
+        .arg(&capture)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let mut rr = loop {
+        match RingReader::open(&ring2) {
+            Ok(r) => break r,
+            Err(_) if start.elapsed() < Duration::from_secs(10) => {
+                std::thread::sleep(Duration::from_millis(2))
+            }
+            Err(e) => panic!("{e}"),
+        }
+    };
+    let mut got = RfFrame::new(g);
+    let mut matched = 0;
+    while start.elapsed() < Duration::from_secs(10) && matched < 50 {
+        if let ReadEvent::Frame { .. } = rr.read(&mut got, Duration::from_millis(200)).unwrap() {
+            let original = recorded
+                .iter()
+                .find(|f| f.frame_number == got.frame_number)
+                .expect("a recorded frame");
+            assert_eq!(got.samples(), original.samples());
+            assert_eq!(got.digitiser_ticks, original.digitiser_ticks);
+            matched += 1;
+        }
+    }
+    assert_eq!(matched, 50);
+    assert!(replay.wait().unwrap().success());
+}

@@ -6,6 +6,7 @@
 //! incomplete record at the end; the reader stops cleanly before it and says so. A damaged
 //! record is reported with its offset and the reader resynchronises on the next record marker.
 
+pub mod rf;
 pub mod serial;
 
 use std::fs::File;

@@ -6,8 +6,10 @@
 //! - [`ring`]: the mapping and the futex, the crate's only `unsafe` code;
 //! - [`RingWriter`]: create a ring, commit frames (wait-free);
 //! - [`RingReader`]: read frames, never torn, every loss reported, producer restarts followed;
-//! - [`RfFrame`]: a preallocated frame buffer.
+//! - [`RfFrame`]: a preallocated frame buffer;
+//! - [`emulator`]: frames from a source (a synthetic test pattern, a capture) paced into a ring.
 
+pub mod emulator;
 pub mod frame;
 pub mod layout;
 pub mod reader;
