@@ -115,7 +115,8 @@ impl EnvelopeDetector {
                 nyquist: nyquist / 1e6,
             });
         }
-        if config.log_compression && !(config.dynamic_range_db > 0.0) {
+        let range_ok = config.dynamic_range_db.is_finite() && config.dynamic_range_db > 0.0;
+        if config.log_compression && !range_ok {
             return Err(EnvelopeError::DynamicRange(config.dynamic_range_db));
         }
         let d = config.decimation.max(1);
@@ -160,7 +161,7 @@ impl EnvelopeDetector {
         let full_scale = (1u32 << (rf.sample_bits.max(1) - 1)) as f32;
         let log = config
             .log_compression
-            .then(|| (full_scale, config.dynamic_range_db as f32));
+            .then_some((full_scale, config.dynamic_range_db as f32));
         let mut real_planner = RealFftPlanner::<f32>::new();
         let forward = real_planner.plan_fft_forward(n_fft);
         let inverse = FftPlanner::<f32>::new().plan_fft_inverse(m);
