@@ -4,6 +4,8 @@
 //! a test keeps the two equal) and its validation. Every error names the file and the key: an
 //! unknown key, a value of the wrong type, a value out of range.
 
+use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
+use freehand_digitiser::Geometry;
 use freehand_xbus::emulator::PERIOD_RANGE;
 use freehand_xbus::message::{baud_code, DataFormat, OrientationMode, PERIOD_CLOCK_HZ};
 use freehand_xbus::{Baud, PortSettings, SessionConfig, StopBits};
@@ -39,6 +41,23 @@ pub enum ConfigError {
 pub struct Config {
     pub log: LogConfig,
     pub sensor: SensorConfig,
+    pub digitiser: DigitiserConfig,
+    pub envelope: EnvelopeConfig,
+}
+
+/// The digitiser's ring.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DigitiserConfig {
+    pub ring: PathBuf,
+}
+
+impl Default for DigitiserConfig {
+    fn default() -> Self {
+        DigitiserConfig {
+            ring: "/dev/shm/freehand-rf".into(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -255,6 +274,19 @@ impl Config {
                 format!("expected at least 2 samples, found {}", s.clock_window),
             ));
         }
+        if self.envelope.decimation == 0 {
+            return Err(invalid("envelope.decimation", "expected at least 1".into()));
+        }
+        // The envelope must work for the cart's probe; a ring of another geometry is checked
+        // again when it is attached.
+        if let Err(e) = EnvelopeDetector::new(Geometry::linear_probe(), &self.envelope) {
+            let key = match e {
+                EnvelopeError::Band { .. } => "envelope.band_mhz",
+                EnvelopeError::Decimation { .. } => "envelope.decimation",
+                EnvelopeError::DynamicRange(_) => "envelope.dynamic_range_db",
+            };
+            return Err(invalid(key, e.to_string()));
+        }
         Ok(())
     }
 }
@@ -333,5 +365,21 @@ mod tests {
             err("[sensor\n")
         );
         assert!(err("[sensor]\nstall_timeout_ms = 20\n").contains("shorter than 5 sample periods"));
+        assert!(err("[envelope]\ndecimation = 12\n")
+            .starts_with("cart.toml: key `envelope.decimation`: decimation 12 leaves"));
+        assert!(err("[envelope]\nband_mhz = [5.0, 40.0]\n")
+            .starts_with("cart.toml: key `envelope.band_mhz`"));
+        assert!(
+            err("[envelope]\nband_mhz = [5.0]\n").starts_with("cart.toml: key `envelope.band_mhz`")
+        );
+        assert!(err("[envelope]\ndecimation = 0\n")
+            .starts_with("cart.toml: key `envelope.decimation`: expected at least 1"));
+        assert!(err("[envelope]\ndecimation = 12\n")
+            .starts_with("cart.toml: key `envelope.decimation`: decimation 12 leaves"));
+        assert!(err("[envelope]\nband_mhz = [5.0, 40.0]\n")
+            .starts_with("cart.toml: key `envelope.band_mhz`"));
+        assert!(
+            err("[envelope]\nband_mhz = [5.0]\n").starts_with("cart.toml: key `envelope.band_mhz`")
+        );
     }
 }

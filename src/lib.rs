@@ -3,6 +3,7 @@
 //! This library holds everything the `freehand` binary runs, so that the daemon, the replay of
 //! recorded captures, the calibration tools and the tests share one code path:
 //! - [`config`]: the typed, validated TOML configuration;
+//! - [`acquire`]: the RF stage: ring → envelope, with counters;
 //! - [`capture`]: append-only, checksummed capture files, and serial capture record/replay;
 //! - [`logging`]: tracing set-up;
 //! - [`signal`]: bandpass filtering and envelope detection of RF frames.
@@ -11,6 +12,7 @@
 //! orientation sensor: protocol, session, serial transport, emulator) and `freehand-clock` (host
 //! time and device-clock models).
 
+pub mod acquire;
 pub mod capture;
 pub mod config;
 pub mod logging;

@@ -2,6 +2,7 @@
 //! the hardware interfaces (emulate, probe, stream, record, replay, decode).
 
 use clap::{Args, Parser, Subcommand};
+use freehand::acquire::{run_rf_stage, RfStageStats};
 use freehand::capture::rf::{RfCaptureSource, RfRecorder};
 use freehand::capture::serial::{self, SerialRecorder};
 use freehand::config::Config;
@@ -346,7 +347,19 @@ fn run_daemon(config: &Config) -> CliResult {
     let rt = runtime()?;
     rt.block_on(async {
         let shutdown = shutdown_on_signal(None);
-        tracing::info!(port = %config.sensor.port.display(), "freehand daemon starting");
+        tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), "freehand daemon starting");
+        let stop_rf = Arc::new(AtomicBool::new(false));
+        let rf_stats = Arc::new(std::sync::Mutex::new(RfStageStats::default()));
+        let rf_stage = {
+            let (stop, stats, ring, envelope) = (stop_rf.clone(), rf_stats.clone(), config.digitiser.ring.clone(), config.envelope.clone());
+            std::thread::Builder::new().name("rf-stage".into()).spawn(move || {
+                run_rf_stage(&ring, &envelope, &stop, |_, s| {
+                    if let Ok(mut shared) = stats.lock() {
+                        *shared = *s;
+                    }
+                })
+            })?
+        };
         let (mut events, stats, task) = start_driver(config, None, shutdown);
         let mut report = tokio::time::interval(Duration::from_secs(10));
         loop {
@@ -359,13 +372,22 @@ fn run_daemon(config: &Config) -> CliResult {
                 },
                 _ = report.tick() => {
                     let s = *stats.borrow();
+                    let rf = rf_stats.lock().map(|r| *r).unwrap_or_default();
                     tracing::info!(samples = s.session.samples, dropped = s.session.dropped_samples,
                         checksum_errors = s.session.decoder.checksum_errors, gaps = s.session.gaps,
-                        link_losses = s.link_losses, dropped_events = s.dropped_events, "status");
+                        link_losses = s.link_losses, dropped_events = s.dropped_events,
+                        rf_frames = rf.frames, rf_lost = rf.lost, rf_torn = rf.torn, envelope_ms = rf.envelope_ms,
+                        rf_latency_us = rf.latency_us, "status");
                 }
             }
         }
         task.await?;
+        stop_rf.store(true, Ordering::SeqCst);
+        match rf_stage.join() {
+            Ok(Err(e)) => tracing::error!(%e, "RF stage stopped"),
+            Err(_) => tracing::error!("RF stage panicked"),
+            Ok(Ok(_)) => {}
+        }
         tracing::info!("freehand daemon stopped");
         Ok(())
     })
@@ -394,6 +416,45 @@ fn demo(config: &Config, seconds: Duration) -> CliResult {
     );
     let mut c = config.clone();
     c.sensor.port = link.clone();
+    // The digitiser: the synthetic pattern at 30 frames/s into a ring, read by the RF stage.
+    let ring = std::env::temp_dir().join(format!("freehand-demo-rf-{}", std::process::id()));
+    let stop_rf = Arc::new(AtomicBool::new(false));
+    let rf_stats = Arc::new(std::sync::Mutex::new(RfStageStats::default()));
+    let geometry = Geometry::linear_probe();
+    let mut writer = RingWriter::create(&ring, geometry, 32)?;
+    println!(
+        "  digitiser: {} × {} RF frames at 30 frames/s into {}",
+        geometry.vectors,
+        geometry.samples,
+        ring.display()
+    );
+    let digitiser = {
+        let stop = stop_rf.clone();
+        std::thread::spawn(move || {
+            digitiser_emulator::run(
+                &mut writer,
+                &mut TestPattern::new(geometry, 30.0),
+                Some(30.0),
+                None,
+                &stop,
+            )
+        })
+    };
+    let rf_stage = {
+        let (stop, stats, ring, envelope) = (
+            stop_rf.clone(),
+            rf_stats.clone(),
+            ring.clone(),
+            c.envelope.clone(),
+        );
+        std::thread::spawn(move || {
+            run_rf_stage(&ring, &envelope, &stop, |_, s| {
+                if let Ok(mut shared) = stats.lock() {
+                    *shared = *s;
+                }
+            })
+        })
+    };
     let rt = runtime()?;
     rt.block_on(async {
         let shutdown = shutdown_on_signal(Some(seconds));
@@ -420,8 +481,9 @@ fn demo(config: &Config, seconds: Duration) -> CliResult {
                 if let Some(s) = latest {
                     let (roll, pitch, yaw) = s.q_gs.euler_angles();
                     let st = *stats.borrow();
+                    let rf = rf_stats.lock().map(|r| *r).unwrap_or_default();
                     println!(
-                        "  t {:5.1} s  #{:<5} roll {:6.1}°  pitch {:6.1}°  yaw {:6.1}°  | samples {} dropped {} checksum errors {} gaps {} clock {:+.0} ppm",
+                        "  t {:5.1} s  #{:<5} roll {:6.1}°  pitch {:6.1}°  yaw {:6.1}°  | samples {} dropped {} checksum errors {} gaps {} clock {:+.0} ppm | RF frames {} lost {} envelope {:.2} ms latency {:.0} µs",
                         start.elapsed().as_secs_f64(),
                         s.time.counter,
                         roll.to_degrees(),
@@ -432,15 +494,27 @@ fn demo(config: &Config, seconds: Duration) -> CliResult {
                         st.session.decoder.checksum_errors,
                         st.session.gaps,
                         st.clock_rate_error_ppm.unwrap_or(0.0),
+                        rf.frames,
+                        rf.lost,
+                        rf.envelope_ms,
+                        rf.latency_us,
                     );
                 }
             }
         }
         let session = task.await?;
+        stop_rf.store(true, Ordering::SeqCst);
+        let committed = digitiser.join().map_err(|_| "the digitiser emulator panicked")?;
+        let rf = rf_stage.join().map_err(|_| "the RF stage panicked")??;
+        let _ = std::fs::remove_file(&ring);
         let s = session.stats();
         println!(
-            "done: {} samples, {} dropped, {} rejected by the neighbour check, {} checksum errors, {} garbage bytes, {} gaps, {} connections",
+            "done: MT9-B {} samples, {} dropped, {} rejected by the neighbour check, {} checksum errors, {} garbage bytes, {} gaps, {} connections",
             s.samples, s.dropped_samples, s.rejected_counters, s.decoder.checksum_errors, s.decoder.garbage_bytes, s.gaps, s.connections
+        );
+        println!(
+            "      RF {} frames committed, {} enveloped, {} lost, envelope {:.2} ms/frame, commit → envelope {:.0} µs (worst {:.0} µs)",
+            committed.frames, rf.frames, rf.lost, rf.envelope_ms, rf.latency_us, rf.latency_max_us
         );
         Ok(())
     })
