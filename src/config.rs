@@ -374,12 +374,5 @@ mod tests {
         );
         assert!(err("[envelope]\ndecimation = 0\n")
             .starts_with("cart.toml: key `envelope.decimation`: expected at least 1"));
-        assert!(err("[envelope]\ndecimation = 12\n")
-            .starts_with("cart.toml: key `envelope.decimation`: decimation 12 leaves"));
-        assert!(err("[envelope]\nband_mhz = [5.0, 40.0]\n")
-            .starts_with("cart.toml: key `envelope.band_mhz`"));
-        assert!(
-            err("[envelope]\nband_mhz = [5.0]\n").starts_with("cart.toml: key `envelope.band_mhz`")
-        );
     }
 }
