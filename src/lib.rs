@@ -6,7 +6,8 @@
 //! - [`acquire`]: the RF stage: ring → envelope, with counters;
 //! - [`capture`]: append-only, checksummed capture files, and serial capture record/replay;
 //! - [`logging`]: tracing set-up;
-//! - [`signal`]: bandpass filtering and envelope detection of RF frames.
+//! - [`signal`]: bandpass filtering and envelope detection of RF frames;
+//! - [`sim`]: the acquisition simulator (RF, phantoms, trajectories, sensor streams).
 //!
 //! The hardware interfaces are crates of their own under `drivers/`: `freehand-xbus` (the MT9-B
 //! orientation sensor: protocol, session, serial transport, emulator) and `freehand-clock` (host
@@ -17,6 +18,7 @@ pub mod capture;
 pub mod config;
 pub mod logging;
 pub mod signal;
+pub mod sim;
 
 pub use freehand_clock as clock;
 pub use freehand_digitiser as digitiser;

@@ -1,0 +1,191 @@
+//! Validation of the simulator's physics on reduced geometries (docs/simulator.md): speckle
+//! statistics, the elevational decorrelation curve implied by the beam profile, and the position
+//! and angle of the water-bath plane echo.
+
+use freehand::digitiser::RfFrame;
+use freehand::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeFrame};
+use freehand::sim::{PhantomSpec, ProbeModel, Renderer};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+fn probe(vectors: u32) -> ProbeModel {
+    ProbeModel {
+        vectors,
+        ..ProbeModel::default()
+    }
+}
+
+fn envelope_of(
+    renderer: &mut Renderer,
+    pose: &Isometry3<f64>,
+    seed: u64,
+    decimation: usize,
+) -> EnvelopeFrame {
+    let g = renderer.geometry();
+    let mut rf = RfFrame::new(g);
+    renderer.render(pose, seed, &mut rf);
+    let mut d = EnvelopeDetector::new(
+        g,
+        &EnvelopeConfig {
+            decimation,
+            ..EnvelopeConfig::default()
+        },
+    )
+    .unwrap();
+    let mut out = d.new_frame();
+    d.process(&rf, &mut out);
+    out
+}
+
+fn at(x: f64, y: f64, z: f64) -> Isometry3<f64> {
+    Isometry3::from_parts(Translation3::new(x, y, z), UnitQuaternion::identity())
+}
+
+/// Envelope samples of vectors `vs`, depths `mm` (exclusive end).
+fn patch(e: &EnvelopeFrame, vs: std::ops::Range<usize>, mm: (f64, f64)) -> Vec<f64> {
+    let dy = e.geometry.axial_spacing_mm;
+    let (a, b) = ((mm.0 / dy) as usize, (mm.1 / dy) as usize);
+    vs.flat_map(|v| {
+        e.vector(v)[a..b]
+            .iter()
+            .map(|&x| x as f64)
+            .collect::<Vec<_>>()
+    })
+    .collect()
+}
+
+fn correlation(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = a.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = b.iter().map(|y| (y - mb).powi(2)).sum();
+    cov / (va * vb).sqrt()
+}
+
+#[test]
+fn speckle_envelope_is_rayleigh() {
+    let mut r = Renderer::new(probe(24), PhantomSpec::speckle(150.0), 3);
+    r.add_noise = false;
+    let mut all = Vec::new();
+    for k in 0..4 {
+        let e = envelope_of(&mut r, &at(0.0, 0.0, 10.0 * k as f64), k, 8);
+        all.extend(patch(&e, 4..20, (8.0, 32.0)));
+    }
+    let n = all.len() as f64;
+    let mean = all.iter().sum::<f64>() / n;
+    let sd = (all.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let ratio = mean / sd;
+    // Rayleigh: mean / σ = √(π / (4 − π)) = 1.913.
+    assert!(
+        (ratio - 1.913).abs() < 0.1,
+        "mean/sd {ratio:.3} over {} samples",
+        all.len()
+    );
+}
+
+#[test]
+fn elevational_decorrelation_follows_the_beam_profile() {
+    let p = probe(24);
+    let mut r = Renderer::new(p.clone(), PhantomSpec::speckle(150.0), 5);
+    r.add_noise = false;
+    let steps: Vec<f64> = (0..=8).map(|k| k as f64 * 0.2).collect();
+    let bands = [(8.0, 12.0), (18.0, 22.0), (30.0, 34.0)];
+    let origins = [0.0, 20.0, 40.0];
+    let mut measured = vec![vec![0.0; steps.len()]; bands.len()];
+    for (o, &z0) in origins.iter().enumerate() {
+        let reference = envelope_of(&mut r, &at(0.0, 0.0, z0), o as u64, 8);
+        for (s, &d) in steps.iter().enumerate() {
+            let moved = envelope_of(&mut r, &at(0.0, 0.0, z0 + d), o as u64, 8);
+            for (b, &band) in bands.iter().enumerate() {
+                let intensity = |e: &EnvelopeFrame| {
+                    patch(e, 2..22, band)
+                        .iter()
+                        .map(|x| x * x)
+                        .collect::<Vec<_>>()
+                };
+                measured[b][s] +=
+                    correlation(&intensity(&reference), &intensity(&moved)) / origins.len() as f64;
+            }
+        }
+    }
+    for (b, band) in bands.iter().enumerate() {
+        let depth = (band.0 + band.1) / 2.0;
+        for (s, &d) in steps.iter().enumerate() {
+            let theory = p.intensity_correlation(d, depth);
+            let got = measured[b][s];
+            assert!(
+                (got - theory).abs() < 0.12,
+                "depth {depth} mm, d {d} mm: measured {got:.3}, model {theory:.3}"
+            );
+        }
+    }
+}
+
+#[test]
+fn plane_echo_lies_where_the_plane_cuts_the_frame() {
+    // Floor 20 mm below the probe, tilted 6° in-plane and 4° out of plane.
+    let normal =
+        UnitQuaternion::from_euler_angles(4f64.to_radians(), 0.0, 6f64.to_radians()) * Vector3::y();
+    let p = probe(48);
+    let centre_x = 47.0 * 0.3 / 2.0;
+    let phantom = PhantomSpec::water_bath([centre_x, 20.0, 0.0], normal.into());
+    let mut r = Renderer::new(p.clone(), phantom, 11);
+    let pose = at(0.0, 0.0, 0.0);
+    let e = envelope_of(&mut r, &pose, 1, 1);
+    let dy = e.geometry.axial_spacing_mm;
+    // Per vector: the envelope peak, refined by a parabola.
+    let mut pts = Vec::new();
+    for v in 4..44 {
+        let line = e.vector(v);
+        let (i, _) = line
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap();
+        let (a, b, c) = (line[i - 1] as f64, line[i] as f64, line[i + 1] as f64);
+        let offset = 0.5 * (a - c) / (a - 2.0 * b + c);
+        pts.push((v as f64 * 0.3, (i as f64 + offset) * dy));
+    }
+    // The echo is diffuse (Rayleigh-distributed along the line): in a few vectors a background
+    // scatterer is brighter. Theil–Sen (median of pairwise slopes) for a robust start, then least
+    // squares on the points within 0.3 mm of it.
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let mut slopes = Vec::new();
+    for (i, a) in pts.iter().enumerate() {
+        for b in &pts[i + 1..] {
+            slopes.push((b.1 - a.1) / (b.0 - a.0));
+        }
+    }
+    let robust_slope = median(slopes);
+    let robust_y0 = median(pts.iter().map(|p| p.1 - robust_slope * p.0).collect());
+    let inliers: Vec<_> = pts
+        .iter()
+        .copied()
+        .filter(|p| (p.1 - robust_y0 - robust_slope * p.0).abs() < 0.3)
+        .collect();
+    assert!(
+        inliers.len() >= pts.len() * 3 / 4,
+        "{} of {} vectors show the line",
+        inliers.len(),
+        pts.len()
+    );
+    let n = inliers.len() as f64;
+    let (mx, my) = (
+        inliers.iter().map(|p| p.0).sum::<f64>() / n,
+        inliers.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let slope = inliers.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum::<f64>()
+        / inliers.iter().map(|p| (p.0 - mx).powi(2)).sum::<f64>();
+    // The plane n·(p − p0) = 0 cut by z = 0: y(x) = y0 − (n_x / n_y)(x − x0).
+    let expected_slope = -normal.x / normal.y;
+    let expected_y = 20.0 - normal.x / normal.y * (mx - centre_x);
+    let angle_error = (slope.atan() - expected_slope.atan()).to_degrees();
+    assert!(angle_error.abs() < 0.2, "angle off by {angle_error:.3}°");
+    assert!(
+        (my - expected_y).abs() < 0.05,
+        "height {my:.3} mm, expected {expected_y:.3} mm"
+    );
+}
