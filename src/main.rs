@@ -55,6 +55,19 @@ enum Command {
     /// The digitiser's shared-memory RF ring.
     #[command(subcommand)]
     Digitiser(DigitiserCommand),
+    /// The acquisition simulator.
+    #[command(subcommand)]
+    Sim(SimCommand),
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Render a scenario into a session directory (captures, ground truth, metadata).
+    Run {
+        scenario: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -66,7 +79,8 @@ enum DigitiserCommand {
         ring: PathBuf,
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
-        /// "pattern" (synthetic point targets) or an RF capture file (played at --fps).
+        /// "pattern" (synthetic point targets), an RF capture file, or a simulator session
+        /// directory (its rf.cap), played at --fps.
         #[arg(long, default_value = "pattern")]
         source: String,
         /// Slots in the ring.
@@ -152,6 +166,10 @@ enum SensorCommand {
 
 #[derive(Args)]
 struct EmulateArgs {
+    /// A simulator session directory: the device follows its trajectory, with its calibration,
+    /// latency and sensor errors (time 0 = when the emulator starts).
+    #[arg(long)]
+    source: Option<PathBuf>,
     /// Stable path of the emulated port (a symlink to the current pty).
     #[arg(long, default_value = "/tmp/freehand-mt9b")]
     link: PathBuf,
@@ -256,6 +274,7 @@ fn main() {
             fps,
             slots,
         }) => digitiser_replay(&file, &ring, fps, slots),
+        Command::Sim(SimCommand::Run { scenario, out }) => sim_run(&scenario, &out),
     };
     if let Err(e) = result {
         eprintln!("freehand: {e}");
@@ -540,6 +559,27 @@ fn emulate(a: EmulateArgs) -> CliResult {
     options.drop_rate = a.drop_rate;
     options.fault_seed = a.seed;
     options.usb_latency = secs(a.usb_latency_ms / 1000.0);
+    if let Some(dir) = &a.source {
+        let meta_path = dir.join("session.json");
+        let text = std::fs::read_to_string(&meta_path)
+            .map_err(|e| format!("{}: {e}", meta_path.display()))?;
+        let meta: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", meta_path.display()))?;
+        let scenario: freehand::sim::Scenario = serde_json::from_value(meta["scenario"].clone())
+            .map_err(|e| format!("{}: key `scenario`: {e}", meta_path.display()))?;
+        let sensor = scenario.sensor.clone();
+        options.spec.clock_drift_ppm = sensor.clock_drift_ppm;
+        options.spec.errors = SensorErrors {
+            noise_deg: sensor.noise_deg,
+            heading_walk_deg_per_sqrt_s: sensor.heading_walk_deg_per_sqrt_s,
+            magnetic_peak_deg: sensor.magnetic_peak_deg,
+            magnetic_at_s: sensor.magnetic_at_s,
+            seed: scenario.seed,
+            ..SensorErrors::default()
+        };
+        let latency = sensor.latency_ms * 1e-3;
+        options.script = Box::new(move |t: f64| scenario.true_q_gs(t - latency));
+    }
     options.stall_every = a.stall_every.map(secs);
     options.stall_for = secs(a.stall_for);
     options.unplug_every = a.unplug_every.map(secs);
@@ -768,7 +808,13 @@ fn digitiser_emulate(
             fps,
         ))
     } else {
-        Box::new(RfCaptureSource::open(Path::new(source))?)
+        let path = Path::new(source);
+        let capture = if path.is_dir() {
+            path.join("rf.cap")
+        } else {
+            path.to_path_buf()
+        };
+        Box::new(RfCaptureSource::open(&capture)?)
     };
     let mut writer = RingWriter::create(ring, source.geometry(), slots)?;
     let g = source.geometry();
@@ -848,6 +894,22 @@ fn digitiser_replay(file: &Path, ring: &Path, fps: Option<f64>, slots: u32) -> C
         file.display(),
         stats.frames,
         ring.display()
+    );
+    Ok(())
+}
+
+fn sim_run(scenario: &Path, out: &Path) -> CliResult {
+    let s = freehand::sim::Scenario::load(scenario)?;
+    let t = Instant::now();
+    let summary = freehand::sim::session::run(&s, out)?;
+    eprintln!(
+        "{}: {} frames, {} MT9-B samples, {} tracker samples in {} ({:.1} s)",
+        s.name,
+        summary.frames,
+        summary.sensor_samples,
+        summary.tracker_samples,
+        out.display(),
+        t.elapsed().as_secs_f64()
     );
     Ok(())
 }

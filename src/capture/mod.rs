@@ -8,6 +8,7 @@
 
 pub mod rf;
 pub mod serial;
+pub mod tracker;
 
 use std::fs::File;
 use std::io::{self, BufReader, BufWriter, Read, Seek, SeekFrom, Write};

@@ -3,12 +3,19 @@
 //!
 //! - [`beam`]: the probe and imaging chain (pulse, beam profiles, TGC, noise, quantisation);
 //! - [`phantom`]: scatterers, deterministic from a seed, made on demand in 2 mm cubes;
-//! - [`render`]: RF frames at any 6-DOF pose, frame by frame with bounded memory.
+//! - [`render`]: RF frames at any 6-DOF pose, frame by frame with bounded memory;
+//! - [`trajectory`]: probe motions (sweeps, direction changes, rotations, tremor, the mechanism
+//!   experiment, calibration and periodic motions);
+//! - [`scenario`]: scenario files; [`session`]: a scenario rendered into a session directory.
 
 pub mod beam;
 pub mod phantom;
 pub mod render;
+pub mod scenario;
+pub mod session;
+pub mod trajectory;
 
 pub use beam::ProbeModel;
 pub use phantom::PhantomSpec;
 pub use render::Renderer;
+pub use scenario::Scenario;

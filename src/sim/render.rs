@@ -14,6 +14,9 @@ use std::collections::HashMap;
 const FRACTIONS: usize = 64;
 /// Beam responses are cut at this many σ.
 const CUT_SIGMAS: f64 = 3.0;
+/// exp(−u) tabulated for u in [0, U_MAX) (the beam weights; u = d²/2σ² ≤ CUT_SIGMAS²/2).
+const U_MAX: f64 = 4.6;
+const U_STEPS: usize = 4096;
 
 /// Renders frames of one phantom with one probe.
 pub struct Renderer {
@@ -33,6 +36,7 @@ pub struct Renderer {
     blocks: HashMap<(i64, i64, i64), Vec<Scatterer>>,
     sheet: Vec<Scatterer>,
     acc: Vec<f32>,
+    gauss: Vec<f32>,
     pub add_noise: bool,
 }
 
@@ -40,7 +44,7 @@ impl Renderer {
     pub fn new(probe: ProbeModel, phantom: PhantomSpec, seed: u64) -> Renderer {
         let geometry = probe.geometry();
         let dy = geometry.axial_spacing_mm;
-        let taps = (CUT_SIGMAS * 1.2 * probe.axial_sigma_mm / dy).ceil() as usize;
+        let taps = (CUT_SIGMAS * probe.axial_sigma_mm / dy).ceil() as usize;
         let k = 4.0 * std::f64::consts::PI / probe.wavelength_mm();
         let mut pulse = Vec::with_capacity(FRACTIONS * (2 * taps + 1));
         for f in 0..FRACTIONS {
@@ -82,6 +86,9 @@ impl Renderer {
             reach,
             blocks: HashMap::new(),
             sheet: Vec::new(),
+            gauss: (0..=U_STEPS)
+                .map(|i| (-(i as f64) * U_MAX / U_STEPS as f64).exp() as f32)
+                .collect(),
             add_noise: true,
         }
     }
@@ -144,9 +151,30 @@ impl Renderer {
             }
         }
         let blocks = std::mem::take(&mut self.blocks);
-        for scatterers in blocks.values() {
+        let rot = bscan_from_phantom.rotation.to_rotation_matrix();
+        let shift = bscan_from_phantom.translation.vector;
+        let radius = 3f64.sqrt() * BLOCK_MM / 2.0;
+        // In a fixed order: float sums depend on it, and the same seed must give the same bytes.
+        for key in &wanted {
+            let scatterers = &blocks[key];
+            // Skip cubes whose bounding sphere misses the slab at their depth.
+            let c =
+                Vector3::new(key.0 as f64 + 0.5, key.1 as f64 + 0.5, key.2 as f64 + 0.5) * BLOCK_MM;
+            let q = rot * c + shift;
+            if q.y < -radius - margin || q.y > depth + radius + margin {
+                continue;
+            }
+            let reach = CUT_SIGMAS
+                * self
+                    .probe
+                    .elevational_sigma_mm(q.y - radius)
+                    .max(self.probe.elevational_sigma_mm(q.y + radius));
+            if q.z.abs() - radius > reach {
+                continue;
+            }
             for s in scatterers {
-                self.splat(&bscan_from_phantom, s);
+                let q = Point3::from(rot * s.position.coords + shift);
+                self.splat(q, s.amplitude);
             }
         }
         self.blocks = blocks;
@@ -164,15 +192,22 @@ impl Renderer {
             &mut sheet,
         );
         for s in &sheet {
-            self.splat(&bscan_from_phantom, s);
+            self.splat(bscan_from_phantom * s.position, s.amplitude);
         }
         self.sheet = sheet;
         self.finish(frame_seed, out);
     }
 
+    /// exp(−u) from the table (u ≥ 0; beyond the table: 0).
+    fn gauss(&self, u: f64) -> f32 {
+        self.gauss
+            .get((u * (U_STEPS as f64 / U_MAX)) as usize)
+            .copied()
+            .unwrap_or(0.0)
+    }
+
     /// Adds one scatterer's response.
-    fn splat(&mut self, bscan_from_phantom: &Isometry3<f64>, s: &Scatterer) {
-        let q = bscan_from_phantom * s.position;
+    fn splat(&mut self, q: Point3<f64>, amplitude: f64) {
         let g = &self.geometry;
         let dy = g.axial_spacing_mm;
         let r = q.y / dy;
@@ -185,7 +220,7 @@ impl Renderer {
         if q.z.abs() > CUT_SIGMAS * se {
             return;
         }
-        let we = (-q.z * q.z / (2.0 * se * se)).exp();
+        let we = amplitude as f32 * self.gauss(q.z * q.z / (2.0 * se * se));
         let sl = self.sigma_lat[at];
         let pitch = g.vector_pitch_mm;
         let v0 = ((q.x - CUT_SIGMAS * sl) / pitch).ceil().max(0.0) as usize;
@@ -198,18 +233,24 @@ impl Renderer {
         let base = r.floor();
         let frac = ((r - base) * FRACTIONS as f64) as usize % FRACTIONS;
         let width = 2 * self.taps + 1;
-        let table = &self.pulse[frac * width..(frac + 1) * width];
         let first = base as isize - self.taps as isize;
+        // The taps that land inside the vector.
         let (t0, t1) = (
             (-first).max(0) as usize,
             (n as isize - first).clamp(0, width as isize) as usize,
         );
+        if t0 >= t1 {
+            return;
+        }
+        let start = (first + t0 as isize) as usize;
+        let inv = 1.0 / (2.0 * sl * sl);
         for v in v0..=v1 as usize {
             let dx = q.x - v as f64 * pitch;
-            let a = (s.amplitude * we * (-dx * dx / (2.0 * sl * sl)).exp()) as f32;
-            let line = &mut self.acc[v * n..(v + 1) * n];
-            for t in t0..t1 {
-                line[(first + t as isize) as usize] += a * table[t];
+            let a = we * self.gauss(dx * dx * inv);
+            let table = &self.pulse[frac * width + t0..frac * width + t1];
+            let line = &mut self.acc[v * n + start..v * n + start + (t1 - t0)];
+            for (l, p) in line.iter_mut().zip(table) {
+                *l += a * p;
             }
         }
     }

@@ -1,0 +1,211 @@
+//! Scenario files (TOML): phantom, trajectory, sensors, noise and seed of a simulated session.
+
+use super::beam::ProbeModel;
+use super::phantom::PhantomSpec;
+use super::trajectory::{rotation, TrajectorySpec};
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The emulated MT9-B of a session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorSpec {
+    pub enabled: bool,
+    /// R_SB as tilt, yaw, roll (degrees): B-scan → sensor.
+    pub calibration_deg: [f64; 3],
+    /// The reconstruction (phantom) frame in G, as tilt, yaw, roll (degrees). The default turns
+    /// the phantom's y (depth) to −z in G, so the probe points down.
+    pub global_from_phantom_deg: [f64; 3],
+    pub rate_hz: f64,
+    pub noise_deg: f64,
+    pub heading_walk_deg_per_sqrt_s: f64,
+    pub magnetic_peak_deg: f64,
+    pub magnetic_at_s: f64,
+    /// The sensor reports the orientation of this long ago (its lag behind the frames), ms.
+    pub latency_ms: f64,
+    pub clock_drift_ppm: f64,
+}
+
+impl Default for SensorSpec {
+    fn default() -> Self {
+        SensorSpec {
+            enabled: true,
+            calibration_deg: [3.0, -8.0, 175.0],
+            global_from_phantom_deg: [-90.0, 0.0, 0.0],
+            rate_hz: 100.0,
+            noise_deg: 0.3,
+            heading_walk_deg_per_sqrt_s: 0.02,
+            magnetic_peak_deg: 0.0,
+            magnetic_at_s: 0.0,
+            latency_ms: 12.0,
+            clock_drift_ppm: 300.0,
+        }
+    }
+}
+
+impl SensorSpec {
+    pub fn r_sb(&self) -> UnitQuaternion<f64> {
+        let [t, y, r] = self.calibration_deg.map(f64::to_radians);
+        rotation(t, y, r)
+    }
+
+    pub fn global_from_phantom(&self) -> UnitQuaternion<f64> {
+        let [t, y, r] = self.global_from_phantom_deg.map(f64::to_radians);
+        rotation(t, y, r)
+    }
+}
+
+/// The 6-DOF optical tracker of a session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackerSpec {
+    pub enabled: bool,
+    pub rate_hz: f64,
+    pub position_rms_mm: f64,
+    pub rotation_rms_deg: f64,
+    pub latency_ms: f64,
+}
+
+impl Default for TrackerSpec {
+    fn default() -> Self {
+        TrackerSpec {
+            enabled: true,
+            rate_hz: 60.0,
+            position_rms_mm: 0.25,
+            rotation_rms_deg: 0.1,
+            latency_ms: 20.0,
+        }
+    }
+}
+
+/// A whole simulated session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    pub seed: u64,
+    #[serde(default = "default_fps")]
+    pub fps: f64,
+    /// Where the B-scan origin starts, phantom mm.
+    #[serde(default)]
+    pub start_mm: [f64; 3],
+    #[serde(default)]
+    pub probe: ProbeModel,
+    pub phantom: PhantomSpec,
+    pub trajectory: TrajectorySpec,
+    #[serde(default)]
+    pub sensor: SensorSpec,
+    #[serde(default)]
+    pub tracker: TrackerSpec,
+    /// Electronic noise on (off: the validation of speckle statistics).
+    #[serde(default = "yes")]
+    pub electronic_noise: bool,
+}
+
+fn default_fps() -> f64 {
+    30.0
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// Why a scenario was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("{file}: cannot read: {source}")]
+    Read {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{file}: key `{key}`: {reason}")]
+    Invalid {
+        file: PathBuf,
+        key: String,
+        reason: String,
+    },
+}
+
+impl Scenario {
+    pub fn load(file: &Path) -> Result<Scenario, ScenarioError> {
+        let text = std::fs::read_to_string(file).map_err(|source| ScenarioError::Read {
+            file: file.into(),
+            source,
+        })?;
+        Scenario::parse(&text, file)
+    }
+
+    pub fn parse(text: &str, file: &Path) -> Result<Scenario, ScenarioError> {
+        let invalid = |key: String, reason: String| ScenarioError::Invalid {
+            file: file.into(),
+            key,
+            reason,
+        };
+        let scenario: Scenario = serde_path_to_error::deserialize(toml::Deserializer::new(text))
+            .map_err(|e| {
+                let key = e.path().to_string();
+                invalid(key, e.into_inner().message().to_string())
+            })?;
+        scenario
+            .trajectory
+            .check()
+            .map_err(|r| invalid("trajectory".into(), r))?;
+        scenario
+            .probe
+            .geometry()
+            .check()
+            .map_err(|r| invalid("probe".into(), r.into()))?;
+        if !(super::trajectory::positive(scenario.fps) && scenario.fps <= 1000.0) {
+            return Err(invalid(
+                "fps".into(),
+                format!("{} is not a frame rate in (0, 1000]", scenario.fps),
+            ));
+        }
+        if scenario.phantom.density_per_mm3 < 0.0 {
+            return Err(invalid(
+                "phantom.density_per_mm3".into(),
+                "must not be negative".into(),
+            ));
+        }
+        if !(10.0..=512.0).contains(&scenario.sensor.rate_hz) {
+            return Err(invalid(
+                "sensor.rate_hz".into(),
+                format!(
+                    "{} Hz is outside the MT9-B's 10–512 Hz",
+                    scenario.sensor.rate_hz
+                ),
+            ));
+        }
+        if !super::trajectory::positive(scenario.tracker.rate_hz) {
+            return Err(invalid("tracker.rate_hz".into(), "must be positive".into()));
+        }
+        Ok(scenario)
+    }
+
+    pub fn frames(&self) -> usize {
+        (self.trajectory.duration_s() * self.fps).floor() as usize + 1
+    }
+
+    /// The frame centre c = (width/2, depth/2, 0), B-scan mm.
+    pub fn centre(&self) -> Vector3<f64> {
+        let g = self.probe.geometry();
+        Vector3::new(
+            (g.vectors - 1) as f64 * g.vector_pitch_mm / 2.0,
+            (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
+            0.0,
+        )
+    }
+
+    /// `phantom_from_bscan` at time `t` after the start.
+    pub fn pose(&self, t: f64) -> nalgebra::Isometry3<f64> {
+        self.trajectory
+            .pose(t, Vector3::from(self.start_mm), self.centre())
+    }
+
+    /// The true sensor orientation q_GS at time `t`: M = R_GS · R_SB is the B-scan's orientation
+    /// in G, so R_GS = O · R(t) · R_SB⁻¹.
+    pub fn true_q_gs(&self, t: f64) -> UnitQuaternion<f64> {
+        self.sensor.global_from_phantom() * self.pose(t).rotation * self.sensor.r_sb().inverse()
+    }
+}

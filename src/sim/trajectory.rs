@@ -1,0 +1,287 @@
+//! Probe trajectories: the pose of the B-scan, `phantom_from_bscan`, at any time.
+//!
+//! Rotations are about the frame's centre c = (width/2, depth/2, 0), in the order of the design's
+//! correction C = Rz(roll)·Ry(yaw)·Rx(tilt): tilt about x, yaw about y, roll about z (B-scan axes).
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use std::f64::consts::TAU;
+
+/// A finite, positive number (NaN is not).
+pub(crate) fn positive(x: f64) -> bool {
+    x.is_finite() && x > 0.0
+}
+
+/// Rotation from (tilt, yaw, roll) in radians about the B-scan x, y, z axes.
+pub fn rotation(tilt: f64, yaw: f64, roll: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll)
+        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), yaw)
+        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt)
+}
+
+/// How the probe moves.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum TrajectorySpec {
+    /// Elevational sweep in legs (signed lengths: `[20]`, or `[15, -8]` to turn back part way),
+    /// with speed variation, a deliberate rotation spread over the sweep, hand tremor and
+    /// probe-pressure jitter.
+    Sweep {
+        legs_mm: Vec<f64>,
+        speed_mm_s: f64,
+        /// Fractional speed variation (0.3: ±30%, at 0.4 Hz).
+        #[serde(default)]
+        speed_variation: f64,
+        /// Total tilt, yaw and roll added linearly over the sweep, degrees.
+        #[serde(default)]
+        rotation_deg: [f64; 3],
+        /// Tremor: lateral/elevational amplitude (mm) and angular amplitude (degrees), 8–11 Hz.
+        #[serde(default)]
+        tremor_mm: f64,
+        #[serde(default)]
+        tremor_deg: f64,
+        /// Axial jitter from probe pressure, mm, about 1.5 Hz.
+        #[serde(default)]
+        pressure_mm: f64,
+    },
+    /// The mechanism experiment: a grid of tilts × yaws, each held still.
+    Mechanism {
+        tilts_deg: Vec<f64>,
+        yaws_deg: Vec<f64>,
+        hold_s: f64,
+    },
+    /// Sinusoidal rotations about every axis and translations, as for the plane calibration.
+    Wobble {
+        duration_s: f64,
+        /// Amplitudes: tilt, yaw, roll (degrees) and lateral, axial, elevational (mm).
+        amplitude_deg: [f64; 3],
+        amplitude_mm: [f64; 3],
+        /// Base frequency; the axes run at incommensurate multiples of it.
+        frequency_hz: f64,
+    },
+    /// Periodic motion for temporal calibration: axial translation (mm) and tilt (degrees).
+    Periodic {
+        duration_s: f64,
+        frequency_hz: f64,
+        axial_mm: f64,
+        tilt_deg: f64,
+    },
+}
+
+impl TrajectorySpec {
+    /// The mechanism experiment of the paper: 11 tilts from −16.4° to +2.2°, 7 yaws from −5.5°
+    /// to +5.5°.
+    pub fn mechanism(hold_s: f64) -> TrajectorySpec {
+        TrajectorySpec::Mechanism {
+            tilts_deg: (0..11).map(|i| -16.4 + 1.86 * i as f64).collect(),
+            yaws_deg: (0..7).map(|i| -5.5 + 11.0 / 6.0 * i as f64).collect(),
+            hold_s,
+        }
+    }
+
+    pub fn duration_s(&self) -> f64 {
+        match self {
+            TrajectorySpec::Sweep {
+                legs_mm,
+                speed_mm_s,
+                ..
+            } => legs_mm.iter().map(|l| l.abs()).sum::<f64>() / speed_mm_s.max(1e-9),
+            TrajectorySpec::Mechanism {
+                tilts_deg,
+                yaws_deg,
+                hold_s,
+            } => (tilts_deg.len() * yaws_deg.len()) as f64 * hold_s,
+            TrajectorySpec::Wobble { duration_s, .. }
+            | TrajectorySpec::Periodic { duration_s, .. } => *duration_s,
+        }
+    }
+
+    pub fn check(&self) -> Result<(), String> {
+        match self {
+            TrajectorySpec::Sweep {
+                legs_mm,
+                speed_mm_s,
+                speed_variation,
+                ..
+            } => {
+                if legs_mm.is_empty()
+                    || !positive(*speed_mm_s)
+                    || !(0.0..0.9).contains(speed_variation)
+                {
+                    return Err(
+                        "a sweep needs legs, a positive speed and a speed variation below 0.9"
+                            .into(),
+                    );
+                }
+            }
+            TrajectorySpec::Mechanism {
+                tilts_deg,
+                yaws_deg,
+                hold_s,
+            } => {
+                if tilts_deg.is_empty() || yaws_deg.is_empty() || !positive(*hold_s) {
+                    return Err("the mechanism needs tilts, yaws and a positive hold".into());
+                }
+            }
+            TrajectorySpec::Wobble {
+                duration_s,
+                frequency_hz,
+                ..
+            }
+            | TrajectorySpec::Periodic {
+                duration_s,
+                frequency_hz,
+                ..
+            } => {
+                if !(positive(*duration_s) && positive(*frequency_hz)) {
+                    return Err("duration and frequency must be positive".into());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// `phantom_from_bscan` at time `t` (s) for a frame whose centre is `centre` (B-scan mm)
+    /// and whose origin starts at `start` (phantom mm).
+    pub fn pose(&self, t: f64, start: Vector3<f64>, centre: Vector3<f64>) -> Isometry3<f64> {
+        let (offset, rot) = self.motion(t);
+        // Rotate about the frame centre, then translate.
+        let about_centre = Isometry3::from_parts(Translation3::from(centre), rot)
+            * Isometry3::translation(-centre.x, -centre.y, -centre.z);
+        Isometry3::translation(start.x + offset.x, start.y + offset.y, start.z + offset.z)
+            * about_centre
+    }
+
+    /// Translation (phantom axes = B-scan axes at rest) and rotation at `t`.
+    fn motion(&self, t: f64) -> (Vector3<f64>, UnitQuaternion<f64>) {
+        match self {
+            TrajectorySpec::Sweep {
+                legs_mm,
+                speed_mm_s,
+                speed_variation,
+                rotation_deg,
+                tremor_mm,
+                tremor_deg,
+                pressure_mm,
+            } => {
+                // Distance travelled: ∫ v(1 + a sin(2π f t)) dt.
+                let f = 0.4;
+                let travelled =
+                    speed_mm_s * (t + speed_variation * (1.0 - (TAU * f * t).cos()) / (TAU * f));
+                let total: f64 = legs_mm.iter().map(|l| l.abs()).sum();
+                let travelled = travelled.clamp(0.0, total);
+                let mut z = 0.0;
+                let mut left = travelled;
+                for leg in legs_mm {
+                    let step = left.min(leg.abs());
+                    z += step * leg.signum();
+                    left -= step;
+                }
+                let frac = if total > 0.0 { travelled / total } else { 0.0 };
+                let tremor = |freq: f64, phase: f64| (TAU * freq * t + phase).sin();
+                let offset = Vector3::new(
+                    tremor_mm * tremor(9.0, 0.3),
+                    pressure_mm * tremor(1.5, 1.1),
+                    z + tremor_mm * tremor(10.3, 2.0),
+                );
+                let d = |i: usize| {
+                    (rotation_deg[i] * frac + tremor_deg * tremor(8.1 + i as f64, i as f64))
+                        .to_radians()
+                };
+                (offset, rotation(d(0), d(1), d(2)))
+            }
+            TrajectorySpec::Mechanism {
+                tilts_deg,
+                yaws_deg,
+                hold_s,
+            } => {
+                let n = tilts_deg.len() * yaws_deg.len();
+                let k = ((t / hold_s) as usize).min(n - 1);
+                let (tilt, yaw) = (tilts_deg[k / yaws_deg.len()], yaws_deg[k % yaws_deg.len()]);
+                (
+                    Vector3::zeros(),
+                    rotation(tilt.to_radians(), yaw.to_radians(), 0.0),
+                )
+            }
+            TrajectorySpec::Wobble {
+                amplitude_deg,
+                amplitude_mm,
+                frequency_hz,
+                ..
+            } => {
+                let s = |mult: f64, phase: f64| (TAU * frequency_hz * mult * t + phase).sin();
+                let offset = Vector3::new(
+                    amplitude_mm[0] * s(1.0, 0.0),
+                    amplitude_mm[1] * s(1.37, 0.5),
+                    amplitude_mm[2] * s(0.71, 1.0),
+                );
+                let r = rotation(
+                    (amplitude_deg[0] * s(1.13, 0.2)).to_radians(),
+                    (amplitude_deg[1] * s(0.89, 0.9)).to_radians(),
+                    (amplitude_deg[2] * s(1.61, 1.7)).to_radians(),
+                );
+                (offset, r)
+            }
+            TrajectorySpec::Periodic {
+                frequency_hz,
+                axial_mm,
+                tilt_deg,
+                ..
+            } => {
+                let s = (TAU * frequency_hz * t).sin();
+                (
+                    Vector3::new(0.0, axial_mm * s, 0.0),
+                    rotation((tilt_deg * s).to_radians(), 0.0, 0.0),
+                )
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sweep_with_a_direction_change_goes_out_and_back() {
+        let t = TrajectorySpec::Sweep {
+            legs_mm: vec![10.0, -4.0],
+            speed_mm_s: 5.0,
+            speed_variation: 0.0,
+            rotation_deg: [0.0; 3],
+            tremor_mm: 0.0,
+            tremor_deg: 0.0,
+            pressure_mm: 0.0,
+        };
+        assert!((t.duration_s() - 2.8).abs() < 1e-12);
+        let z = |time: f64| {
+            t.pose(time, Vector3::zeros(), Vector3::new(19.0, 20.0, 0.0))
+                .translation
+                .vector
+                .z
+        };
+        assert!((z(1.0) - 5.0).abs() < 1e-9);
+        assert!((z(2.0) - 10.0).abs() < 1e-9);
+        assert!((z(2.8) - 6.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn rotations_are_about_the_frame_centre_and_the_mechanism_has_77_orientations() {
+        let m = TrajectorySpec::mechanism(1.0);
+        assert!((m.duration_s() - 77.0).abs() < 1e-12);
+        let centre = Vector3::new(19.0, 20.0, 0.0);
+        let pose = m.pose(0.5, Vector3::zeros(), centre);
+        // The centre does not move; the first orientation is tilt −16.4°, yaw −5.5°.
+        assert!(
+            (pose * nalgebra::Point3::from(centre) - nalgebra::Point3::from(centre)).norm() < 1e-9
+        );
+        let expected = rotation((-16.4f64).to_radians(), (-5.5f64).to_radians(), 0.0);
+        assert!(pose.rotation.angle_to(&expected) < 1e-12);
+        let last = m.pose(76.5, Vector3::zeros(), centre);
+        assert!(
+            last.rotation
+                .angle_to(&rotation(2.2f64.to_radians(), 5.5f64.to_radians(), 0.0))
+                < 1e-9
+        );
+    }
+}

@@ -1,0 +1,196 @@
+//! Simulated sessions: shipped scenarios parse, the same seed gives the same bytes, and the
+//! sensor streams reproduce the configured noise, latency and calibration.
+
+use freehand::capture::rf::{RfReader, RfRecord};
+use freehand::capture::serial;
+use freehand::capture::tracker;
+use freehand::digitiser::RfFrame;
+use freehand::sim::session::{self, SESSION_T0_NS};
+use freehand::sim::Scenario;
+use freehand::xbus::Event;
+use nalgebra::UnitQuaternion;
+use std::path::Path;
+
+fn tiny(text: &str) -> Scenario {
+    let mut s = Scenario::parse(text, Path::new("test.toml")).unwrap();
+    s.probe.vectors = 12;
+    s.probe.samples = 900;
+    s
+}
+
+const WOBBLE: &str = r#"
+name = "wobble"
+seed = 9
+[phantom]
+density_per_mm3 = 40
+[trajectory]
+kind = "wobble"
+duration_s = 4.0
+amplitude_deg = [15.0, 12.0, 20.0]
+amplitude_mm = [1.0, 1.0, 1.0]
+frequency_hz = 0.3
+"#;
+
+#[test]
+fn shipped_scenarios_parse() {
+    for dir in ["config/scenarios", "config/scenarios/full"] {
+        let mut n = 0;
+        for entry in std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(dir)).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let s = Scenario::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                assert!(s.frames() >= 30, "{}", path.display());
+                n += 1;
+            }
+        }
+        assert_eq!(n, 6, "{dir}");
+    }
+    let e = Scenario::parse(
+        "name = \"x\"\nseed = 1\n[phantom]\n[trajectory]\nkind = \"spin\"\n",
+        Path::new("bad.toml"),
+    )
+    .unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("bad.toml: key `trajectory.kind`: unknown variant `spin`"),
+        "{e}"
+    );
+}
+
+#[test]
+fn same_seed_same_bytes() {
+    let mut s = tiny(WOBBLE);
+    s.trajectory = freehand::sim::trajectory::TrajectorySpec::Periodic {
+        duration_s: 0.5,
+        frequency_hz: 1.0,
+        axial_mm: 1.0,
+        tilt_deg: 2.0,
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    session::run(&s, &a).unwrap();
+    session::run(&s, &b).unwrap();
+    for f in [
+        "rf.cap",
+        "sensor.cap",
+        "tracker.cap",
+        "session.json",
+        "truth/frames.csv",
+        "truth/sensor.csv",
+        "truth/tracker.csv",
+    ] {
+        assert!(
+            std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(),
+            "{f} differs"
+        );
+    }
+    s.seed += 1;
+    let c = dir.path().join("c");
+    session::run(&s, &c).unwrap();
+    assert!(std::fs::read(a.join("rf.cap")).unwrap() != std::fs::read(c.join("rf.cap")).unwrap());
+    // The RF capture holds every frame with its truth time.
+    let mut reader = RfReader::open(&a.join("rf.cap")).unwrap();
+    let mut frame = RfFrame::new(*reader.geometry());
+    let mut n = 0;
+    while let Some(r) = reader.next(&mut frame) {
+        assert_eq!(r.unwrap(), RfRecord::Frame);
+        assert_eq!(frame.frame_number, n);
+        n += 1;
+    }
+    assert_eq!(n as usize, s.frames());
+}
+
+#[test]
+fn sensor_streams_reproduce_noise_latency_and_calibration() {
+    let s = tiny(WOBBLE);
+    let dir = tempfile::tempdir().unwrap();
+    let summary = session::run(&s, dir.path()).unwrap();
+    assert!(summary.sensor_samples > 390, "{summary:?}");
+
+    // The MT9-B: replay the recorded serial stream through the driver's session.
+    let mut samples = Vec::new();
+    serial::replay(
+        &dir.path().join("sensor.cap"),
+        false,
+        |e| {
+            if let Event::Sample(x) = e {
+                samples.push(x)
+            }
+        },
+        |d| panic!("{d}"),
+    )
+    .unwrap();
+    assert!(samples.len() > 380, "{}", samples.len());
+    let o = s.sensor.global_from_phantom();
+    let r_sb = s.sensor.r_sb();
+    let t_of = |ns: u64| (ns as f64 - SESSION_T0_NS as f64) * 1e-9;
+    let inside: Vec<_> = samples
+        .iter()
+        .filter(|x| (0.1..3.9).contains(&t_of(x.time.acquired.as_nanos())))
+        .collect();
+    // Latency: the lag at which the sensor's B-scan orientation R_GS·R_SB best matches O·R(t − L).
+    let mismatch = |lag_ms: f64| {
+        inside
+            .iter()
+            .map(|x| {
+                let t = t_of(x.time.acquired.as_nanos()) - lag_ms * 1e-3;
+                (x.q_gs * r_sb).angle_to(&(o * s.pose(t).rotation)).powi(2)
+            })
+            .sum::<f64>()
+    };
+    let best = (0..=40)
+        .map(|l| l as f64)
+        .min_by(|a, b| mismatch(*a).total_cmp(&mismatch(*b)))
+        .unwrap();
+    assert!(
+        (best - s.sensor.latency_ms).abs() <= 3.0,
+        "latency {best} ms, configured {} ms",
+        s.sensor.latency_ms
+    );
+    // Noise: the spread about the truth at that lag (heading walk included) is the configured noise.
+    let errors: Vec<f64> = inside
+        .iter()
+        .map(|x| {
+            let t = t_of(x.time.acquired.as_nanos()) - best * 1e-3;
+            (x.q_gs * r_sb)
+                .angle_to(&(o * s.pose(t).rotation))
+                .to_degrees()
+        })
+        .collect();
+    let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+    let expected = s.sensor.noise_deg * 3f64.sqrt();
+    assert!(
+        (rms - expected).abs() < 0.25 * expected,
+        "orientation error RMS {rms:.3}°, configured noise {expected:.3}°"
+    );
+    // Calibration: the mean of R_GS⁻¹ · O · R(t − L) recovers R_SB.
+    let mut sum = nalgebra::Vector4::zeros();
+    for x in &inside {
+        let t = t_of(x.time.acquired.as_nanos()) - best * 1e-3;
+        let est = x.q_gs.inverse() * o * s.pose(t).rotation;
+        let q = est.into_inner().coords;
+        sum += if q.dot(&r_sb.into_inner().coords) < 0.0 {
+            -q
+        } else {
+            q
+        };
+    }
+    let mean = UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(sum));
+    let off = mean.angle_to(&r_sb).to_degrees();
+    assert!(off < 0.2, "calibration recovered within {off:.3}°");
+
+    // The tracker: configured RMS noise and latency.
+    let (poses, damaged) = tracker::read_all(&dir.path().join("tracker.cap")).unwrap();
+    assert!(damaged.is_empty());
+    let latency = s.tracker.latency_ms * 1e-3;
+    let mut sq = 0.0;
+    for p in &poses {
+        let truth = s.pose(t_of(p.at.as_nanos()) - latency);
+        sq += (p.pose.translation.vector - truth.translation.vector).norm_squared();
+    }
+    let rms_mm = (sq / poses.len() as f64).sqrt();
+    assert!(
+        (rms_mm - s.tracker.position_rms_mm).abs() < 0.03,
+        "tracker RMS {rms_mm:.3} mm"
+    );
+}
