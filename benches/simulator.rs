@@ -1,6 +1,7 @@
-//! Simulator cost: one full-geometry RF frame (127 × 3818, speckle of 150 scatterers/mm³) on
-//! one core. Goal: at most 100 ms. Baseline in the same run: the same frame with a tenth of the
-//! scatterers (cost is linear in them).
+//! Simulator cost: one full-geometry RF frame (127 × 3818 speckle) on one core, at 150 and 120
+//! scatterers/mm³ (12.7 and 10.2 per resolution cell at the focus). Goal: at most 100 ms.
+//! Baseline in the same run: the same frame with 15 /mm³ (the fixed per-frame cost: envelope
+//! convolution, TGC, noise, quantisation).
 //!
 //! Run: `taskset -c 1 cargo bench --bench simulator`. Results: BENCHMARKS.md.
 
@@ -13,7 +14,7 @@ use std::hint::black_box;
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("simulator-full-frame");
     g.sample_size(10);
-    for density in [150.0, 15.0] {
+    for density in [150.0, 120.0, 15.0] {
         let mut r = Renderer::new(ProbeModel::default(), PhantomSpec::speckle(density), 1);
         let mut rf = RfFrame::new(r.geometry());
         // A sweep: each frame 0.2 mm further, so cubes are made as a sweep makes them.

@@ -288,3 +288,107 @@ fn digitiser_emulate_record_and_replay() {
     assert_eq!(matched, 50);
     assert!(replay.wait().unwrap().success());
 }
+
+#[test]
+fn sim_run_then_both_emulators_play_the_session() {
+    use freehand::digitiser::{ReadEvent, RfFrame, RingReader};
+    use std::time::{Duration, Instant};
+
+    let dir = tempfile::tempdir().unwrap();
+    let scenario = dir.path().join("tiny.toml");
+    std::fs::write(
+        &scenario,
+        "name = \"tiny\"\nseed = 3\n[probe]\nvectors = 12\nsamples = 800\n[phantom]\ndensity_per_mm3 = 60\n\
+         [trajectory]\nkind = \"periodic\"\nduration_s = 1.0\nfrequency_hz = 1.0\naxial_mm = 1.0\ntilt_deg = 5.0\n",
+    )
+    .unwrap();
+    let session = dir.path().join("session");
+    let run = freehand()
+        .args(["sim", "run"])
+        .arg(&scenario)
+        .arg("--out")
+        .arg(&session)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(String::from_utf8_lossy(&run.stderr).contains("31 frames"));
+    for f in [
+        "session.json",
+        "rf.cap",
+        "sensor.cap",
+        "tracker.cap",
+        "truth/frames.csv",
+    ] {
+        assert!(session.join(f).exists(), "{f}");
+    }
+    let replay = freehand()
+        .args(["sensor", "replay", "--quiet"])
+        .arg(session.join("sensor.cap"))
+        .output()
+        .unwrap();
+    assert!(replay.status.success());
+    assert!(String::from_utf8_lossy(&replay.stderr).contains("0 damaged records"));
+
+    // The digitiser emulator plays the session's frames into a ring.
+    let ring = dir.path().join("ring");
+    let mut digitiser = freehand()
+        .args(["digitiser", "emulate", "--fps", "100", "--ring"])
+        .arg(&ring)
+        .arg("--source")
+        .arg(&session)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let mut reader = loop {
+        match RingReader::open(&ring) {
+            Ok(r) => break r,
+            Err(_) if start.elapsed() < Duration::from_secs(10) => {
+                std::thread::sleep(Duration::from_millis(2))
+            }
+            Err(e) => panic!("{e}"),
+        }
+    };
+    assert_eq!(
+        (reader.geometry().vectors, reader.geometry().samples),
+        (12, 800)
+    );
+    let mut frame = RfFrame::new(*reader.geometry());
+    let mut got = 0;
+    while got < 10 && start.elapsed() < Duration::from_secs(10) {
+        if let ReadEvent::Frame { .. } =
+            reader.read(&mut frame, Duration::from_millis(200)).unwrap()
+        {
+            got += 1;
+        }
+    }
+    assert_eq!(got, 10);
+    assert!(digitiser.wait().unwrap().success());
+
+    // The MT9-B emulator follows the session's trajectory: probe it.
+    let link = dir.path().join("mt9b");
+    let mut child = freehand()
+        .args(["sensor", "emulate", "--link"])
+        .arg(&link)
+        .arg("--source")
+        .arg(&session)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut pty = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut pty)
+        .unwrap();
+    let _emulator = Emulator(child);
+    let stream = freehand()
+        .args(["sensor", "stream", "--seconds", "1", "--port"])
+        .arg(&link)
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&stream.stdout).lines().count() > 40);
+}

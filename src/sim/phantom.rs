@@ -64,7 +64,8 @@ pub struct PointTarget {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PhantomSpec {
-    /// Random scatterers per mm³ (≥ 10 per resolution cell: ~120 for the default beam).
+    /// Random scatterers per mm³ (≥ 10 per resolution cell: 120 for the default beam, whose
+    /// cell at the focus is 0.141 × 0.6 × 1.0 mm³).
     #[serde(default = "default_density")]
     pub density_per_mm3: f64,
     #[serde(default)]
@@ -80,7 +81,7 @@ pub struct PhantomSpec {
 }
 
 fn default_density() -> f64 {
-    150.0
+    120.0
 }
 
 impl PhantomSpec {

@@ -1,6 +1,13 @@
 //! Rendering RF frames: the phantom's scatterers near a frame's plane, through the imaging model
 //! of `beam`, into an [`RfFrame`] — at any 6-DOF pose, frame by frame, with bounded memory (only
 //! the 2 mm cubes near the current frame are kept).
+//!
+//! The pulse is separable into its carrier and its envelope: a scatterer at depth y adds
+//! Re{e^{ikr} · a e^{−iky} · env(r − y)}. So each scatterer deposits one complex amplitude
+//! a·e^{−iky} (exact phase) at its sub-sample depth (linear weights onto two samples) in a
+//! per-vector baseband line; once per frame each line is convolved with the envelope and
+//! remodulated. That is four times fewer operations than splatting the whole pulse per
+//! scatterer, for the same echo (the two-sample deposit widens the 5-sample envelope by 0.3%).
 
 use super::beam::ProbeModel;
 use super::phantom::{PhantomSpec, Scatterer, BLOCK_MM};
@@ -8,15 +15,41 @@ use freehand_digitiser::{Geometry, RfFrame};
 use nalgebra::{Isometry3, Point3, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, StandardNormal};
+use realfft::num_complex::Complex32;
 use std::collections::HashMap;
 
-/// Sub-sample steps of the pulse table.
-const FRACTIONS: usize = 64;
 /// Beam responses are cut at this many σ.
 const CUT_SIGMAS: f64 = 3.0;
 /// exp(−u) tabulated for u in [0, U_MAX) (the beam weights; u = d²/2σ² ≤ CUT_SIGMAS²/2).
 const U_MAX: f64 = 4.6;
 const U_STEPS: usize = 4096;
+/// e^{−iφ} tabulated over a turn (phase resolution 2π/8192: λ/16000 in depth).
+const PHASE_STEPS: usize = 8192;
+
+/// The beam at one depth: cut-offs and Gaussian exponents, precomputed per sample.
+#[derive(Clone, Copy, Debug)]
+struct BeamAt {
+    cut_z: f64,
+    inv_z: f64,
+    cut_x: f64,
+    inv_x: f64,
+}
+
+/// floor() by casts (see `splat`): exact for |x| < 2^52.
+trait FloorFast {
+    fn floor_fast(self) -> f64;
+}
+
+impl FloorFast for f64 {
+    fn floor_fast(self) -> f64 {
+        let t = self as i64 as f64;
+        if t > self {
+            t - 1.0
+        } else {
+            t
+        }
+    }
+}
 
 /// Renders frames of one phantom with one probe.
 pub struct Renderer {
@@ -25,17 +58,27 @@ pub struct Renderer {
     phantom: PhantomSpec,
     seed: u64,
     taps: usize,
-    pulse: Vec<f32>,
+    /// The axial envelope, 2·taps + 1 samples.
+    envelope: Vec<f32>,
+    /// e^{ikr} per sample, and k (rad/mm).
+    carrier: Vec<Complex32>,
+    /// k / 2π: turns of the echo phase per mm of depth.
+    k_turns: f64,
+    per_sample: f64,
+    per_vector: f64,
+    beam: Vec<BeamAt>,
+    phasor: Vec<Complex32>,
     /// Per sample: TGC gain and noise σ (counts).
     gain: Vec<f32>,
     noise: Vec<f32>,
-    /// Per sample: elevational and lateral σ (mm).
-    sigma_el: Vec<f64>,
-    sigma_lat: Vec<f64>,
     reach: f64,
     blocks: HashMap<(i64, i64, i64), Vec<Scatterer>>,
     sheet: Vec<Scatterer>,
-    acc: Vec<f32>,
+    /// Per vector: deposited complex amplitudes (baseband).
+    acc: Vec<Complex32>,
+    /// Scratch: one line with `taps` of zero padding at each end, and its convolution.
+    line: Vec<Complex32>,
+    conv: Vec<Complex32>,
     gauss: Vec<f32>,
     pub add_noise: bool,
 }
@@ -46,15 +89,18 @@ impl Renderer {
         let dy = geometry.axial_spacing_mm;
         let taps = (CUT_SIGMAS * probe.axial_sigma_mm / dy).ceil() as usize;
         let k = 4.0 * std::f64::consts::PI / probe.wavelength_mm();
-        let mut pulse = Vec::with_capacity(FRACTIONS * (2 * taps + 1));
-        for f in 0..FRACTIONS {
-            for t in 0..=2 * taps {
-                let d = (t as f64 - taps as f64 - f as f64 / FRACTIONS as f64) * dy;
-                pulse.push(
-                    ((-d * d / (2.0 * probe.axial_sigma_mm.powi(2))).exp() * (k * d).cos()) as f32,
-                );
-            }
-        }
+        let envelope = (0..=2 * taps)
+            .map(|t| {
+                let d = (t as f64 - taps as f64) * dy;
+                (-d * d / (2.0 * probe.axial_sigma_mm.powi(2))).exp() as f32
+            })
+            .collect();
+        let carrier = (0..geometry.samples as usize)
+            .map(|i| {
+                let phase = k * i as f64 * dy;
+                Complex32::new(phase.cos() as f32, phase.sin() as f32)
+            })
+            .collect();
         let n = geometry.samples as usize;
         let depth = |i: usize| i as f64 * dy;
         let reference = phantom.reference_density();
@@ -69,20 +115,40 @@ impl Renderer {
         let sigma_el: Vec<f64> = (0..n)
             .map(|i| probe.elevational_sigma_mm(depth(i)))
             .collect();
-        let sigma_lat = (0..n).map(|i| probe.lateral_sigma_mm(depth(i))).collect();
+        let sigma_lat: Vec<f64> = (0..n).map(|i| probe.lateral_sigma_mm(depth(i))).collect();
         let reach = CUT_SIGMAS * sigma_el.iter().copied().fold(0.0, f64::max);
         Renderer {
-            acc: vec![0.0; geometry.len()],
+            acc: vec![Complex32::default(); geometry.len()],
+            line: vec![Complex32::default(); geometry.samples as usize + 2 * taps],
+            conv: vec![Complex32::default(); geometry.samples as usize],
             probe,
             geometry,
             phantom,
             seed,
             taps,
-            pulse,
+            envelope,
+            carrier,
+            k_turns: k / std::f64::consts::TAU,
+            per_sample: 1.0 / dy,
+            per_vector: 1.0 / geometry.vector_pitch_mm,
+            beam: sigma_el
+                .iter()
+                .zip(&sigma_lat)
+                .map(|(&se, &sl): (&f64, &f64)| BeamAt {
+                    cut_z: CUT_SIGMAS * se,
+                    inv_z: 1.0 / (2.0 * se * se),
+                    cut_x: CUT_SIGMAS * sl,
+                    inv_x: 1.0 / (2.0 * sl * sl),
+                })
+                .collect(),
+            phasor: (0..PHASE_STEPS)
+                .map(|j| {
+                    let phase = -std::f64::consts::TAU * j as f64 / PHASE_STEPS as f64;
+                    Complex32::new(phase.cos() as f32, phase.sin() as f32)
+                })
+                .collect(),
             gain,
             noise,
-            sigma_el,
-            sigma_lat,
             reach,
             blocks: HashMap::new(),
             sheet: Vec::new(),
@@ -108,7 +174,7 @@ impl Renderer {
         frame_seed: u64,
         out: &mut RfFrame,
     ) {
-        self.acc.fill(0.0);
+        self.acc.fill(Complex32::default());
         let g = self.geometry;
         let (width, depth) = (
             (g.vectors - 1) as f64 * g.vector_pitch_mm,
@@ -208,49 +274,55 @@ impl Renderer {
 
     /// Adds one scatterer's response.
     fn splat(&mut self, q: Point3<f64>, amplitude: f64) {
-        let g = &self.geometry;
-        let dy = g.axial_spacing_mm;
-        let r = q.y / dy;
-        let n = g.samples as usize;
+        let n = self.geometry.samples as usize;
+        let r = q.y * self.per_sample;
         if r < -(self.taps as f64) || r >= (n + self.taps) as f64 {
             return;
         }
-        let at = (r.round() as isize).clamp(0, n as isize - 1) as usize;
-        let se = self.sigma_el[at];
-        if q.z.abs() > CUT_SIGMAS * se {
+        // Casts instead of floor/round/ceil: without SSE4.1 those are library calls, and this is
+        // the simulator's innermost loop. `r` is above −taps, so the shifted cast floors it.
+        let shifted = r + self.taps as f64;
+        let i0 = shifted as isize - self.taps as isize;
+        let f = (shifted - shifted as isize as f64) as f32;
+        let at = ((r + 0.5).max(0.0) as usize).min(n - 1);
+        let beam = &self.beam[at];
+        if q.z.abs() > beam.cut_z {
             return;
         }
-        let we = amplitude as f32 * self.gauss(q.z * q.z / (2.0 * se * se));
-        let sl = self.sigma_lat[at];
-        let pitch = g.vector_pitch_mm;
-        let v0 = ((q.x - CUT_SIGMAS * sl) / pitch).ceil().max(0.0) as usize;
-        let v1 = ((q.x + CUT_SIGMAS * sl) / pitch)
-            .floor()
-            .min((g.vectors - 1) as f64);
-        if v1 < v0 as f64 {
+        let we = amplitude as f32 * self.gauss(q.z * q.z * beam.inv_z);
+        let a_lo = (q.x - beam.cut_x) * self.per_vector;
+        let a_hi = (q.x + beam.cut_x) * self.per_vector;
+        if a_hi < 0.0 {
             return;
         }
-        let base = r.floor();
-        let frac = ((r - base) * FRACTIONS as f64) as usize % FRACTIONS;
-        let width = 2 * self.taps + 1;
-        let first = base as isize - self.taps as isize;
-        // The taps that land inside the vector.
-        let (t0, t1) = (
-            (-first).max(0) as usize,
-            (n as isize - first).clamp(0, width as isize) as usize,
+        let v0 = if a_lo <= 0.0 {
+            0
+        } else {
+            a_lo as usize + usize::from((a_lo as usize as f64) < a_lo)
+        };
+        let v1 = (a_hi as usize).min(self.geometry.vectors as usize - 1);
+        if v1 < v0 {
+            return;
+        }
+        // The exact phase of the scatterer's echo, deposited on its two neighbouring samples.
+        let turns = self.k_turns * q.y;
+        let frac_turns = turns - turns.floor_fast();
+        let c = self.phasor[((frac_turns * PHASE_STEPS as f64) as usize).min(PHASE_STEPS - 1)];
+        let (lo, hi) = (c * (1.0 - f), c * f);
+        let pitch = self.geometry.vector_pitch_mm;
+        let (lo_ok, hi_ok) = (
+            (0..n as isize).contains(&i0),
+            (0..n as isize).contains(&(i0 + 1)),
         );
-        if t0 >= t1 {
-            return;
-        }
-        let start = (first + t0 as isize) as usize;
-        let inv = 1.0 / (2.0 * sl * sl);
-        for v in v0..=v1 as usize {
+        for v in v0..=v1 {
             let dx = q.x - v as f64 * pitch;
-            let a = we * self.gauss(dx * dx * inv);
-            let table = &self.pulse[frac * width + t0..frac * width + t1];
-            let line = &mut self.acc[v * n + start..v * n + start + (t1 - t0)];
-            for (l, p) in line.iter_mut().zip(table) {
-                *l += a * p;
+            let a = we * self.gauss(dx * dx * beam.inv_x);
+            let line = &mut self.acc[v * n..(v + 1) * n];
+            if lo_ok {
+                line[i0 as usize] += lo * a;
+            }
+            if hi_ok {
+                line[(i0 + 1) as usize] += hi * a;
             }
         }
     }
@@ -261,14 +333,29 @@ impl Renderer {
         let full = ((1i32 << (self.geometry.sample_bits - 1)) - 1) as f32;
         let mut rng = rand_pcg::Pcg64::seed_from_u64(frame_seed);
         let samples = out.samples_mut();
-        for (line_out, line) in samples.chunks_exact_mut(n).zip(self.acc.chunks_exact(n)) {
-            for i in 0..n {
-                let mut x = line[i] * self.gain[i];
-                if self.add_noise {
-                    let z: f32 = StandardNormal.sample(&mut rng);
-                    x += z * self.noise[i];
+        let taps = self.taps;
+        for (line_out, deposits) in samples.chunks_exact_mut(n).zip(self.acc.chunks_exact(n)) {
+            // The envelope convolution, on a zero-padded copy of the line, tap by tap: each pass
+            // is an element-wise multiply-add the compiler vectorises.
+            self.line[taps..taps + n].copy_from_slice(deposits);
+            self.conv.fill(Complex32::default());
+            for (t, &e) in self.envelope.iter().rev().enumerate() {
+                for (o, x) in self.conv.iter_mut().zip(&self.line[t..t + n]) {
+                    *o += x * e;
                 }
-                line_out[i] = x.round().clamp(-full, full) as i16;
+            }
+            let per_sample = self
+                .conv
+                .iter()
+                .zip(&self.carrier)
+                .zip(self.gain.iter().zip(&self.noise));
+            for (out, ((z, carrier), (gain, noise))) in line_out.iter_mut().zip(per_sample) {
+                let mut x = (z * carrier).re * gain;
+                if self.add_noise {
+                    let w: f32 = StandardNormal.sample(&mut rng);
+                    x += w * noise;
+                }
+                *out = x.round().clamp(-full, full) as i16;
             }
         }
     }
