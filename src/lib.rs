@@ -17,6 +17,7 @@ pub mod acquire;
 pub mod capture;
 pub mod config;
 pub mod logging;
+pub mod sensorless;
 pub mod signal;
 pub mod sim;
 

@@ -1,0 +1,58 @@
+//! Calibrating decorrelation curves from envelope frames at known elevational positions.
+
+use super::curves::{BandCurve, CurveError, DecorrelationCurves};
+use super::tracker::{match_patches, PatchGrid};
+use crate::signal::EnvelopeFrame;
+
+/// Curves from `frames` (elevational position in mm, frame) of speckle moved only in elevation:
+/// every pair up to `max_distance_mm` apart, patch correlations averaged per depth band of
+/// `band_mm` and per distance (rounded to `step_mm`).
+pub fn calibrate(
+    frames: &[(f64, EnvelopeFrame)],
+    grid: &PatchGrid,
+    band_mm: f64,
+    step_mm: f64,
+    max_distance_mm: f64,
+) -> Result<DecorrelationCurves, CurveError> {
+    use std::collections::BTreeMap;
+    let mut sums: BTreeMap<(i64, i64), (f64, f64)> = BTreeMap::new();
+    let intensity: Vec<Vec<f32>> = frames
+        .iter()
+        .map(|(_, f)| f.data.iter().map(|e| e * e).collect())
+        .collect();
+    for i in 0..frames.len() {
+        for j in i + 1..frames.len() {
+            let d = (frames[j].0 - frames[i].0).abs();
+            if d > max_distance_mm + 1e-9 {
+                continue;
+            }
+            let g = frames[j].1.geometry;
+            for m in match_patches(
+                grid,
+                &intensity[j],
+                &intensity[i],
+                g.vectors as usize,
+                g.samples as usize,
+                g.axial_spacing_mm,
+            ) {
+                let key = ((m.depth_mm / band_mm) as i64, (d / step_mm).round() as i64);
+                let e = sums.entry(key).or_insert((0.0, 0.0));
+                e.0 += m.correlation;
+                e.1 += 1.0;
+            }
+        }
+    }
+    let mut bands: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
+    for ((band, step), (sum, n)) in sums {
+        bands
+            .entry(band)
+            .or_default()
+            .push((step as f64 * step_mm, sum / n));
+    }
+    DecorrelationCurves::new(
+        bands
+            .into_iter()
+            .map(|(b, points)| BandCurve::new((b as f64 + 0.5) * band_mm, points))
+            .collect(),
+    )
+}

@@ -1,0 +1,195 @@
+//! Decorrelation curves: envelope-intensity correlation against elevational distance, one per
+//! depth band, calibrated on speckle with known elevational steps, saved to and loaded from a
+//! calibration file (JSON; format in docs/sensorless.md).
+//!
+//! Look-up inverts the curve: correlation → distance, by monotone piecewise-linear interpolation
+//! between calibrated points (the measured points are first made non-increasing, so the inverse
+//! is a function), and interpolated linearly in depth between band centres.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// One depth band's curve.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BandCurve {
+    /// Band centre depth, mm.
+    pub depth_mm: f64,
+    /// (distance mm, correlation), distances increasing, correlations non-increasing.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// The set of curves.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DecorrelationCurves {
+    pub format: String,
+    pub bands: Vec<BandCurve>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum CurveError {
+    #[error("{file}: {reason}")]
+    File { file: String, reason: String },
+    #[error("curves need at least one band with two points")]
+    Empty,
+}
+
+impl BandCurve {
+    /// Makes the curve usable: points sorted by distance, correlation made non-increasing
+    /// (running minimum), starting at (0, 1).
+    pub fn new(depth_mm: f64, mut points: Vec<(f64, f64)>) -> BandCurve {
+        points.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut low = 1.0f64;
+        for p in &mut points {
+            low = low.min(p.1);
+            p.1 = low;
+        }
+        if points.first().is_none_or(|p| p.0 > 0.0) {
+            points.insert(0, (0.0, 1.0));
+        }
+        BandCurve { depth_mm, points }
+    }
+
+    /// Correlation at distance `d`.
+    pub fn correlation(&self, d: f64) -> f64 {
+        let p = &self.points;
+        if d <= p[0].0 {
+            return p[0].1;
+        }
+        for w in p.windows(2) {
+            if d <= w[1].0 {
+                let t = (d - w[0].0) / (w[1].0 - w[0].0);
+                return w[0].1 + t * (w[1].1 - w[0].1);
+            }
+        }
+        p[p.len() - 1].1
+    }
+
+    /// Distance for correlation `rho`, and the curve's slope dρ/dd there (≤ 0). Beyond the
+    /// last point the distance is the last one (the curve carries no information there).
+    pub fn distance(&self, rho: f64) -> (f64, f64) {
+        let p = &self.points;
+        for w in p.windows(2) {
+            if rho >= w[1].1 && w[0].1 > w[1].1 {
+                let slope = (w[1].1 - w[0].1) / (w[1].0 - w[0].0);
+                let t = ((w[0].1 - rho) / (w[0].1 - w[1].1)).clamp(0.0, 1.0);
+                return (w[0].0 + t * (w[1].0 - w[0].0), slope);
+            }
+        }
+        (p[p.len() - 1].0, 0.0)
+    }
+}
+
+impl DecorrelationCurves {
+    pub const FORMAT: &'static str = "freehand decorrelation curves v1";
+
+    pub fn new(mut bands: Vec<BandCurve>) -> Result<DecorrelationCurves, CurveError> {
+        bands.retain(|b| b.points.len() >= 2);
+        if bands.is_empty() {
+            return Err(CurveError::Empty);
+        }
+        bands.sort_by(|a, b| a.depth_mm.total_cmp(&b.depth_mm));
+        Ok(DecorrelationCurves {
+            format: Self::FORMAT.into(),
+            bands,
+        })
+    }
+
+    /// Distance and slope for correlation `rho` at `depth_mm` (interpolating between bands).
+    pub fn distance(&self, rho: f64, depth_mm: f64) -> (f64, f64) {
+        let b = &self.bands;
+        if depth_mm <= b[0].depth_mm || b.len() == 1 {
+            return b[0].distance(rho);
+        }
+        for w in b.windows(2) {
+            if depth_mm <= w[1].depth_mm {
+                let t = (depth_mm - w[0].depth_mm) / (w[1].depth_mm - w[0].depth_mm);
+                let (d0, s0) = w[0].distance(rho);
+                let (d1, s1) = w[1].distance(rho);
+                return (d0 + t * (d1 - d0), s0 + t * (s1 - s0));
+            }
+        }
+        b[b.len() - 1].distance(rho)
+    }
+
+    pub fn save(&self, file: &Path) -> Result<(), CurveError> {
+        let text = serde_json::to_string_pretty(self).expect("JSON");
+        std::fs::write(file, text + "\n").map_err(|e| CurveError::File {
+            file: file.display().to_string(),
+            reason: e.to_string(),
+        })
+    }
+
+    pub fn load(file: &Path) -> Result<DecorrelationCurves, CurveError> {
+        let err = |reason: String| CurveError::File {
+            file: file.display().to_string(),
+            reason,
+        };
+        let text = std::fs::read_to_string(file).map_err(|e| err(e.to_string()))?;
+        let c: DecorrelationCurves = serde_json::from_str(&text).map_err(|e| err(e.to_string()))?;
+        if c.format != Self::FORMAT {
+            return Err(err(format!(
+                "format \"{}\", expected \"{}\"",
+                c.format,
+                Self::FORMAT
+            )));
+        }
+        DecorrelationCurves::new(
+            c.bands
+                .into_iter()
+                .map(|b| BandCurve::new(b.depth_mm, b.points))
+                .collect(),
+        )
+        .map_err(|e| err(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inverse_look_up_is_monotone_and_round_trips() {
+        let gauss = |s: f64| {
+            BandCurve::new(
+                20.0,
+                (0..=20)
+                    .map(|k| {
+                        (
+                            k as f64 * 0.1,
+                            (-(k as f64 * 0.1).powi(2) / (2.0 * s * s)).exp(),
+                        )
+                    })
+                    .collect(),
+            )
+        };
+        let c = DecorrelationCurves::new(vec![
+            gauss(0.4),
+            BandCurve {
+                depth_mm: 30.0,
+                ..gauss(0.8)
+            },
+        ])
+        .unwrap();
+        for d in [0.05, 0.3, 0.7] {
+            let rho = c.bands[0].correlation(d);
+            let (back, slope) = c.distance(rho, 20.0);
+            assert!((back - d).abs() < 0.01, "{d} {back}");
+            assert!(slope < 0.0);
+        }
+        // Between bands: between the two answers.
+        let (mid, _) = c.distance(0.5, 25.0);
+        let (a, _) = c.distance(0.5, 20.0);
+        let (b, _) = c.distance(0.5, 30.0);
+        assert!(a < mid && mid < b);
+        // A noisy, non-monotone measurement is made monotone.
+        let noisy = BandCurve::new(10.0, vec![(0.1, 0.9), (0.2, 0.92), (0.3, 0.5)]);
+        assert_eq!(
+            noisy.points,
+            vec![(0.0, 1.0), (0.1, 0.9), (0.2, 0.9), (0.3, 0.5)]
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("curves.json");
+        c.save(&f).unwrap();
+        assert_eq!(DecorrelationCurves::load(&f).unwrap(), c);
+    }
+}

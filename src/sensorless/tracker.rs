@@ -1,0 +1,430 @@
+//! The streaming sensorless tracker: push envelope frames, get S_f (recon_from_bscan).
+//!
+//! Per new frame f and each reference r = f − k (k in `references`):
+//! 1. a grid of intensity patches of f is matched against r over small integer shifts (axial
+//!    and lateral); the correlation peak, refined by parabolas, is the patch's correlation after
+//!    in-plane alignment, and its position the patch's in-plane displacement;
+//! 2. each correlation becomes an (unsigned) elevational distance through the depth's
+//!    decorrelation curve, with an uncertainty σ_d = σ_ρ / |dρ/dd|;
+//! 3. the weighted least-squares plane d = a + b·x + c·y (x, y from the frame centre) gives the
+//!    elevational offset a, yaw −atan(b) and tilt atan(c) of f relative to r.
+//!
+//! Estimates from the references are combined by their variances. The sign of elevational motion
+//! comes from the pattern of distances: with a = |f − (f−1)|, a' = |(f−1) − (f−2)| and
+//! a₂ = |f − (f−2)|, continuing motion gives a₂ ≈ a + a', a reversal a₂ ≈ |a − a'|.
+//! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
+
+use super::curves::DecorrelationCurves;
+use crate::signal::EnvelopeFrame;
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+use serde::Serialize;
+
+/// Where patches are and how big.
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PatchGrid {
+    pub patch_vectors: usize,
+    pub patch_samples: usize,
+    pub step_vectors: usize,
+    pub step_samples: usize,
+    pub min_depth_mm: f64,
+    pub max_depth_mm: f64,
+    /// Search range of the in-plane alignment: ± vectors, ± samples.
+    pub search_vectors: usize,
+    pub search_samples: usize,
+}
+
+impl Default for PatchGrid {
+    fn default() -> Self {
+        PatchGrid {
+            patch_vectors: 9,
+            patch_samples: 24,
+            step_vectors: 8,
+            step_samples: 20,
+            min_depth_mm: 4.0,
+            max_depth_mm: 38.0,
+            search_vectors: 1,
+            search_samples: 2,
+        }
+    }
+}
+
+/// One patch's measurement against one reference.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct PatchEstimate {
+    /// Patch centre relative to the frame centre, mm.
+    pub x_mm: f64,
+    pub y_mm: f64,
+    pub correlation: f64,
+    pub distance_mm: f64,
+    pub sigma_mm: f64,
+    /// In-plane displacement found by the alignment, mm.
+    pub dx_mm: f64,
+    pub dy_mm: f64,
+}
+
+/// The plane fit against one reference.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ReferenceFit {
+    pub back: usize,
+    pub offset_mm: f64,
+    pub offset_sigma_mm: f64,
+    pub yaw: f64,
+    pub tilt: f64,
+    pub patches: Vec<PatchEstimate>,
+}
+
+/// What the tracker reports for each frame.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrackedFrame {
+    pub index: usize,
+    /// Accumulated elevational offset (mm), tilt and yaw (rad), in-plane x, y (mm) and roll.
+    pub elevation_mm: f64,
+    pub tilt: f64,
+    pub yaw: f64,
+    pub lateral_mm: f64,
+    pub axial_mm: f64,
+    pub roll: f64,
+    /// +1 or −1: the direction of elevational motion believed.
+    pub direction: f64,
+    pub references: Vec<ReferenceFit>,
+}
+
+/// The tracker. See the module documentation.
+pub struct SensorlessTracker {
+    curves: DecorrelationCurves,
+    grid: PatchGrid,
+    references: Vec<usize>,
+    history: Vec<(Vec<f32>, TrackedFrame)>,
+    vectors: usize,
+    samples: usize,
+    pitch_mm: f64,
+    spacing_mm: f64,
+    last_step: Option<f64>,
+    direction: f64,
+}
+
+impl SensorlessTracker {
+    pub fn new(
+        curves: DecorrelationCurves,
+        grid: PatchGrid,
+        references: Vec<usize>,
+    ) -> SensorlessTracker {
+        SensorlessTracker {
+            curves,
+            grid,
+            references,
+            history: Vec::new(),
+            vectors: 0,
+            samples: 0,
+            pitch_mm: 0.3,
+            spacing_mm: 0.1,
+            last_step: None,
+            direction: 1.0,
+        }
+    }
+
+    /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
+    pub fn pose(t: &TrackedFrame, centre: Vector3<f64>) -> Isometry3<f64> {
+        let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), t.roll)
+            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), t.yaw)
+            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), t.tilt);
+        Isometry3::from_parts(
+            Translation3::new(t.lateral_mm, t.axial_mm, t.elevation_mm),
+            UnitQuaternion::identity(),
+        ) * Isometry3::from_parts(Translation3::from(centre), r)
+            * Isometry3::translation(-centre.x, -centre.y, -centre.z)
+    }
+
+    /// Pushes a frame; returns its tracked state.
+    pub fn push(&mut self, frame: &EnvelopeFrame) -> TrackedFrame {
+        let g = frame.geometry;
+        self.vectors = g.vectors as usize;
+        self.samples = g.samples as usize;
+        self.pitch_mm = g.vector_pitch_mm;
+        self.spacing_mm = g.axial_spacing_mm;
+        let intensity: Vec<f32> = frame.data.iter().map(|e| e * e).collect();
+        let index = self.history.len();
+        let mut fits = Vec::new();
+        for &k in &self.references {
+            if k <= index {
+                if let Some(fit) = self.fit(&intensity, &self.history[index - k].0, k) {
+                    fits.push(fit);
+                }
+            }
+        }
+        let tracked = self.combine(index, fits);
+        self.history.push((intensity, tracked.clone()));
+        // Only the deepest reference is needed from here on.
+        let keep = self.references.iter().copied().max().unwrap_or(1);
+        if self.history.len() > keep {
+            let old = self.history.len() - keep - 1;
+            self.history[old].0 = Vec::new();
+        }
+        tracked
+    }
+
+    fn combine(&mut self, index: usize, fits: Vec<ReferenceFit>) -> TrackedFrame {
+        let mut t = TrackedFrame {
+            index,
+            elevation_mm: 0.0,
+            tilt: 0.0,
+            yaw: 0.0,
+            lateral_mm: 0.0,
+            axial_mm: 0.0,
+            roll: 0.0,
+            direction: self.direction,
+            references: vec![],
+        };
+        if index == 0 {
+            return t;
+        }
+        // Direction from the pattern of distances (see the module documentation).
+        let a1 = fits.iter().find(|f| f.back == 1).map(|f| f.offset_mm);
+        let a2 = fits.iter().find(|f| f.back == 2).map(|f| f.offset_mm);
+        if let (Some(a), Some(a_prev), Some(a2)) = (a1, self.last_step, a2) {
+            let same = (a2 - (a + a_prev)).abs();
+            let reverse = (a2 - (a - a_prev).abs()).abs();
+            if reverse < same && a2 < 0.8 * (a + a_prev) {
+                self.direction = -self.direction;
+            }
+        }
+        self.last_step = a1;
+        let s = self.direction;
+        let prev = &self.history[index - 1].1;
+        // Variance-weighted combination of z, tilt and yaw from every reference.
+        let (mut wz, mut z, mut tilt, mut yaw) = (0.0, 0.0, 0.0, 0.0);
+        for f in &fits {
+            let base = &self.history[index - f.back].1;
+            let w = 1.0 / f.offset_sigma_mm.powi(2).max(1e-9);
+            wz += w;
+            z += w * (base.elevation_mm + s * f.offset_mm);
+            tilt += w * (base.tilt + s * f.tilt);
+            yaw += w * (base.yaw + s * f.yaw);
+        }
+        if wz > 0.0 {
+            t.elevation_mm = z / wz;
+            t.tilt = tilt / wz;
+            t.yaw = yaw / wz;
+        } else {
+            t.elevation_mm = prev.elevation_mm;
+            t.tilt = prev.tilt;
+            t.yaw = prev.yaw;
+        }
+        // In-plane motion against the previous frame: median displacement, roll by least squares.
+        if let Some(f1) = fits.iter().find(|f| f.back == 1) {
+            let mut dx: Vec<f64> = f1.patches.iter().map(|p| p.dx_mm).collect();
+            let mut dy: Vec<f64> = f1.patches.iter().map(|p| p.dy_mm).collect();
+            let median = |v: &mut Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                if v.is_empty() {
+                    0.0
+                } else {
+                    v[v.len() / 2]
+                }
+            };
+            let (mx, my) = (median(&mut dx), median(&mut dy));
+            let (num, den) = f1.patches.iter().fold((0.0, 0.0), |(n, d), p| {
+                (
+                    n + p.x_mm * (p.dy_mm - my) - p.y_mm * (p.dx_mm - mx),
+                    d + p.x_mm * p.x_mm + p.y_mm * p.y_mm,
+                )
+            });
+            t.lateral_mm = prev.lateral_mm - mx;
+            t.axial_mm = prev.axial_mm - my;
+            t.roll = prev.roll - if den > 0.0 { num / den } else { 0.0 };
+        } else {
+            t.lateral_mm = prev.lateral_mm;
+            t.axial_mm = prev.axial_mm;
+            t.roll = prev.roll;
+        }
+        t.direction = s;
+        t.references = fits;
+        t
+    }
+
+    /// The plane fit of frame `cur` against reference `reference` (`back` frames ago).
+    fn fit(&self, cur: &[f32], reference: &[f32], back: usize) -> Option<ReferenceFit> {
+        let g = &self.grid;
+        let (nv, ns) = (self.vectors, self.samples);
+        let (cx, cy) = (
+            (nv - 1) as f64 * self.pitch_mm / 2.0,
+            (ns - 1) as f64 * self.spacing_mm / 2.0,
+        );
+        let mut patches = Vec::new();
+        for m in match_patches(g, cur, reference, nv, ns, self.spacing_mm) {
+            let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
+            let y = m.depth_mm;
+            let (d, slope) = self.curves.distance(m.correlation, y);
+            // σ_ρ for a patch of ~20 independent speckle cells.
+            let sigma_rho = (1.0 - m.correlation * m.correlation).max(0.01) / 20f64.sqrt();
+            let sigma = if slope < -1e-6 {
+                sigma_rho / -slope
+            } else {
+                10.0
+            };
+            patches.push(PatchEstimate {
+                x_mm: x - cx,
+                y_mm: y - cy,
+                correlation: m.correlation,
+                distance_mm: d,
+                sigma_mm: sigma.min(10.0),
+                dx_mm: m.dv * self.pitch_mm,
+                dy_mm: m.ds * self.spacing_mm,
+            });
+        }
+        // Weighted least squares d = a + b x + c y.
+        let mut ata = Matrix3::zeros();
+        let mut atb = Vector3::zeros();
+        for p in &patches {
+            let w = 1.0 / (p.sigma_mm * p.sigma_mm);
+            let row = Vector3::new(1.0, p.x_mm, p.y_mm);
+            ata += row * row.transpose() * w;
+            atb += row * (p.distance_mm * w);
+        }
+        let inv = ata.try_inverse()?;
+        let sol = inv * atb;
+        Some(ReferenceFit {
+            back,
+            offset_mm: sol[0],
+            offset_sigma_mm: inv[(0, 0)].max(0.0).sqrt(),
+            yaw: -sol[1].atan(),
+            tilt: sol[2].atan(),
+            patches,
+        })
+    }
+}
+
+/// One patch matched against a reference.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PatchMatch {
+    /// First vector and sample of the patch in the new frame.
+    pub vector: usize,
+    pub sample: usize,
+    /// Patch centre depth, mm.
+    pub depth_mm: f64,
+    /// Correlation after in-plane alignment, and the alignment (vectors, samples).
+    pub correlation: f64,
+    pub dv: f64,
+    pub ds: f64,
+}
+
+/// Every patch of the grid of intensity frame `cur` matched against `reference` (both
+/// `vectors × samples`, axial spacing `spacing_mm`).
+pub fn match_patches(
+    g: &PatchGrid,
+    cur: &[f32],
+    reference: &[f32],
+    vectors: usize,
+    samples: usize,
+    spacing_mm: f64,
+) -> Vec<PatchMatch> {
+    let first_s = ((g.min_depth_mm / spacing_mm) as usize).max(g.search_samples);
+    let last_s = ((g.max_depth_mm / spacing_mm) as usize)
+        .min(samples.saturating_sub(g.patch_samples + g.search_samples + 1));
+    let mut out = Vec::new();
+    let mut v0 = g.search_vectors;
+    while v0 + g.patch_vectors + g.search_vectors <= vectors {
+        let mut s0 = first_s;
+        while s0 <= last_s {
+            if let Some((correlation, dv, ds)) = patch(g, samples, cur, reference, v0, s0) {
+                let depth_mm = (s0 as f64 + (g.patch_samples - 1) as f64 / 2.0) * spacing_mm;
+                out.push(PatchMatch {
+                    vector: v0,
+                    sample: s0,
+                    depth_mm,
+                    correlation,
+                    dv,
+                    ds,
+                });
+            }
+            s0 += g.step_samples;
+        }
+        v0 += g.step_vectors;
+    }
+    out
+}
+
+/// Correlation peak of the patch at (v0, s0) of `cur` against `reference` over the search
+/// window, refined by parabolas; with the displacement (vectors, samples) of the peak.
+fn patch(
+    g: &PatchGrid,
+    ns: usize,
+    cur: &[f32],
+    reference: &[f32],
+    v0: usize,
+    s0: usize,
+) -> Option<(f64, f64, f64)> {
+    let stats = |data: &[f32], v: usize, s: usize| {
+        let (mut sum, mut sq) = (0.0f64, 0.0f64);
+        for vv in v..v + g.patch_vectors {
+            for &x in &data[vv * ns + s..vv * ns + s + g.patch_samples] {
+                sum += x as f64;
+                sq += (x as f64) * (x as f64);
+            }
+        }
+        let n = (g.patch_vectors * g.patch_samples) as f64;
+        let mean = sum / n;
+        (mean, (sq / n - mean * mean).max(0.0).sqrt())
+    };
+    let (m1, s1) = stats(cur, v0, s0);
+    if s1 <= 0.0 {
+        return None;
+    }
+    let (sv, ss) = (g.search_vectors as isize, g.search_samples as isize);
+    let width = (2 * ss + 1) as usize;
+    let mut grid = vec![f64::NEG_INFINITY; (2 * sv + 1) as usize * width];
+    let mut best = (f64::NEG_INFINITY, 0isize, 0isize);
+    for dv in -sv..=sv {
+        for ds in -ss..=ss {
+            let (rv, rs) = ((v0 as isize + dv) as usize, (s0 as isize + ds) as usize);
+            let (m2, s2) = stats(reference, rv, rs);
+            if s2 <= 0.0 {
+                continue;
+            }
+            let mut cov = 0.0f64;
+            for k in 0..g.patch_vectors {
+                let a = &cur[(v0 + k) * ns + s0..(v0 + k) * ns + s0 + g.patch_samples];
+                let b = &reference[(rv + k) * ns + rs..(rv + k) * ns + rs + g.patch_samples];
+                cov += a
+                    .iter()
+                    .zip(b)
+                    .map(|(&x, &y)| (x as f64 - m1) * (y as f64 - m2))
+                    .sum::<f64>();
+            }
+            let rho = cov / ((g.patch_vectors * g.patch_samples) as f64 * s1 * s2);
+            grid[((dv + sv) as usize) * width + (ds + ss) as usize] = rho;
+            if rho > best.0 {
+                best = (rho, dv, ds);
+            }
+        }
+    }
+    let (rho, dv, ds) = best;
+    if !rho.is_finite() {
+        return None;
+    }
+    let at = |dv: isize, ds: isize| -> Option<f64> {
+        if dv.abs() > sv || ds.abs() > ss {
+            return None;
+        }
+        let r = grid[((dv + sv) as usize) * width + (ds + ss) as usize];
+        r.is_finite().then_some(r)
+    };
+    // Parabolic refinement along each axis: position and peak value.
+    let refine = |lo: Option<f64>, hi: Option<f64>| match (lo, hi) {
+        (Some(l), Some(h)) => {
+            let den = l - 2.0 * rho + h;
+            if den < 0.0 {
+                let off = (0.5 * (l - h) / den).clamp(-0.5, 0.5);
+                (off, rho - 0.25 * (l - h) * off)
+            } else {
+                (0.0, rho)
+            }
+        }
+        _ => (0.0, rho),
+    };
+    let (ov, pv) = refine(at(dv - 1, ds), at(dv + 1, ds));
+    let (os, ps) = refine(at(dv, ds - 1), at(dv, ds + 1));
+    let peak = (pv + ps - rho).clamp(-1.0, 1.0);
+    Some((peak, dv as f64 + ov, ds as f64 + os))
+}

@@ -1,0 +1,102 @@
+//! Sensorless tracking on simulated speckle (reduced geometry): curves calibrated on frames at
+//! known elevational steps, then sweeps tracked from the images alone.
+
+use freehand::digitiser::RfFrame;
+use freehand::sensorless::calibrate::calibrate;
+use freehand::sensorless::{PatchGrid, SensorlessTracker};
+use freehand::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeFrame};
+use freehand::sim::{PhantomSpec, ProbeModel, Renderer};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
+struct Scanner {
+    renderer: Renderer,
+    detector: EnvelopeDetector,
+    rf: RfFrame,
+}
+
+impl Scanner {
+    fn new(seed: u64) -> Scanner {
+        let probe = ProbeModel {
+            vectors: 40,
+            samples: 2600,
+            ..ProbeModel::default()
+        };
+        let renderer = Renderer::new(probe, PhantomSpec::speckle(120.0), seed);
+        let g = renderer.geometry();
+        Scanner {
+            detector: EnvelopeDetector::new(g, &EnvelopeConfig::default()).unwrap(),
+            rf: RfFrame::new(g),
+            renderer,
+        }
+    }
+
+    fn frame(&mut self, z: f64, k: u64) -> EnvelopeFrame {
+        let pose =
+            Isometry3::from_parts(Translation3::new(0.0, 0.0, z), UnitQuaternion::identity());
+        self.renderer.render(&pose, k, &mut self.rf);
+        let mut out = self.detector.new_frame();
+        self.detector.process(&self.rf, &mut out);
+        out
+    }
+}
+
+fn grid() -> PatchGrid {
+    PatchGrid {
+        max_depth_mm: 27.0,
+        ..PatchGrid::default()
+    }
+}
+
+fn tracked_positions(
+    scanner: &mut Scanner,
+    curves: &freehand::sensorless::DecorrelationCurves,
+    zs: &[f64],
+) -> Vec<f64> {
+    let mut tracker = SensorlessTracker::new(curves.clone(), grid(), vec![1, 2, 3, 4]);
+    zs.iter()
+        .enumerate()
+        .map(|(k, &z)| {
+            tracker
+                .push(&scanner.frame(z, 1000 + k as u64))
+                .elevation_mm
+        })
+        .collect()
+}
+
+#[test]
+fn speckle_sweeps_are_reconstructed_from_decorrelation() {
+    let mut scanner = Scanner::new(21);
+    // Calibration: 0.05 mm steps over 1.5 mm, far from where the sweeps run.
+    let steps: Vec<(f64, EnvelopeFrame)> = (0..=30)
+        .map(|k| {
+            (
+                100.0 + k as f64 * 0.05,
+                scanner.frame(100.0 + k as f64 * 0.05, k),
+            )
+        })
+        .collect();
+    let curves = calibrate(&steps, &grid(), 4.0, 0.05, 1.5).unwrap();
+    assert!(curves.bands.len() >= 5);
+    // Near the focus the curve falls faster than deep down (narrower elevational beam).
+    let (near_focus, _) = curves.distance(0.5, 20.0);
+    let (deep, _) = curves.distance(0.5, 6.0);
+    assert!(near_focus < deep, "{near_focus} vs {deep}");
+
+    // A monotone sweep: 6 mm in 0.15 mm steps.
+    let zs: Vec<f64> = (0..=40).map(|k| k as f64 * 0.15).collect();
+    let got = tracked_positions(&mut scanner, &curves, &zs);
+    let length = got.last().unwrap() - got[0];
+    let error = (length - 6.0) / 6.0 * 100.0;
+    eprintln!("monotone sweep: reconstructed {length:.3} mm of 6 mm ({error:+.1}%)");
+    assert!(error.abs() < 10.0, "length error {error:.1}%");
+
+    // A sweep that turns back: 3 mm out, 1.5 mm back.
+    let mut zs: Vec<f64> = (0..=20).map(|k| 50.0 + k as f64 * 0.15).collect();
+    zs.extend((1..=10).map(|k| 53.0 - k as f64 * 0.15));
+    let got = tracked_positions(&mut scanner, &curves, &zs);
+    let turn = got[20] - got[0];
+    let back = got[30] - got[20];
+    eprintln!("direction change: out {turn:.3} mm (3.0), back {back:.3} mm (−1.5)");
+    assert!(turn > 2.5 && turn < 3.5, "out {turn}");
+    assert!(back < -1.0 && back > -2.0, "back {back}");
+}
