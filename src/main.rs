@@ -58,6 +58,40 @@ enum Command {
     /// The acquisition simulator.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// Sensorless tracking tools.
+    #[command(subcommand)]
+    Sensorless(SensorlessCommand),
+    /// Evaluations against ground truth.
+    #[command(subcommand)]
+    Evaluate(EvaluateCommand),
+}
+
+#[derive(Subcommand)]
+enum SensorlessCommand {
+    /// Calibrate decorrelation curves from a session of pure elevational steps
+    /// (config/scenarios/decorrelation-steps.toml).
+    Calibrate {
+        session: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
+enum EvaluateCommand {
+    /// Track a simulated session from its images and compare with the truth (length and tilt,
+    /// forward and reverse parts).
+    Sensorless {
+        session: PathBuf,
+        /// Decorrelation curves (from `freehand sensorless calibrate`).
+        #[arg(long)]
+        curves: PathBuf,
+        #[arg(long)]
+        json: bool,
+        /// Write the plot of elevational offset and tilt against frame number (SVG).
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -275,6 +309,15 @@ fn main() {
             slots,
         }) => digitiser_replay(&file, &ring, fps, slots),
         Command::Sim(SimCommand::Run { scenario, out }) => sim_run(&scenario, &out),
+        Command::Sensorless(SensorlessCommand::Calibrate { session, out }) => {
+            sensorless_calibrate(&session, &out)
+        }
+        Command::Evaluate(EvaluateCommand::Sensorless {
+            session,
+            curves,
+            json,
+            plot,
+        }) => evaluate_sensorless(&session, &curves, json, plot.as_deref()),
     };
     if let Err(e) = result {
         eprintln!("freehand: {e}");
@@ -911,5 +954,50 @@ fn sim_run(scenario: &Path, out: &Path) -> CliResult {
         out.display(),
         t.elapsed().as_secs_f64()
     );
+    Ok(())
+}
+
+fn sensorless_calibrate(session: &Path, out: &Path) -> CliResult {
+    use freehand::sensorless::evaluate;
+    let frames = evaluate::load_session(session)?;
+    let curves = evaluate::calibrate_session(&frames, &freehand::sensorless::PatchGrid::default())?;
+    curves.save(out)?;
+    eprintln!(
+        "{} depth bands from {} frames written to {}",
+        curves.bands.len(),
+        frames.envelopes.len(),
+        out.display()
+    );
+    Ok(())
+}
+
+fn evaluate_sensorless(
+    session: &Path,
+    curves: &Path,
+    json: bool,
+    plot: Option<&Path>,
+) -> CliResult {
+    use freehand::sensorless::evaluate;
+    let curves = freehand::sensorless::DecorrelationCurves::load(curves)?;
+    let frames = evaluate::load_session(session)?;
+    let e = evaluate::evaluate(
+        &frames,
+        &curves,
+        &freehand::sensorless::PatchGrid::default(),
+    );
+    if let Some(path) = plot {
+        std::fs::write(path, evaluate::plot_svg(&e))
+            .map_err(|err| format!("{}: {err}", path.display()))?;
+    }
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string(
+                &serde_json::json!({ "session": e.session, "frames": e.frames, "parts": e.parts })
+            )?
+        );
+    } else {
+        print!("{}", e.table());
+    }
     Ok(())
 }

@@ -392,3 +392,75 @@ fn sim_run_then_both_emulators_play_the_session() {
         .unwrap();
     assert!(String::from_utf8_lossy(&stream.stdout).lines().count() > 40);
 }
+
+#[test]
+fn sensorless_calibrate_and_evaluate_a_simulated_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let write = |name: &str, trajectory: &str| {
+        let path = dir.path().join(format!("{name}.toml"));
+        std::fs::write(
+            &path,
+            format!("name = \"{name}\"\nseed = 5\n[probe]\nvectors = 40\nsamples = 2600\n[phantom]\ndensity_per_mm3 = 120\n[sensor]\nenabled = false\n[tracker]\nenabled = false\n[trajectory]\n{trajectory}"),
+        )
+        .unwrap();
+        let out = dir.path().join(name);
+        let run = freehand()
+            .args(["sim", "run"])
+            .arg(&path)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+        out
+    };
+    let steps = write(
+        "steps",
+        "kind = \"sweep\"\nlegs_mm = [1.5]\nspeed_mm_s = 1.5\n",
+    );
+    let sweep = write(
+        "sweep",
+        "kind = \"sweep\"\nlegs_mm = [3.0, -1.5]\nspeed_mm_s = 4.5\n",
+    );
+    let curves = dir.path().join("curves.json");
+    let cal = freehand()
+        .args(["sensorless", "calibrate"])
+        .arg(&steps)
+        .arg("--out")
+        .arg(&curves)
+        .output()
+        .unwrap();
+    assert!(
+        cal.status.success(),
+        "{}",
+        String::from_utf8_lossy(&cal.stderr)
+    );
+    let plot = dir.path().join("plot.svg");
+    let eval = freehand()
+        .args(["evaluate", "sensorless", "--json"])
+        .arg(&sweep)
+        .arg("--curves")
+        .arg(&curves)
+        .arg("--plot")
+        .arg(&plot)
+        .output()
+        .unwrap();
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let parts = report["parts"].as_array().unwrap();
+    assert_eq!(parts.len(), 2, "forward and reverse parts: {report}");
+    assert_eq!(parts[1]["part"], "reverse");
+    for p in parts {
+        let err = p["length_error_percent"].as_f64().unwrap();
+        assert!(err.abs() < 25.0, "{p}");
+    }
+    assert!(std::fs::read_to_string(&plot).unwrap().starts_with("<svg"));
+}

@@ -5,10 +5,12 @@
 //! - [`curves`]: decorrelation curves per depth band, calibration file, monotone look-up;
 //! - [`tracker`]: the streaming tracker (patch matching, distances, plane fits, references,
 //!   direction of motion);
-//! - [`calibrate`]: curves from frames at known elevational positions (the simulator's).
+//! - [`calibrate`]: curves from frames at known elevational positions (the simulator's);
+//! - [`evaluate`]: the tracker over a simulated session against its ground truth.
 
 pub mod calibrate;
 pub mod curves;
+pub mod evaluate;
 pub mod tracker;
 
 pub use curves::DecorrelationCurves;

@@ -1,0 +1,288 @@
+//! Running the sensorless tracker over a simulated session and comparing it with the truth:
+//! accumulated elevational length and tilt, separately for the forward and reverse parts of a
+//! sweep (the form of the paper's Tables 3 and 4), and an SVG plot.
+
+use super::calibrate::calibrate;
+use super::curves::{CurveError, DecorrelationCurves};
+use super::tracker::{PatchGrid, SensorlessTracker};
+use crate::capture::rf::{RfReader, RfRecord};
+use crate::capture::CaptureError;
+use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
+use crate::sim::Scenario;
+use freehand_digitiser::RfFrame;
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluateError {
+    #[error(transparent)]
+    Capture(#[from] CaptureError),
+    #[error(transparent)]
+    Curves(#[from] CurveError),
+    #[error("{0}")]
+    Envelope(#[from] EnvelopeError),
+    #[error("{file}: {reason}")]
+    Session { file: PathBuf, reason: String },
+}
+
+/// A session's frames with their true poses.
+pub struct SessionFrames {
+    pub scenario: Scenario,
+    pub envelopes: Vec<EnvelopeFrame>,
+    /// `phantom_from_bscan` of every frame.
+    pub truth: Vec<Isometry3<f64>>,
+}
+
+/// Loads a session directory: envelopes of its RF frames and the true poses.
+pub fn load_session(dir: &Path) -> Result<SessionFrames, EvaluateError> {
+    let bad = |file: PathBuf, reason: String| EvaluateError::Session { file, reason };
+    let meta_path = dir.join("session.json");
+    let text =
+        std::fs::read_to_string(&meta_path).map_err(|e| bad(meta_path.clone(), e.to_string()))?;
+    let meta: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| bad(meta_path.clone(), e.to_string()))?;
+    let scenario: Scenario = serde_json::from_value(meta["scenario"].clone())
+        .map_err(|e| bad(meta_path.clone(), format!("key `scenario`: {e}")))?;
+    let truth_path = dir.join("truth/frames.csv");
+    let text =
+        std::fs::read_to_string(&truth_path).map_err(|e| bad(truth_path.clone(), e.to_string()))?;
+    let mut truth = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let v: Vec<f64> = line
+            .split(',')
+            .skip(2)
+            .map(|x| x.parse().unwrap_or(f64::NAN))
+            .collect();
+        if v.len() != 7 || v.iter().any(|x| !x.is_finite()) {
+            return Err(bad(
+                truth_path.clone(),
+                format!("line {}: expected 9 numbers", n + 1),
+            ));
+        }
+        let q = UnitQuaternion::from_quaternion(Quaternion::new(v[3], v[4], v[5], v[6]));
+        truth.push(Isometry3::from_parts(
+            Translation3::new(v[0], v[1], v[2]),
+            q,
+        ));
+    }
+    let mut reader = RfReader::open(&dir.join("rf.cap"))?;
+    let g = *reader.geometry();
+    let mut detector = EnvelopeDetector::new(g, &EnvelopeConfig::default())?;
+    let mut rf = RfFrame::new(g);
+    let mut envelopes = Vec::new();
+    while let Some(r) = reader.next(&mut rf) {
+        if r? == RfRecord::Frame {
+            let mut e = detector.new_frame();
+            detector.process(&rf, &mut e);
+            envelopes.push(e);
+        }
+    }
+    if envelopes.len() != truth.len() {
+        return Err(bad(
+            dir.join("rf.cap"),
+            format!("{} frames, truth has {}", envelopes.len(), truth.len()),
+        ));
+    }
+    Ok(SessionFrames {
+        scenario,
+        envelopes,
+        truth,
+    })
+}
+
+/// Curves from a session of pure elevational motion (the decorrelation-steps scenario).
+pub fn calibrate_session(
+    session: &SessionFrames,
+    grid: &PatchGrid,
+) -> Result<DecorrelationCurves, EvaluateError> {
+    let frames: Vec<(f64, EnvelopeFrame)> = session
+        .truth
+        .iter()
+        .zip(&session.envelopes)
+        .map(|(p, e)| (p.translation.vector.z, e.clone()))
+        .collect();
+    Ok(calibrate(&frames, grid, 4.0, 0.05, 1.5)?)
+}
+
+/// One part of a sweep (forward or reverse).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PartError {
+    pub part: &'static str,
+    pub frames: [usize; 2],
+    pub true_length_mm: f64,
+    pub length_mm: f64,
+    pub length_error_mm: f64,
+    pub length_error_percent: f64,
+    pub true_tilt_deg: f64,
+    pub tilt_deg: f64,
+    pub tilt_error_deg: f64,
+}
+
+/// The evaluation of a session.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Evaluation {
+    pub session: String,
+    pub frames: usize,
+    pub parts: Vec<PartError>,
+    /// Per frame: true and reconstructed elevation (mm) and tilt (degrees).
+    pub true_elevation_mm: Vec<f64>,
+    pub elevation_mm: Vec<f64>,
+    pub true_tilt_deg: Vec<f64>,
+    pub tilt_deg: Vec<f64>,
+}
+
+/// Tracks the session's frames and compares with the truth.
+pub fn evaluate(
+    session: &SessionFrames,
+    curves: &DecorrelationCurves,
+    grid: &PatchGrid,
+) -> Evaluation {
+    let mut tracker = SensorlessTracker::new(curves.clone(), grid.clone(), vec![1, 2, 3, 4]);
+    let (mut elevation, mut tilt) = (Vec::new(), Vec::new());
+    for e in &session.envelopes {
+        let t = tracker.push(e);
+        elevation.push(t.elevation_mm);
+        tilt.push(t.tilt.to_degrees());
+    }
+    let c = session.scenario.centre();
+    let first_inv = session.truth[0].inverse();
+    let (mut true_elevation, mut true_tilt) = (Vec::new(), Vec::new());
+    for p in &session.truth {
+        let rel = first_inv * p;
+        true_elevation.push((rel * Point3::from(c)).z - c.z);
+        true_tilt.push(rel.rotation.euler_angles().0.to_degrees());
+    }
+    // Split where the true elevational motion turns back: at the furthest point from the start,
+    // when the sweep comes back from it by more than 0.5 mm (tremor is not a direction change).
+    let far = (0..true_elevation.len())
+        .max_by(|&a, &b| true_elevation[a].abs().total_cmp(&true_elevation[b].abs()))
+        .unwrap_or(0);
+    let back = (true_elevation[far] - true_elevation[true_elevation.len() - 1]).abs();
+    let turn = (back > 0.5).then_some(far);
+    let n = elevation.len();
+    let spans: Vec<(&'static str, usize, usize)> = match turn {
+        Some(t) => vec![("forward", 0, t), ("reverse", t, n - 1)],
+        None => vec![("forward", 0, n - 1)],
+    };
+    let parts = spans
+        .into_iter()
+        .map(|(part, a, b)| {
+            let true_length = (true_elevation[b] - true_elevation[a]).abs();
+            let length = (elevation[b] - elevation[a]).abs();
+            let tt = true_tilt[b] - true_tilt[a];
+            let tr = tilt[b] - tilt[a];
+            PartError {
+                part,
+                frames: [a, b],
+                true_length_mm: true_length,
+                length_mm: length,
+                length_error_mm: length - true_length,
+                length_error_percent: if true_length > 0.0 {
+                    (length - true_length) / true_length * 100.0
+                } else {
+                    0.0
+                },
+                true_tilt_deg: tt,
+                tilt_deg: tr,
+                tilt_error_deg: tr - tt,
+            }
+        })
+        .collect();
+    Evaluation {
+        session: session.scenario.name.clone(),
+        frames: n,
+        parts,
+        true_elevation_mm: true_elevation,
+        elevation_mm: elevation,
+        true_tilt_deg: true_tilt,
+        tilt_deg: tilt,
+    }
+}
+
+/// Accumulated elevational offset and tilt against frame number, truth and reconstruction.
+pub fn plot_svg(e: &Evaluation) -> String {
+    let (w, h, pad) = (720.0, 260.0, 40.0);
+    let mut svg = format!(
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{}" font-family="sans-serif" font-size="12">"#,
+        2.0 * h
+    );
+    svg += r#"<rect width="100%" height="100%" fill="white"/>"#;
+    for (panel, (title, truth, recon)) in [
+        (
+            "elevational offset (mm)",
+            &e.true_elevation_mm,
+            &e.elevation_mm,
+        ),
+        ("tilt (degrees)", &e.true_tilt_deg, &e.tilt_deg),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let top = panel as f64 * h;
+        let all = truth.iter().chain(recon.iter());
+        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, u), &v| {
+            (l.min(v), u.max(v))
+        });
+        let (lo, hi) = if hi - lo < 1e-9 {
+            (lo - 1.0, hi + 1.0)
+        } else {
+            (lo, hi)
+        };
+        let n = truth.len().max(2) as f64 - 1.0;
+        let xy = |i: usize, v: f64| {
+            (
+                pad + (w - 2.0 * pad) * i as f64 / n,
+                top + h - pad - (h - 2.0 * pad) * (v - lo) / (hi - lo),
+            )
+        };
+        let line = |vals: &[f64], colour: &str| {
+            let pts: Vec<String> = vals
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| {
+                    let (x, y) = xy(i, v);
+                    format!("{x:.1},{y:.1}")
+                })
+                .collect();
+            format!(
+                r#"<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{}"/>"#,
+                pts.join(" ")
+            )
+        };
+        svg += &format!(
+            r#"<text x="{pad}" y="{}">{title} — {}: truth (black), sensorless (red)</text>"#,
+            top + 20.0,
+            e.session
+        );
+        svg += &format!(
+            r#"<text x="4" y="{:.1}">{hi:.2}</text><text x="4" y="{:.1}">{lo:.2}</text>"#,
+            top + pad,
+            top + h - pad
+        );
+        svg += &format!(
+            r#"<text x="{:.1}" y="{:.1}">frame</text>"#,
+            w / 2.0,
+            top + h - 8.0
+        );
+        svg += &line(truth, "black");
+        svg += &line(recon, "red");
+    }
+    svg += "</svg>\n";
+    svg
+}
+
+impl Evaluation {
+    /// The paper's table form.
+    pub fn table(&self) -> String {
+        let mut s = format!("{} ({} frames)\n", self.session, self.frames);
+        s += "part      frames     length (mm)   sensorless (mm)   error (mm)   error (%)   tilt (°)   sensorless (°)   tilt error (°)\n";
+        for p in &self.parts {
+            s += &format!(
+                "{:<9} {:>4}–{:<4}  {:>11.2}   {:>15.2}   {:>10.2}   {:>9.1}   {:>8.2}   {:>14.2}   {:>14.2}\n",
+                p.part, p.frames[0], p.frames[1], p.true_length_mm, p.length_mm, p.length_error_mm, p.length_error_percent, p.true_tilt_deg, p.tilt_deg, p.tilt_error_deg
+            );
+        }
+        s
+    }
+}
