@@ -323,11 +323,17 @@ pub fn match_patches(
     let last_s = ((g.max_depth_mm / spacing_mm) as usize)
         .min(samples.saturating_sub(g.patch_samples + g.search_samples + 1));
     let mut out = Vec::new();
+    let (cur_sums, ref_sums) = (
+        PrefixSums::new(cur, vectors, samples),
+        PrefixSums::new(reference, vectors, samples),
+    );
     let mut v0 = g.search_vectors;
     while v0 + g.patch_vectors + g.search_vectors <= vectors {
         let mut s0 = first_s;
         while s0 <= last_s {
-            if let Some((correlation, dv, ds)) = patch(g, samples, cur, reference, v0, s0) {
+            if let Some((correlation, dv, ds)) =
+                patch(g, samples, cur, reference, (&cur_sums, &ref_sums), v0, s0)
+            {
                 let depth_mm = (s0 as f64 + (g.patch_samples - 1) as f64 / 2.0) * spacing_mm;
                 out.push(PatchMatch {
                     vector: v0,
@@ -345,6 +351,43 @@ pub fn match_patches(
     out
 }
 
+/// Sums and sums of squares over every rectangle of a frame in O(1) (summed-area tables), so
+/// the statistics of each shifted patch cost four look-ups instead of a pass over the patch.
+struct PrefixSums {
+    samples: usize,
+    sum: Vec<f64>,
+    sq: Vec<f64>,
+}
+
+impl PrefixSums {
+    fn new(data: &[f32], vectors: usize, samples: usize) -> PrefixSums {
+        let w = samples + 1;
+        let (mut sum, mut sq) = (vec![0.0; (vectors + 1) * w], vec![0.0; (vectors + 1) * w]);
+        for v in 0..vectors {
+            let (mut row, mut row_sq) = (0.0, 0.0);
+            for s in 0..samples {
+                let x = data[v * samples + s] as f64;
+                row += x;
+                row_sq += x * x;
+                sum[(v + 1) * w + s + 1] = sum[v * w + s + 1] + row;
+                sq[(v + 1) * w + s + 1] = sq[v * w + s + 1] + row_sq;
+            }
+        }
+        PrefixSums { samples, sum, sq }
+    }
+
+    /// Mean and standard deviation of the `nv × ns` patch at (v, s).
+    fn stats(&self, v: usize, s: usize, nv: usize, ns: usize) -> (f64, f64) {
+        let w = self.samples + 1;
+        let rect = |t: &[f64]| {
+            t[(v + nv) * w + s + ns] - t[v * w + s + ns] - t[(v + nv) * w + s] + t[v * w + s]
+        };
+        let n = (nv * ns) as f64;
+        let mean = rect(&self.sum) / n;
+        (mean, (rect(&self.sq) / n - mean * mean).max(0.0).sqrt())
+    }
+}
+
 /// Correlation peak of the patch at (v0, s0) of `cur` against `reference` over the search
 /// window, refined by parabolas; with the displacement (vectors, samples) of the peak.
 fn patch(
@@ -352,22 +395,12 @@ fn patch(
     ns: usize,
     cur: &[f32],
     reference: &[f32],
+    (cur_sums, ref_sums): (&PrefixSums, &PrefixSums),
     v0: usize,
     s0: usize,
 ) -> Option<(f64, f64, f64)> {
-    let stats = |data: &[f32], v: usize, s: usize| {
-        let (mut sum, mut sq) = (0.0f64, 0.0f64);
-        for vv in v..v + g.patch_vectors {
-            for &x in &data[vv * ns + s..vv * ns + s + g.patch_samples] {
-                sum += x as f64;
-                sq += (x as f64) * (x as f64);
-            }
-        }
-        let n = (g.patch_vectors * g.patch_samples) as f64;
-        let mean = sum / n;
-        (mean, (sq / n - mean * mean).max(0.0).sqrt())
-    };
-    let (m1, s1) = stats(cur, v0, s0);
+    let (pv, ps) = (g.patch_vectors, g.patch_samples);
+    let (m1, s1) = cur_sums.stats(v0, s0, pv, ps);
     if s1 <= 0.0 {
         return None;
     }
@@ -378,21 +411,23 @@ fn patch(
     for dv in -sv..=sv {
         for ds in -ss..=ss {
             let (rv, rs) = ((v0 as isize + dv) as usize, (s0 as isize + ds) as usize);
-            let (m2, s2) = stats(reference, rv, rs);
+            let (m2, s2) = ref_sums.stats(rv, rs, pv, ps);
             if s2 <= 0.0 {
                 continue;
             }
-            let mut cov = 0.0f64;
-            for k in 0..g.patch_vectors {
-                let a = &cur[(v0 + k) * ns + s0..(v0 + k) * ns + s0 + g.patch_samples];
-                let b = &reference[(rv + k) * ns + rs..(rv + k) * ns + rs + g.patch_samples];
-                cov += a
+            // Σxy − n·m1·m2: the means come from the tables, one pass for the products.
+            let mut cross = 0.0f64;
+            for k in 0..pv {
+                let a = &cur[(v0 + k) * ns + s0..(v0 + k) * ns + s0 + ps];
+                let b = &reference[(rv + k) * ns + rs..(rv + k) * ns + rs + ps];
+                cross += a
                     .iter()
                     .zip(b)
-                    .map(|(&x, &y)| (x as f64 - m1) * (y as f64 - m2))
+                    .map(|(&x, &y)| x as f64 * y as f64)
                     .sum::<f64>();
             }
-            let rho = cov / ((g.patch_vectors * g.patch_samples) as f64 * s1 * s2);
+            let n = (pv * ps) as f64;
+            let rho = (cross / n - m1 * m2) / (s1 * s2);
             grid[((dv + sv) as usize) * width + (ds + ss) as usize] = rho;
             if rho > best.0 {
                 best = (rho, dv, ds);

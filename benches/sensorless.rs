@@ -1,0 +1,60 @@
+//! Sensorless tracking of one new frame at full geometry (127 × 3818 RF → 127 × 478 envelope),
+//! after envelope detection, on one core; references f−1 … f−4. Goal: at most 5 ms.
+//! Baseline in the same run: one reference only.
+//!
+//! Run: `taskset -c 1 cargo bench --bench sensorless`. Results: BENCHMARKS.md.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use freehand::digitiser::RfFrame;
+use freehand::sensorless::calibrate::calibrate;
+use freehand::sensorless::{PatchGrid, SensorlessTracker};
+use freehand::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeFrame};
+use freehand::sim::{PhantomSpec, ProbeModel, Renderer};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+use std::hint::black_box;
+
+fn frames(n: usize, step: f64) -> Vec<(f64, EnvelopeFrame)> {
+    let mut r = Renderer::new(ProbeModel::default(), PhantomSpec::speckle(120.0), 3);
+    let g = r.geometry();
+    let mut d = EnvelopeDetector::new(g, &EnvelopeConfig::default()).unwrap();
+    let mut rf = RfFrame::new(g);
+    (0..n)
+        .map(|k| {
+            let z = k as f64 * step;
+            r.render(
+                &Isometry3::from_parts(Translation3::new(0.0, 0.0, z), UnitQuaternion::identity()),
+                k as u64,
+                &mut rf,
+            );
+            let mut e = d.new_frame();
+            d.process(&rf, &mut e);
+            (z, e)
+        })
+        .collect()
+}
+
+fn bench(c: &mut Criterion) {
+    let steps = frames(16, 0.1);
+    let curves = calibrate(&steps, &PatchGrid::default(), 4.0, 0.1, 1.5).unwrap();
+    let sweep = frames(12, 0.15);
+    let mut g = c.benchmark_group("sensorless-frame");
+    g.sample_size(20);
+    for refs in [vec![1, 2, 3, 4], vec![1]] {
+        let label = format!("references-{}", refs.len());
+        let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), refs);
+        for (_, e) in &sweep[..5] {
+            tracker.push(e);
+        }
+        let mut k = 5;
+        g.bench_function(label, |b| {
+            b.iter(|| {
+                k = if k + 1 < sweep.len() { k + 1 } else { 5 };
+                black_box(tracker.push(&sweep[k].1));
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
