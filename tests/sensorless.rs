@@ -100,3 +100,25 @@ fn speckle_sweeps_are_reconstructed_from_decorrelation() {
     assert!(turn > 2.5 && turn < 3.5, "out {turn}");
     assert!(back < -1.0 && back > -2.0, "back {back}");
 }
+
+#[test]
+fn tracking_a_frame_allocates_nothing_after_the_first() {
+    let mut scanner = Scanner::new(4);
+    let steps: Vec<(f64, EnvelopeFrame)> = (0..=10)
+        .map(|k| (k as f64 * 0.1, scanner.frame(k as f64 * 0.1, k)))
+        .collect();
+    let curves = calibrate(&steps, &grid(), 4.0, 0.1, 1.0).unwrap();
+    let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2, 3, 4]);
+    let frames: Vec<EnvelopeFrame> = (0..8)
+        .map(|k| scanner.frame(20.0 + k as f64 * 0.15, 50 + k))
+        .collect();
+    tracker.push(&frames[0]);
+    for f in &frames[1..7] {
+        let info = allocation_counter::measure(|| {
+            tracker.push(f);
+        });
+        assert_eq!(info.count_total, 0, "a push allocated");
+    }
+    assert_eq!(tracker.references().len(), 4);
+    assert!(tracker.references()[0].patches.len() >= 20);
+}

@@ -13,6 +13,10 @@
 //! comes from the pattern of distances: with a = |f − (f−1)|, a' = |(f−1) − (f−2)| and
 //! a₂ = |f − (f−2)|, continuing motion gives a₂ ≈ a + a', a reversal a₂ ≈ |a − a'|.
 //! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
+//!
+//! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`]
+//! allocates nothing — frames live in a ring of preallocated slots with their summed-area
+//! tables, and the last frame's diagnostics in reused buffers (tested with a counting allocator).
 
 use super::curves::DecorrelationCurves;
 use crate::signal::EnvelopeFrame;
@@ -74,8 +78,8 @@ pub struct ReferenceFit {
     pub patches: Vec<PatchEstimate>,
 }
 
-/// What the tracker reports for each frame.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+/// What the tracker reports for each frame (diagnostics: [`SensorlessTracker::references`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct TrackedFrame {
     pub index: usize,
     /// Accumulated elevational offset (mm), tilt and yaw (rad), in-plane x, y (mm) and roll.
@@ -87,41 +91,85 @@ pub struct TrackedFrame {
     pub roll: f64,
     /// +1 or −1: the direction of elevational motion believed.
     pub direction: f64,
-    pub references: Vec<ReferenceFit>,
 }
+
+/// A frame kept for use as a reference.
+struct Slot {
+    index: usize,
+    intensity: Vec<f32>,
+    sums: PrefixSums,
+    state: TrackedFrame,
+}
+
+/// Largest alignment search (the correlation grid is a fixed array).
+const MAX_SEARCH_VECTORS: usize = 3;
+const MAX_SEARCH_SAMPLES: usize = 4;
+const SEARCH_CELLS: usize = (2 * MAX_SEARCH_VECTORS + 1) * (2 * MAX_SEARCH_SAMPLES + 1);
 
 /// The tracker. See the module documentation.
 pub struct SensorlessTracker {
     curves: DecorrelationCurves,
     grid: PatchGrid,
     references: Vec<usize>,
-    history: Vec<(Vec<f32>, TrackedFrame)>,
+    /// Ring of the last `max reference + 1` frames.
+    slots: Vec<Slot>,
+    frames: usize,
     vectors: usize,
     samples: usize,
     pitch_mm: f64,
     spacing_mm: f64,
     last_step: Option<f64>,
     direction: f64,
+    /// The last frame's fits, one per reference (buffers reused); the first `used` are valid.
+    fits: Vec<ReferenceFit>,
+    used: usize,
+    matches: Vec<PatchMatch>,
+    scratch: (Vec<f64>, Vec<f64>),
 }
 
 impl SensorlessTracker {
+    /// `references`: how many frames back each reference is (e.g. 1, 2, 3, 4). The alignment
+    /// search is capped at ±3 vectors and ±4 samples.
     pub fn new(
         curves: DecorrelationCurves,
-        grid: PatchGrid,
+        mut grid: PatchGrid,
         references: Vec<usize>,
     ) -> SensorlessTracker {
+        grid.search_vectors = grid.search_vectors.min(MAX_SEARCH_VECTORS);
+        grid.search_samples = grid.search_samples.min(MAX_SEARCH_SAMPLES);
+        let fits = references
+            .iter()
+            .map(|&back| ReferenceFit {
+                back,
+                offset_mm: 0.0,
+                offset_sigma_mm: 0.0,
+                yaw: 0.0,
+                tilt: 0.0,
+                patches: Vec::new(),
+            })
+            .collect();
         SensorlessTracker {
             curves,
             grid,
             references,
-            history: Vec::new(),
+            slots: Vec::new(),
+            frames: 0,
             vectors: 0,
             samples: 0,
             pitch_mm: 0.3,
             spacing_mm: 0.1,
             last_step: None,
             direction: 1.0,
+            fits,
+            used: 0,
+            matches: Vec::new(),
+            scratch: (Vec::new(), Vec::new()),
         }
+    }
+
+    /// The fits of the last frame pushed, one per reference that was available.
+    pub fn references(&self) -> &[ReferenceFit] {
+        &self.fits[..self.used]
     }
 
     /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
@@ -139,46 +187,70 @@ impl SensorlessTracker {
     /// Pushes a frame; returns its tracked state.
     pub fn push(&mut self, frame: &EnvelopeFrame) -> TrackedFrame {
         let g = frame.geometry;
-        self.vectors = g.vectors as usize;
-        self.samples = g.samples as usize;
+        let (nv, ns) = (g.vectors as usize, g.samples as usize);
+        let depth = self.references.iter().copied().max().unwrap_or(1) + 1;
+        if (nv, ns) != (self.vectors, self.samples) || self.slots.len() != depth {
+            // The first frame, or a new geometry: size everything (the only allocations).
+            self.vectors = nv;
+            self.samples = ns;
+            self.slots = (0..depth)
+                .map(|_| Slot {
+                    index: usize::MAX,
+                    intensity: vec![0.0; nv * ns],
+                    sums: PrefixSums::zeroed(nv, ns),
+                    state: TrackedFrame::default(),
+                })
+                .collect();
+            let patches = patch_count(&self.grid, nv, ns, g.axial_spacing_mm);
+            self.matches = Vec::with_capacity(patches);
+            for f in &mut self.fits {
+                f.patches = Vec::with_capacity(patches);
+            }
+            self.scratch = (Vec::with_capacity(patches), Vec::with_capacity(patches));
+        }
         self.pitch_mm = g.vector_pitch_mm;
         self.spacing_mm = g.axial_spacing_mm;
-        let intensity: Vec<f32> = frame.data.iter().map(|e| e * e).collect();
-        let index = self.history.len();
-        let mut fits = Vec::new();
-        for &k in &self.references {
-            if k <= index {
-                if let Some(fit) = self.fit(&intensity, &self.history[index - k].0, k) {
-                    fits.push(fit);
-                }
+        let index = self.frames;
+        let slot = index % depth;
+        {
+            let s = &mut self.slots[slot];
+            for (i, e) in s.intensity.iter_mut().zip(&frame.data) {
+                *i = e * e;
+            }
+            s.sums.fill(&s.intensity, nv, ns);
+            s.index = index;
+        }
+        self.used = 0;
+        for r in 0..self.references.len() {
+            let k = self.references[r];
+            if k <= index
+                && self.slots[(index - k) % depth].index == index - k
+                && self.fit(slot, (index - k) % depth, r)
+            {
+                self.fits.swap(self.used, r);
+                self.used += 1;
             }
         }
-        let tracked = self.combine(index, fits);
-        self.history.push((intensity, tracked.clone()));
-        // Only the deepest reference is needed from here on.
-        let keep = self.references.iter().copied().max().unwrap_or(1);
-        if self.history.len() > keep {
-            let old = self.history.len() - keep - 1;
-            self.history[old].0 = Vec::new();
-        }
+        let tracked = self.combine(index);
+        self.slots[slot].state = tracked;
+        self.frames += 1;
         tracked
     }
 
-    fn combine(&mut self, index: usize, fits: Vec<ReferenceFit>) -> TrackedFrame {
+    fn state_of(&self, index: usize) -> TrackedFrame {
+        self.slots[index % self.slots.len()].state
+    }
+
+    fn combine(&mut self, index: usize) -> TrackedFrame {
         let mut t = TrackedFrame {
             index,
-            elevation_mm: 0.0,
-            tilt: 0.0,
-            yaw: 0.0,
-            lateral_mm: 0.0,
-            axial_mm: 0.0,
-            roll: 0.0,
             direction: self.direction,
-            references: vec![],
+            ..TrackedFrame::default()
         };
         if index == 0 {
             return t;
         }
+        let fits = &self.fits[..self.used];
         // Direction from the pattern of distances (see the module documentation).
         let a1 = fits.iter().find(|f| f.back == 1).map(|f| f.offset_mm);
         let a2 = fits.iter().find(|f| f.back == 2).map(|f| f.offset_mm);
@@ -191,11 +263,11 @@ impl SensorlessTracker {
         }
         self.last_step = a1;
         let s = self.direction;
-        let prev = &self.history[index - 1].1;
+        let prev = self.state_of(index - 1);
         // Variance-weighted combination of z, tilt and yaw from every reference.
         let (mut wz, mut z, mut tilt, mut yaw) = (0.0, 0.0, 0.0, 0.0);
-        for f in &fits {
-            let base = &self.history[index - f.back].1;
+        for f in fits {
+            let base = self.state_of(index - f.back);
             let w = 1.0 / f.offset_sigma_mm.powi(2).max(1e-9);
             wz += w;
             z += w * (base.elevation_mm + s * f.offset_mm);
@@ -203,59 +275,61 @@ impl SensorlessTracker {
             yaw += w * (base.yaw + s * f.yaw);
         }
         if wz > 0.0 {
-            t.elevation_mm = z / wz;
-            t.tilt = tilt / wz;
-            t.yaw = yaw / wz;
+            (t.elevation_mm, t.tilt, t.yaw) = (z / wz, tilt / wz, yaw / wz);
         } else {
-            t.elevation_mm = prev.elevation_mm;
-            t.tilt = prev.tilt;
-            t.yaw = prev.yaw;
+            (t.elevation_mm, t.tilt, t.yaw) = (prev.elevation_mm, prev.tilt, prev.yaw);
         }
         // In-plane motion against the previous frame: median displacement, roll by least squares.
-        if let Some(f1) = fits.iter().find(|f| f.back == 1) {
-            let mut dx: Vec<f64> = f1.patches.iter().map(|p| p.dx_mm).collect();
-            let mut dy: Vec<f64> = f1.patches.iter().map(|p| p.dy_mm).collect();
+        (t.lateral_mm, t.axial_mm, t.roll) = (prev.lateral_mm, prev.axial_mm, prev.roll);
+        if let Some(f1) = self.fits[..self.used].iter().find(|f| f.back == 1) {
+            let (dx, dy) = &mut self.scratch;
+            dx.clear();
+            dy.clear();
+            dx.extend(f1.patches.iter().map(|p| p.dx_mm));
+            dy.extend(f1.patches.iter().map(|p| p.dy_mm));
             let median = |v: &mut Vec<f64>| {
-                v.sort_by(f64::total_cmp);
-                if v.is_empty() {
-                    0.0
-                } else {
-                    v[v.len() / 2]
-                }
+                v.sort_unstable_by(f64::total_cmp);
+                v.get(v.len() / 2).copied().unwrap_or(0.0)
             };
-            let (mx, my) = (median(&mut dx), median(&mut dy));
+            let (mx, my) = (median(dx), median(dy));
             let (num, den) = f1.patches.iter().fold((0.0, 0.0), |(n, d), p| {
                 (
                     n + p.x_mm * (p.dy_mm - my) - p.y_mm * (p.dx_mm - mx),
                     d + p.x_mm * p.x_mm + p.y_mm * p.y_mm,
                 )
             });
-            t.lateral_mm = prev.lateral_mm - mx;
-            t.axial_mm = prev.axial_mm - my;
-            t.roll = prev.roll - if den > 0.0 { num / den } else { 0.0 };
-        } else {
-            t.lateral_mm = prev.lateral_mm;
-            t.axial_mm = prev.axial_mm;
-            t.roll = prev.roll;
+            t.lateral_mm -= mx;
+            t.axial_mm -= my;
+            t.roll -= if den > 0.0 { num / den } else { 0.0 };
         }
         t.direction = s;
-        t.references = fits;
         t
     }
 
-    /// The plane fit of frame `cur` against reference `reference` (`back` frames ago).
-    fn fit(&self, cur: &[f32], reference: &[f32], back: usize) -> Option<ReferenceFit> {
-        let g = &self.grid;
+    /// The plane fit of slot `cur` against slot `reference` into `fits[r]`; false when the
+    /// patches do not determine a plane.
+    fn fit(&mut self, cur: usize, reference: usize, r: usize) -> bool {
         let (nv, ns) = (self.vectors, self.samples);
         let (cx, cy) = (
             (nv - 1) as f64 * self.pitch_mm / 2.0,
             (ns - 1) as f64 * self.spacing_mm / 2.0,
         );
-        let mut patches = Vec::new();
-        for m in match_patches(g, cur, reference, nv, ns, self.spacing_mm) {
+        let (c, rf) = (&self.slots[cur], &self.slots[reference]);
+        match_patches_into(
+            &self.grid,
+            (&c.intensity, &c.sums),
+            (&rf.intensity, &rf.sums),
+            nv,
+            ns,
+            self.spacing_mm,
+            &mut self.matches,
+        );
+        let g = &self.grid;
+        let fit = &mut self.fits[r];
+        fit.patches.clear();
+        for m in &self.matches {
             let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
-            let y = m.depth_mm;
-            let (d, slope) = self.curves.distance(m.correlation, y);
+            let (d, slope) = self.curves.distance(m.correlation, m.depth_mm);
             // σ_ρ for a patch of ~20 independent speckle cells.
             let sigma_rho = (1.0 - m.correlation * m.correlation).max(0.01) / 20f64.sqrt();
             let sigma = if slope < -1e-6 {
@@ -263,9 +337,9 @@ impl SensorlessTracker {
             } else {
                 10.0
             };
-            patches.push(PatchEstimate {
+            fit.patches.push(PatchEstimate {
                 x_mm: x - cx,
-                y_mm: y - cy,
+                y_mm: m.depth_mm - cy,
                 correlation: m.correlation,
                 distance_mm: d,
                 sigma_mm: sigma.min(10.0),
@@ -276,22 +350,21 @@ impl SensorlessTracker {
         // Weighted least squares d = a + b x + c y.
         let mut ata = Matrix3::zeros();
         let mut atb = Vector3::zeros();
-        for p in &patches {
+        for p in &fit.patches {
             let w = 1.0 / (p.sigma_mm * p.sigma_mm);
             let row = Vector3::new(1.0, p.x_mm, p.y_mm);
             ata += row * row.transpose() * w;
             atb += row * (p.distance_mm * w);
         }
-        let inv = ata.try_inverse()?;
+        let Some(inv) = ata.try_inverse() else {
+            return false;
+        };
         let sol = inv * atb;
-        Some(ReferenceFit {
-            back,
-            offset_mm: sol[0],
-            offset_sigma_mm: inv[(0, 0)].max(0.0).sqrt(),
-            yaw: -sol[1].atan(),
-            tilt: sol[2].atan(),
-            patches,
-        })
+        fit.offset_mm = sol[0];
+        fit.offset_sigma_mm = inv[(0, 0)].max(0.0).sqrt();
+        fit.yaw = -sol[1].atan();
+        fit.tilt = sol[2].atan();
+        true
     }
 }
 
@@ -310,7 +383,8 @@ pub struct PatchMatch {
 }
 
 /// Every patch of the grid of intensity frame `cur` matched against `reference` (both
-/// `vectors × samples`, axial spacing `spacing_mm`).
+/// `vectors × samples`, axial spacing `spacing_mm`). Allocates; the tracker uses
+/// `match_patches_into` with its own buffers.
 pub fn match_patches(
     g: &PatchGrid,
     cur: &[f32],
@@ -319,20 +393,66 @@ pub fn match_patches(
     samples: usize,
     spacing_mm: f64,
 ) -> Vec<PatchMatch> {
+    let mut g = g.clone();
+    g.search_vectors = g.search_vectors.min(MAX_SEARCH_VECTORS);
+    g.search_samples = g.search_samples.min(MAX_SEARCH_SAMPLES);
+    let (mut a, mut b) = (
+        PrefixSums::zeroed(vectors, samples),
+        PrefixSums::zeroed(vectors, samples),
+    );
+    a.fill(cur, vectors, samples);
+    b.fill(reference, vectors, samples);
+    let mut out = Vec::new();
+    match_patches_into(
+        &g,
+        (cur, &a),
+        (reference, &b),
+        vectors,
+        samples,
+        spacing_mm,
+        &mut out,
+    );
+    out
+}
+
+/// The patches of the grid (how many `match_patches_into` can produce).
+fn patch_count(g: &PatchGrid, vectors: usize, samples: usize, spacing_mm: f64) -> usize {
+    let (first_s, last_s) = depth_range(g, samples, spacing_mm);
+    let rows = if last_s >= first_s {
+        (last_s - first_s) / g.step_samples + 1
+    } else {
+        0
+    };
+    let cols = vectors.saturating_sub(g.patch_vectors + 2 * g.search_vectors) / g.step_vectors + 1;
+    rows * cols
+}
+
+fn depth_range(g: &PatchGrid, samples: usize, spacing_mm: f64) -> (usize, usize) {
     let first_s = ((g.min_depth_mm / spacing_mm) as usize).max(g.search_samples);
     let last_s = ((g.max_depth_mm / spacing_mm) as usize)
         .min(samples.saturating_sub(g.patch_samples + g.search_samples + 1));
-    let mut out = Vec::new();
-    let (cur_sums, ref_sums) = (
-        PrefixSums::new(cur, vectors, samples),
-        PrefixSums::new(reference, vectors, samples),
-    );
+    (first_s, last_s)
+}
+
+/// `match_patches` into `out` (cleared first), with the frames' summed-area tables.
+#[allow(clippy::too_many_arguments)]
+fn match_patches_into(
+    g: &PatchGrid,
+    (cur, cur_sums): (&[f32], &PrefixSums),
+    (reference, ref_sums): (&[f32], &PrefixSums),
+    vectors: usize,
+    samples: usize,
+    spacing_mm: f64,
+    out: &mut Vec<PatchMatch>,
+) {
+    let (first_s, last_s) = depth_range(g, samples, spacing_mm);
+    out.clear();
     let mut v0 = g.search_vectors;
     while v0 + g.patch_vectors + g.search_vectors <= vectors {
         let mut s0 = first_s;
         while s0 <= last_s {
             if let Some((correlation, dv, ds)) =
-                patch(g, samples, cur, reference, (&cur_sums, &ref_sums), v0, s0)
+                patch(g, samples, cur, reference, (cur_sums, ref_sums), v0, s0)
             {
                 let depth_mm = (s0 as f64 + (g.patch_samples - 1) as f64 / 2.0) * spacing_mm;
                 out.push(PatchMatch {
@@ -348,7 +468,6 @@ pub fn match_patches(
         }
         v0 += g.step_vectors;
     }
-    out
 }
 
 /// Sums and sums of squares over every rectangle of a frame in O(1) (summed-area tables), so
@@ -360,9 +479,19 @@ struct PrefixSums {
 }
 
 impl PrefixSums {
-    fn new(data: &[f32], vectors: usize, samples: usize) -> PrefixSums {
+    fn zeroed(vectors: usize, samples: usize) -> PrefixSums {
         let w = samples + 1;
-        let (mut sum, mut sq) = (vec![0.0; (vectors + 1) * w], vec![0.0; (vectors + 1) * w]);
+        PrefixSums {
+            samples,
+            sum: vec![0.0; (vectors + 1) * w],
+            sq: vec![0.0; (vectors + 1) * w],
+        }
+    }
+
+    /// The tables of `data` (`vectors × samples`, as sized by `zeroed`).
+    fn fill(&mut self, data: &[f32], vectors: usize, samples: usize) {
+        let w = samples + 1;
+        let (sum, sq) = (&mut self.sum, &mut self.sq);
         for v in 0..vectors {
             let (mut row, mut row_sq) = (0.0, 0.0);
             for s in 0..samples {
@@ -373,7 +502,6 @@ impl PrefixSums {
                 sq[(v + 1) * w + s + 1] = sq[v * w + s + 1] + row_sq;
             }
         }
-        PrefixSums { samples, sum, sq }
     }
 
     /// Mean and standard deviation of the `nv × ns` patch at (v, s).
@@ -406,7 +534,7 @@ fn patch(
     }
     let (sv, ss) = (g.search_vectors as isize, g.search_samples as isize);
     let width = (2 * ss + 1) as usize;
-    let mut grid = vec![f64::NEG_INFINITY; (2 * sv + 1) as usize * width];
+    let mut grid = [f64::NEG_INFINITY; SEARCH_CELLS];
     let mut best = (f64::NEG_INFINITY, 0isize, 0isize);
     for dv in -sv..=sv {
         for ds in -ss..=ss {
