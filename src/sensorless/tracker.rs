@@ -75,6 +75,9 @@ pub struct ReferenceFit {
     pub offset_sigma_mm: f64,
     pub yaw: f64,
     pub tilt: f64,
+    /// Standard deviations of the plane's slopes (≈ of yaw and tilt, rad).
+    pub yaw_sigma: f64,
+    pub tilt_sigma: f64,
     pub patches: Vec<PatchEstimate>,
 }
 
@@ -91,6 +94,10 @@ pub struct TrackedFrame {
     pub roll: f64,
     /// +1 or −1: the direction of elevational motion believed.
     pub direction: f64,
+    /// Accumulated variances of elevation (mm²), tilt and yaw (rad²).
+    pub elevation_var: f64,
+    pub tilt_var: f64,
+    pub yaw_var: f64,
 }
 
 /// A frame kept for use as a reference.
@@ -145,6 +152,8 @@ impl SensorlessTracker {
                 offset_sigma_mm: 0.0,
                 yaw: 0.0,
                 tilt: 0.0,
+                yaw_sigma: 0.0,
+                tilt_sigma: 0.0,
                 patches: Vec::new(),
             })
             .collect();
@@ -264,20 +273,38 @@ impl SensorlessTracker {
         self.last_step = a1;
         let s = self.direction;
         let prev = self.state_of(index - 1);
-        // Variance-weighted combination of z, tilt and yaw from every reference.
-        let (mut wz, mut z, mut tilt, mut yaw) = (0.0, 0.0, 0.0, 0.0);
-        for f in fits {
-            let base = self.state_of(index - f.back);
-            let w = 1.0 / f.offset_sigma_mm.powi(2).max(1e-9);
-            wz += w;
-            z += w * (base.elevation_mm + s * f.offset_mm);
-            tilt += w * (base.tilt + s * f.tilt);
-            yaw += w * (base.yaw + s * f.yaw);
-        }
-        if wz > 0.0 {
-            (t.elevation_mm, t.tilt, t.yaw) = (z / wz, tilt / wz, yaw / wz);
-        } else {
-            (t.elevation_mm, t.tilt, t.yaw) = (prev.elevation_mm, prev.tilt, prev.yaw);
+        // Each reference proposes base + step, with the base's accumulated variance plus the
+        // step's; inverse-variance fusion then favours long baselines for slowly changing
+        // quantities (tilt and yaw), where short ones add up their errors frame after frame.
+        let fuse = |pick: &dyn Fn(&TrackedFrame, &ReferenceFit) -> (f64, f64)| {
+            let (mut w_sum, mut v_sum) = (0.0, 0.0);
+            for f in fits {
+                let (value, var) = pick(&self.state_of(index - f.back), f);
+                let w = 1.0 / var.max(1e-12);
+                w_sum += w;
+                v_sum += w * value;
+            }
+            (w_sum > 0.0).then(|| (v_sum / w_sum, 1.0 / w_sum))
+        };
+        let z = fuse(&|b, f| {
+            (
+                b.elevation_mm + s * f.offset_mm,
+                b.elevation_var + f.offset_sigma_mm.powi(2),
+            )
+        });
+        let tilt = fuse(&|b, f| (b.tilt + s * f.tilt, b.tilt_var + f.tilt_sigma.powi(2)));
+        let yaw = fuse(&|b, f| (b.yaw + s * f.yaw, b.yaw_var + f.yaw_sigma.powi(2)));
+        match (z, tilt, yaw) {
+            (Some(z), Some(tilt), Some(yaw)) => {
+                (t.elevation_mm, t.elevation_var) = z;
+                (t.tilt, t.tilt_var) = tilt;
+                (t.yaw, t.yaw_var) = yaw;
+            }
+            _ => {
+                (t.elevation_mm, t.tilt, t.yaw) = (prev.elevation_mm, prev.tilt, prev.yaw);
+                (t.elevation_var, t.tilt_var, t.yaw_var) =
+                    (prev.elevation_var, prev.tilt_var, prev.yaw_var);
+            }
         }
         // In-plane motion against the previous frame: median displacement, roll by least squares.
         (t.lateral_mm, t.axial_mm, t.roll) = (prev.lateral_mm, prev.axial_mm, prev.roll);
@@ -326,6 +353,7 @@ impl SensorlessTracker {
         );
         let g = &self.grid;
         let fit = &mut self.fits[r];
+        fit.back = self.references[r];
         fit.patches.clear();
         for m in &self.matches {
             let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
@@ -362,6 +390,8 @@ impl SensorlessTracker {
         let sol = inv * atb;
         fit.offset_mm = sol[0];
         fit.offset_sigma_mm = inv[(0, 0)].max(0.0).sqrt();
+        fit.yaw_sigma = inv[(1, 1)].max(0.0).sqrt();
+        fit.tilt_sigma = inv[(2, 2)].max(0.0).sqrt();
         fit.yaw = -sol[1].atan();
         fit.tilt = sol[2].atan();
         true
