@@ -91,6 +91,9 @@ enum EvaluateCommand {
         /// Write the plot of elevational offset and tilt against frame number (SVG).
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// Compensate the decorrelation caused by rotation (tilt) between frames.
+        #[arg(long)]
+        rotation_compensation: bool,
     },
 }
 
@@ -317,7 +320,14 @@ fn main() {
             curves,
             json,
             plot,
-        }) => evaluate_sensorless(&session, &curves, json, plot.as_deref()),
+            rotation_compensation,
+        }) => evaluate_sensorless(
+            &session,
+            &curves,
+            json,
+            plot.as_deref(),
+            rotation_compensation,
+        ),
     };
     if let Err(e) = result {
         eprintln!("freehand: {e}");
@@ -976,6 +986,7 @@ fn evaluate_sensorless(
     curves: &Path,
     json: bool,
     plot: Option<&Path>,
+    rotation_compensation: bool,
 ) -> CliResult {
     use freehand::sensorless::evaluate;
     let curves = freehand::sensorless::DecorrelationCurves::load(curves)?;
@@ -984,6 +995,7 @@ fn evaluate_sensorless(
         &frames,
         &curves,
         &freehand::sensorless::PatchGrid::default(),
+        rotation_compensation,
     );
     if let Some(path) = plot {
         std::fs::write(path, evaluate::plot_svg(&e))

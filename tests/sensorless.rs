@@ -122,3 +122,57 @@ fn tracking_a_frame_allocates_nothing_after_the_first() {
     assert_eq!(tracker.references().len(), 4);
     assert!(tracker.references()[0].patches.len() >= 20);
 }
+
+#[test]
+fn rotation_compensation_recovers_a_deliberate_tilt() {
+    use freehand::sim::trajectory::rotation;
+    use nalgebra::Vector3;
+    let mut scanner = Scanner::new(31);
+    let steps: Vec<(f64, EnvelopeFrame)> = (0..=30)
+        .map(|k| {
+            (
+                100.0 + k as f64 * 0.05,
+                scanner.frame(100.0 + k as f64 * 0.05, k),
+            )
+        })
+        .collect();
+    let curves = calibrate(&steps, &grid(), 4.0, 0.05, 1.5).unwrap();
+    // 30 frames, 0.15 mm and 0.1° of tilt apart, rotating about the frame centre.
+    let g = scanner.renderer.geometry();
+    let c = Vector3::new(
+        (g.vectors - 1) as f64 * 0.3 / 2.0,
+        (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
+        0.0,
+    );
+    let frames: Vec<EnvelopeFrame> = (0..=30)
+        .map(|k| {
+            let tilt = (k as f64 * 0.1).to_radians();
+            let pose = Isometry3::translation(0.0, 0.0, 60.0 + k as f64 * 0.15)
+                * Isometry3::from_parts(Translation3::from(c), rotation(tilt, 0.0, 0.0))
+                * Isometry3::translation(-c.x, -c.y, 0.0);
+            scanner.renderer.render(&pose, 700 + k, &mut scanner.rf);
+            let mut e = scanner.detector.new_frame();
+            scanner.detector.process(&scanner.rf, &mut e);
+            e
+        })
+        .collect();
+    let track = |compensate: bool| {
+        let mut t = SensorlessTracker::new(curves.clone(), grid(), vec![1, 2, 3, 4]);
+        if compensate {
+            t = t.with_rotation_compensation(0.2053);
+        }
+        frames
+            .iter()
+            .map(|f| t.push(f))
+            .last()
+            .unwrap()
+            .tilt
+            .to_degrees()
+    };
+    let (plain, compensated) = (track(false), track(true));
+    eprintln!("3° of tilt: plain {plain:.2}°, compensated {compensated:.2}°");
+    // Without compensation the tilt is underestimated (rotational decorrelation reads as distance
+    // on the shallow side); with it, it comes within 0.6°.
+    assert!(plain < 2.4, "{plain}");
+    assert!((compensated - 3.0).abs() < 0.6, "{compensated}");
+}

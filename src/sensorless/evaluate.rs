@@ -132,13 +132,18 @@ pub struct Evaluation {
     pub tilt_deg: Vec<f64>,
 }
 
-/// Tracks the session's frames and compares with the truth.
+/// Tracks the session's frames and compares with the truth. With `rotation_compensation`, the
+/// tracker divides out the rotational decorrelation (wavelength of the session's probe).
 pub fn evaluate(
     session: &SessionFrames,
     curves: &DecorrelationCurves,
     grid: &PatchGrid,
+    rotation_compensation: bool,
 ) -> Evaluation {
     let mut tracker = SensorlessTracker::new(curves.clone(), grid.clone(), vec![1, 2, 3, 4]);
+    if rotation_compensation {
+        tracker = tracker.with_rotation_compensation(session.scenario.probe.wavelength_mm());
+    }
     let (mut elevation, mut tilt) = (Vec::new(), Vec::new());
     for e in &session.envelopes {
         let t = tracker.push(e);

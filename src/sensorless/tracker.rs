@@ -110,6 +110,10 @@ struct Slot {
 
 /// Largest alignment search (the correlation grid is a fixed array).
 const MAX_SEARCH_VECTORS: usize = 3;
+/// Rotational-decorrelation compensation: largest relative tilt compensated (rad) and the
+/// smallest correlation factor divided out.
+const MAX_COMPENSATED_TILT: f64 = 0.75 * std::f64::consts::PI / 180.0;
+const MIN_ROTATION_LOSS: f64 = 0.5;
 const MAX_SEARCH_SAMPLES: usize = 4;
 const SEARCH_CELLS: usize = (2 * MAX_SEARCH_VECTORS + 1) * (2 * MAX_SEARCH_SAMPLES + 1);
 
@@ -132,9 +136,18 @@ pub struct SensorlessTracker {
     used: usize,
     matches: Vec<PatchMatch>,
     scratch: (Vec<f64>, Vec<f64>),
+    /// Wavelength for the rotational-decorrelation compensation (off when `None`).
+    rotation_wavelength_mm: Option<f64>,
 }
 
 impl SensorlessTracker {
+    /// Turns on the compensation of rotational decorrelation (see `fit`) for a probe of
+    /// wavelength `lambda_mm` (0.205 mm at 7.5 MHz).
+    pub fn with_rotation_compensation(mut self, lambda_mm: f64) -> SensorlessTracker {
+        self.rotation_wavelength_mm = Some(lambda_mm);
+        self
+    }
+
     /// `references`: how many frames back each reference is (e.g. 1, 2, 3, 4). The alignment
     /// search is capped at ±3 vectors and ±4 samples.
     pub fn new(
@@ -173,6 +186,7 @@ impl SensorlessTracker {
             used: 0,
             matches: Vec::new(),
             scratch: (Vec::new(), Vec::new()),
+            rotation_wavelength_mm: None,
         }
     }
 
@@ -354,40 +368,72 @@ impl SensorlessTracker {
         let g = &self.grid;
         let fit = &mut self.fits[r];
         fit.back = self.references[r];
-        fit.patches.clear();
-        for m in &self.matches {
-            let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
-            let (d, slope) = self.curves.distance(m.correlation, m.depth_mm);
-            // σ_ρ for a patch of ~20 independent speckle cells.
-            let sigma_rho = (1.0 - m.correlation * m.correlation).max(0.01) / 20f64.sqrt();
-            let sigma = if slope < -1e-6 {
-                sigma_rho / -slope
-            } else {
-                10.0
+        // Rotational decorrelation: a relative tilt Δθ turns the beam, so scatterers across the
+        // elevational beam (σ_el) shift axially by z·sinΔθ and the intensity correlation falls by
+        // exp(−(4π sinΔθ / λ)² σ_el² / 2) beyond what the separation explains. With compensation
+        // on, the measured correlations are divided by it, from the tilt of the previous pass.
+        let passes = if self.rotation_wavelength_mm.is_some() {
+            3
+        } else {
+            1
+        };
+        let mut tilt = 0.0f64;
+        let mut solution = None;
+        for _ in 0..passes {
+            fit.patches.clear();
+            for m in &self.matches {
+                let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
+                let mut rho = m.correlation;
+                if let Some(lambda) = self.rotation_wavelength_mm {
+                    // σ_el at this depth: where the calibrated curve falls to e^(−1/2).
+                    let (sigma_el, _) = self.curves.distance((-0.5f64).exp(), m.depth_mm);
+                    // Bounded: a spurious tilt from structure must not wipe out the distances.
+                    let q = 4.0
+                        * std::f64::consts::PI
+                        * tilt
+                            .clamp(-MAX_COMPENSATED_TILT, MAX_COMPENSATED_TILT)
+                            .sin()
+                        / lambda;
+                    let loss = (-(q * sigma_el).powi(2) / 2.0).exp().max(MIN_ROTATION_LOSS);
+                    rho = (rho / loss).min(0.999);
+                }
+                let (d, slope) = self.curves.distance(rho, m.depth_mm);
+                // σ_ρ for a patch of ~20 independent speckle cells.
+                let sigma_rho = (1.0 - rho * rho).max(0.01) / 20f64.sqrt();
+                let sigma = if slope < -1e-6 {
+                    sigma_rho / -slope
+                } else {
+                    10.0
+                };
+                fit.patches.push(PatchEstimate {
+                    x_mm: x - cx,
+                    y_mm: m.depth_mm - cy,
+                    correlation: rho,
+                    distance_mm: d,
+                    sigma_mm: sigma.min(10.0),
+                    dx_mm: m.dv * self.pitch_mm,
+                    dy_mm: m.ds * self.spacing_mm,
+                });
+            }
+            // Weighted least squares d = a + b x + c y.
+            let mut ata = Matrix3::zeros();
+            let mut atb = Vector3::zeros();
+            for p in &fit.patches {
+                let w = 1.0 / (p.sigma_mm * p.sigma_mm);
+                let row = Vector3::new(1.0, p.x_mm, p.y_mm);
+                ata += row * row.transpose() * w;
+                atb += row * (p.distance_mm * w);
+            }
+            let Some(inv) = ata.try_inverse() else {
+                return false;
             };
-            fit.patches.push(PatchEstimate {
-                x_mm: x - cx,
-                y_mm: m.depth_mm - cy,
-                correlation: m.correlation,
-                distance_mm: d,
-                sigma_mm: sigma.min(10.0),
-                dx_mm: m.dv * self.pitch_mm,
-                dy_mm: m.ds * self.spacing_mm,
-            });
+            let sol = inv * atb;
+            tilt = sol[2].atan();
+            solution = Some((inv, sol));
         }
-        // Weighted least squares d = a + b x + c y.
-        let mut ata = Matrix3::zeros();
-        let mut atb = Vector3::zeros();
-        for p in &fit.patches {
-            let w = 1.0 / (p.sigma_mm * p.sigma_mm);
-            let row = Vector3::new(1.0, p.x_mm, p.y_mm);
-            ata += row * row.transpose() * w;
-            atb += row * (p.distance_mm * w);
-        }
-        let Some(inv) = ata.try_inverse() else {
+        let Some((inv, sol)) = solution else {
             return false;
         };
-        let sol = inv * atb;
         fit.offset_mm = sol[0];
         fit.offset_sigma_mm = inv[(0, 0)].max(0.0).sqrt();
         fit.yaw_sigma = inv[(1, 1)].max(0.0).sqrt();
