@@ -613,23 +613,10 @@ fn emulate(a: EmulateArgs) -> CliResult {
     options.fault_seed = a.seed;
     options.usb_latency = secs(a.usb_latency_ms / 1000.0);
     if let Some(dir) = &a.source {
-        let meta_path = dir.join("session.json");
-        let text = std::fs::read_to_string(&meta_path)
-            .map_err(|e| format!("{}: {e}", meta_path.display()))?;
-        let meta: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| format!("{}: {e}", meta_path.display()))?;
-        let scenario: freehand::sim::Scenario = serde_json::from_value(meta["scenario"].clone())
-            .map_err(|e| format!("{}: key `scenario`: {e}", meta_path.display()))?;
+        let scenario = freehand::sim::Scenario::of_session(dir)?;
         let sensor = scenario.sensor.clone();
         options.spec.clock_drift_ppm = sensor.clock_drift_ppm;
-        options.spec.errors = SensorErrors {
-            noise_deg: sensor.noise_deg,
-            heading_walk_deg_per_sqrt_s: sensor.heading_walk_deg_per_sqrt_s,
-            magnetic_peak_deg: sensor.magnetic_peak_deg,
-            magnetic_at_s: sensor.magnetic_at_s,
-            seed: scenario.seed,
-            ..SensorErrors::default()
-        };
+        options.spec.errors = sensor.errors(scenario.seed);
         let latency = sensor.latency_ms * 1e-3;
         options.script = Box::new(move |t: f64| scenario.true_q_gs(t - latency));
     }

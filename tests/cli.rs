@@ -87,6 +87,20 @@ fn bad_configuration_is_refused_naming_file_and_key() {
     );
 }
 
+/// Attaches to the ring at `path` once its producer has created it (10 s at most).
+fn wait_for_ring(path: &Path) -> freehand::digitiser::RingReader {
+    let start = std::time::Instant::now();
+    loop {
+        match freehand::digitiser::RingReader::open(path) {
+            Ok(r) => return r,
+            Err(_) if start.elapsed() < std::time::Duration::from_secs(10) => {
+                std::thread::sleep(std::time::Duration::from_millis(2))
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+}
+
 /// A `freehand sensor emulate` process; killed on drop.
 struct Emulator(std::process::Child);
 
@@ -196,7 +210,7 @@ fn emulate_then_probe_stream_record_and_replay() {
 #[test]
 fn digitiser_emulate_record_and_replay() {
     use freehand::capture::rf::{RfReader, RfRecord};
-    use freehand::digitiser::{ReadEvent, RfFrame, RingReader};
+    use freehand::digitiser::{ReadEvent, RfFrame};
     use std::time::{Duration, Instant};
 
     let dir = tempfile::tempdir().unwrap();
@@ -263,15 +277,7 @@ fn digitiser_emulate_record_and_replay() {
         .spawn()
         .unwrap();
     let start = Instant::now();
-    let mut rr = loop {
-        match RingReader::open(&ring2) {
-            Ok(r) => break r,
-            Err(_) if start.elapsed() < Duration::from_secs(10) => {
-                std::thread::sleep(Duration::from_millis(2))
-            }
-            Err(e) => panic!("{e}"),
-        }
-    };
+    let mut rr = wait_for_ring(&ring2);
     let mut got = RfFrame::new(g);
     let mut matched = 0;
     while start.elapsed() < Duration::from_secs(10) && matched < 50 {
@@ -291,7 +297,7 @@ fn digitiser_emulate_record_and_replay() {
 
 #[test]
 fn sim_run_then_both_emulators_play_the_session() {
-    use freehand::digitiser::{ReadEvent, RfFrame, RingReader};
+    use freehand::digitiser::{ReadEvent, RfFrame};
     use std::time::{Duration, Instant};
 
     let dir = tempfile::tempdir().unwrap();
@@ -344,15 +350,7 @@ fn sim_run_then_both_emulators_play_the_session() {
         .spawn()
         .unwrap();
     let start = Instant::now();
-    let mut reader = loop {
-        match RingReader::open(&ring) {
-            Ok(r) => break r,
-            Err(_) if start.elapsed() < Duration::from_secs(10) => {
-                std::thread::sleep(Duration::from_millis(2))
-            }
-            Err(e) => panic!("{e}"),
-        }
-    };
+    let mut reader = wait_for_ring(&ring);
     assert_eq!(
         (reader.geometry().vectors, reader.geometry().samples),
         (12, 800)

@@ -24,6 +24,8 @@ pub enum EvaluateError {
     Envelope(#[from] EnvelopeError),
     #[error("{file}: {reason}")]
     Session { file: PathBuf, reason: String },
+    #[error(transparent)]
+    Scenario(#[from] crate::sim::scenario::ScenarioError),
 }
 
 /// A session's frames with their true poses.
@@ -37,13 +39,7 @@ pub struct SessionFrames {
 /// Loads a session directory: envelopes of its RF frames and the true poses.
 pub fn load_session(dir: &Path) -> Result<SessionFrames, EvaluateError> {
     let bad = |file: PathBuf, reason: String| EvaluateError::Session { file, reason };
-    let meta_path = dir.join("session.json");
-    let text =
-        std::fs::read_to_string(&meta_path).map_err(|e| bad(meta_path.clone(), e.to_string()))?;
-    let meta: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| bad(meta_path.clone(), e.to_string()))?;
-    let scenario: Scenario = serde_json::from_value(meta["scenario"].clone())
-        .map_err(|e| bad(meta_path.clone(), format!("key `scenario`: {e}")))?;
+    let scenario = Scenario::of_session(dir)?;
     let truth_path = dir.join("truth/frames.csv");
     let text =
         std::fs::read_to_string(&truth_path).map_err(|e| bad(truth_path.clone(), e.to_string()))?;

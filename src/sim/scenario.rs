@@ -45,6 +45,18 @@ impl Default for SensorSpec {
 }
 
 impl SensorSpec {
+    /// The emulated device's error model for this sensor (noise drawn from `seed`).
+    pub fn errors(&self, seed: u64) -> freehand_xbus::emulator::SensorErrors {
+        freehand_xbus::emulator::SensorErrors {
+            noise_deg: self.noise_deg,
+            heading_walk_deg_per_sqrt_s: self.heading_walk_deg_per_sqrt_s,
+            magnetic_peak_deg: self.magnetic_peak_deg,
+            magnetic_at_s: self.magnetic_at_s,
+            magnetic_width_s: 1.0,
+            seed,
+        }
+    }
+
     pub fn r_sb(&self) -> UnitQuaternion<f64> {
         let [t, y, r] = self.calibration_deg.map(f64::to_radians);
         rotation(t, y, r)
@@ -181,6 +193,24 @@ impl Scenario {
             return Err(invalid("tracker.rate_hz".into(), "must be positive".into()));
         }
         Ok(scenario)
+    }
+
+    /// The scenario a session directory was made from (its `session.json`).
+    pub fn of_session(dir: &Path) -> Result<Scenario, ScenarioError> {
+        let file = dir.join("session.json");
+        let invalid = |key: &str, reason: String| ScenarioError::Invalid {
+            file: file.clone(),
+            key: key.into(),
+            reason,
+        };
+        let text = std::fs::read_to_string(&file).map_err(|source| ScenarioError::Read {
+            file: file.clone(),
+            source,
+        })?;
+        let meta: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| invalid("", e.to_string()))?;
+        serde_json::from_value(meta["scenario"].clone())
+            .map_err(|e| invalid("scenario", e.to_string()))
     }
 
     pub fn frames(&self) -> usize {

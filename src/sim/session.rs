@@ -14,9 +14,7 @@ use crate::capture::tracker::{TrackerRecorder, TrackerSample};
 use crate::capture::CaptureError;
 use freehand_clock::HostTime;
 use freehand_digitiser::RfFrame;
-use freehand_xbus::emulator::{
-    DeviceSpec, EmittedSample, SensorErrors, StoredSettings, VirtualMt9b,
-};
+use freehand_xbus::emulator::{DeviceSpec, EmittedSample, StoredSettings, VirtualMt9b};
 use freehand_xbus::message::{DataFormat, OrientationMode};
 use freehand_xbus::{LinkEvent, LinkObserver, Session, SessionConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -171,14 +169,7 @@ fn write_sensor(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
             ..StoredSettings::default()
         },
         clock_drift_ppm: spec.clock_drift_ppm,
-        errors: SensorErrors {
-            noise_deg: spec.noise_deg,
-            heading_walk_deg_per_sqrt_s: spec.heading_walk_deg_per_sqrt_s,
-            magnetic_peak_deg: spec.magnetic_peak_deg,
-            magnetic_at_s: spec.magnetic_at_s,
-            magnetic_width_s: 1.0,
-            seed: s.seed ^ 0x5EED_5E45,
-        },
+        errors: spec.errors(s.seed ^ 0x5EED_5E45),
         ..DeviceSpec::default()
     };
     let origin = HostTime::from_nanos(SESSION_T0_NS);
