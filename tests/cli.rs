@@ -9,6 +9,17 @@ fn freehand() -> Command {
     Command::new(env!("CARGO_BIN_EXE_freehand"))
 }
 
+/// Runs a `freehand` command to completion; fails the test (with its stderr) if it fails.
+fn run_ok(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 #[test]
 fn xbus_decode_prints_one_object_per_message_and_a_summary() {
     let dir = tempfile::tempdir().unwrap();
@@ -133,16 +144,7 @@ fn emulate_then_probe_stream_record_and_replay() {
     let link = dir.path().join("mt9b");
     let _emulator = emulate(&link);
 
-    let probe = freehand()
-        .args(["sensor", "probe", "--port"])
-        .arg(&link)
-        .output()
-        .unwrap();
-    assert!(
-        probe.status.success(),
-        "{}",
-        String::from_utf8_lossy(&probe.stderr)
-    );
+    let probe = run_ok(freehand().args(["sensor", "probe", "--port"]).arg(&link));
     let report: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
     assert_eq!(report["device"]["product_code"], "MT9-B");
     assert_eq!(report["configuration"]["period"], 1152);
@@ -165,17 +167,12 @@ fn emulate_then_probe_stream_record_and_replay() {
     assert!(samples[0]["acquired"].as_u64().unwrap() <= samples[0]["arrival"].as_u64().unwrap());
 
     let capture = dir.path().join("mt9b.cap");
-    let record = freehand()
-        .args(["sensor", "record", "--seconds", "1.5", "--port"])
-        .arg(&link)
-        .arg("--out")
-        .arg(&capture)
-        .output()
-        .unwrap();
-    assert!(
-        record.status.success(),
-        "{}",
-        String::from_utf8_lossy(&record.stderr)
+    run_ok(
+        freehand()
+            .args(["sensor", "record", "--seconds", "1.5", "--port"])
+            .arg(&link)
+            .arg("--out")
+            .arg(&capture),
     );
     let again = freehand()
         .args(["sensor", "record", "--seconds", "0.1", "--port"])
@@ -234,17 +231,12 @@ fn digitiser_emulate_record_and_replay() {
         .spawn()
         .unwrap();
     let capture = dir.path().join("rf.cap");
-    let record = freehand()
-        .args(["digitiser", "record", "--frames", "100", "--ring"])
-        .arg(&ring)
-        .arg("--out")
-        .arg(&capture)
-        .output()
-        .unwrap();
-    assert!(
-        record.status.success(),
-        "{}",
-        String::from_utf8_lossy(&record.stderr)
+    run_ok(
+        freehand()
+            .args(["digitiser", "record", "--frames", "100", "--ring"])
+            .arg(&ring)
+            .arg("--out")
+            .arg(&capture),
     );
     let _ = emulator.kill();
     let _ = emulator.wait();
@@ -309,17 +301,12 @@ fn sim_run_then_both_emulators_play_the_session() {
     )
     .unwrap();
     let session = dir.path().join("session");
-    let run = freehand()
-        .args(["sim", "run"])
-        .arg(&scenario)
-        .arg("--out")
-        .arg(&session)
-        .output()
-        .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
+    let run = run_ok(
+        freehand()
+            .args(["sim", "run"])
+            .arg(&scenario)
+            .arg("--out")
+            .arg(&session),
     );
     assert!(String::from_utf8_lossy(&run.stderr).contains("31 frames"));
     for f in [
@@ -425,32 +412,22 @@ fn sensorless_calibrate_and_evaluate_a_simulated_sweep() {
         "kind = \"sweep\"\nlegs_mm = [3.0, -1.5]\nspeed_mm_s = 4.5\n",
     );
     let curves = dir.path().join("curves.json");
-    let cal = freehand()
-        .args(["sensorless", "calibrate"])
-        .arg(&steps)
-        .arg("--out")
-        .arg(&curves)
-        .output()
-        .unwrap();
-    assert!(
-        cal.status.success(),
-        "{}",
-        String::from_utf8_lossy(&cal.stderr)
+    run_ok(
+        freehand()
+            .args(["sensorless", "calibrate"])
+            .arg(&steps)
+            .arg("--out")
+            .arg(&curves),
     );
     let plot = dir.path().join("plot.svg");
-    let eval = freehand()
-        .args(["evaluate", "sensorless", "--json"])
-        .arg(&sweep)
-        .arg("--curves")
-        .arg(&curves)
-        .arg("--plot")
-        .arg(&plot)
-        .output()
-        .unwrap();
-    assert!(
-        eval.status.success(),
-        "{}",
-        String::from_utf8_lossy(&eval.stderr)
+    let eval = run_ok(
+        freehand()
+            .args(["evaluate", "sensorless", "--json"])
+            .arg(&sweep)
+            .arg("--curves")
+            .arg(&curves)
+            .arg("--plot")
+            .arg(&plot),
     );
     let report: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
     let parts = report["parts"].as_array().unwrap();

@@ -30,6 +30,17 @@ impl Scanner {
         }
     }
 
+    /// Curves from 0.05 mm steps over 1.5 mm, far from where the sweeps run.
+    fn calibrated_curves(&mut self) -> freehand::sensorless::DecorrelationCurves {
+        let steps: Vec<(f64, EnvelopeFrame)> = (0..=30)
+            .map(|k| {
+                let z = 100.0 + k as f64 * 0.05;
+                (z, self.frame(z, k))
+            })
+            .collect();
+        calibrate(&steps, &grid(), 4.0, 0.05, 1.5).unwrap()
+    }
+
     fn frame(&mut self, z: f64, k: u64) -> EnvelopeFrame {
         let pose =
             Isometry3::from_parts(Translation3::new(0.0, 0.0, z), UnitQuaternion::identity());
@@ -66,16 +77,7 @@ fn tracked_positions(
 #[test]
 fn speckle_sweeps_are_reconstructed_from_decorrelation() {
     let mut scanner = Scanner::new(21);
-    // Calibration: 0.05 mm steps over 1.5 mm, far from where the sweeps run.
-    let steps: Vec<(f64, EnvelopeFrame)> = (0..=30)
-        .map(|k| {
-            (
-                100.0 + k as f64 * 0.05,
-                scanner.frame(100.0 + k as f64 * 0.05, k),
-            )
-        })
-        .collect();
-    let curves = calibrate(&steps, &grid(), 4.0, 0.05, 1.5).unwrap();
+    let curves = scanner.calibrated_curves();
     assert!(curves.bands.len() >= 5);
     // Near the focus the curve falls faster than deep down (narrower elevational beam).
     let (near_focus, _) = curves.distance(0.5, 20.0);
@@ -128,15 +130,7 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
     use freehand::sim::trajectory::rotation;
     use nalgebra::Vector3;
     let mut scanner = Scanner::new(31);
-    let steps: Vec<(f64, EnvelopeFrame)> = (0..=30)
-        .map(|k| {
-            (
-                100.0 + k as f64 * 0.05,
-                scanner.frame(100.0 + k as f64 * 0.05, k),
-            )
-        })
-        .collect();
-    let curves = calibrate(&steps, &grid(), 4.0, 0.05, 1.5).unwrap();
+    let curves = scanner.calibrated_curves();
     // 30 frames, 0.15 mm and 0.1° of tilt apart, rotating about the frame centre.
     let g = scanner.renderer.geometry();
     let c = Vector3::new(
