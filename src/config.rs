@@ -35,6 +35,41 @@ pub enum ConfigError {
     },
 }
 
+/// The text of a TOML file, or an error naming it.
+pub(crate) fn read_text(file: &Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(file).map_err(|source| ConfigError::Read {
+        file: file.into(),
+        source,
+    })
+}
+
+/// Deserialises TOML text into `T`; errors name `file`, the key path and the line.
+pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    file: &Path,
+) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(toml::Deserializer::new(text)).map_err(|e| {
+        let key = e.path().to_string();
+        let inner = e.into_inner();
+        let line = inner.span().map_or(0, |s| {
+            text[..s.start.min(text.len())].lines().count().max(1)
+        });
+        if key.is_empty() || key == "." {
+            ConfigError::Syntax {
+                file: file.into(),
+                line,
+                reason: inner.message().to_string(),
+            }
+        } else {
+            ConfigError::Invalid {
+                file: file.into(),
+                key,
+                reason: format!("{} (line {line})", inner.message()),
+            }
+        }
+    })
+}
+
 /// The whole configuration.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -162,36 +197,12 @@ impl SensorConfig {
 impl Config {
     /// Reads and validates a configuration file.
     pub fn load(file: &Path) -> Result<Config, ConfigError> {
-        let text = std::fs::read_to_string(file).map_err(|source| ConfigError::Read {
-            file: file.into(),
-            source,
-        })?;
-        Config::parse(&text, file)
+        Config::parse(&read_text(file)?, file)
     }
 
     /// Parses and validates configuration text; `file` names it in errors.
     pub fn parse(text: &str, file: &Path) -> Result<Config, ConfigError> {
-        let de = toml::Deserializer::new(text);
-        let config: Config = serde_path_to_error::deserialize(de).map_err(|e| {
-            let key = e.path().to_string();
-            let inner = e.into_inner();
-            let line = inner.span().map_or(0, |s| {
-                text[..s.start.min(text.len())].lines().count().max(1)
-            });
-            if key.is_empty() || key == "." {
-                ConfigError::Syntax {
-                    file: file.into(),
-                    line,
-                    reason: inner.message().to_string(),
-                }
-            } else {
-                ConfigError::Invalid {
-                    file: file.into(),
-                    key,
-                    reason: format!("{} (line {line})", inner.message()),
-                }
-            }
-        })?;
+        let config: Config = parse_toml(text, file)?;
         config.validate(file)?;
         Ok(config)
     }

@@ -415,23 +415,60 @@ fn start_driver(
     (rx, stats, task)
 }
 
+/// The RF stage (ring → envelope) on a thread of its own, its latest counters shared.
+struct RfStageThread {
+    stop: Arc<AtomicBool>,
+    stats: Arc<std::sync::Mutex<RfStageStats>>,
+    handle: std::thread::JoinHandle<Result<RfStageStats, freehand::acquire::AcquireError>>,
+}
+
+impl RfStageThread {
+    /// Starts reading `ring`; it runs until `stop` is set (or [`RfStageThread::finish`]).
+    fn spawn(
+        ring: &Path,
+        envelope: &freehand::signal::EnvelopeConfig,
+        stop: Arc<AtomicBool>,
+    ) -> std::io::Result<RfStageThread> {
+        let stats = Arc::new(std::sync::Mutex::new(RfStageStats::default()));
+        let (ring, envelope, flag, shared) = (
+            ring.to_path_buf(),
+            envelope.clone(),
+            stop.clone(),
+            stats.clone(),
+        );
+        let handle = std::thread::Builder::new()
+            .name("rf-stage".into())
+            .spawn(move || {
+                run_rf_stage(&ring, &envelope, &flag, |_, s| {
+                    if let Ok(mut latest) = shared.lock() {
+                        *latest = *s;
+                    }
+                })
+            })?;
+        Ok(RfStageThread {
+            stop,
+            stats,
+            handle,
+        })
+    }
+
+    fn latest(&self) -> RfStageStats {
+        self.stats.lock().map(|s| *s).unwrap_or_default()
+    }
+
+    /// Stops the stage and returns its final counters.
+    fn finish(self) -> Result<RfStageStats, Box<dyn Error>> {
+        self.stop.store(true, Ordering::SeqCst);
+        Ok(self.handle.join().map_err(|_| "the RF stage panicked")??)
+    }
+}
+
 fn run_daemon(config: &Config) -> CliResult {
     let rt = runtime()?;
     rt.block_on(async {
         let shutdown = shutdown_on_signal(None);
         tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), "freehand daemon starting");
-        let stop_rf = Arc::new(AtomicBool::new(false));
-        let rf_stats = Arc::new(std::sync::Mutex::new(RfStageStats::default()));
-        let rf_stage = {
-            let (stop, stats, ring, envelope) = (stop_rf.clone(), rf_stats.clone(), config.digitiser.ring.clone(), config.envelope.clone());
-            std::thread::Builder::new().name("rf-stage".into()).spawn(move || {
-                run_rf_stage(&ring, &envelope, &stop, |_, s| {
-                    if let Ok(mut shared) = stats.lock() {
-                        *shared = *s;
-                    }
-                })
-            })?
-        };
+        let rf_stage = RfStageThread::spawn(&config.digitiser.ring, &config.envelope, Arc::new(AtomicBool::new(false)))?;
         let (mut events, stats, task) = start_driver(config, None, shutdown);
         let mut report = tokio::time::interval(Duration::from_secs(10));
         loop {
@@ -444,7 +481,7 @@ fn run_daemon(config: &Config) -> CliResult {
                 },
                 _ = report.tick() => {
                     let s = *stats.borrow();
-                    let rf = rf_stats.lock().map(|r| *r).unwrap_or_default();
+                    let rf = rf_stage.latest();
                     tracing::info!(samples = s.session.samples, dropped = s.session.dropped_samples,
                         checksum_errors = s.session.decoder.checksum_errors, gaps = s.session.gaps,
                         link_losses = s.link_losses, dropped_events = s.dropped_events,
@@ -454,11 +491,8 @@ fn run_daemon(config: &Config) -> CliResult {
             }
         }
         task.await?;
-        stop_rf.store(true, Ordering::SeqCst);
-        match rf_stage.join() {
-            Ok(Err(e)) => tracing::error!(%e, "RF stage stopped"),
-            Err(_) => tracing::error!("RF stage panicked"),
-            Ok(Ok(_)) => {}
+        if let Err(e) = rf_stage.finish() {
+            tracing::error!(%e, "RF stage stopped");
         }
         tracing::info!("freehand daemon stopped");
         Ok(())
@@ -491,7 +525,6 @@ fn demo(config: &Config, seconds: Duration) -> CliResult {
     // The digitiser: the synthetic pattern at 30 frames/s into a ring, read by the RF stage.
     let ring = std::env::temp_dir().join(format!("freehand-demo-rf-{}", std::process::id()));
     let stop_rf = Arc::new(AtomicBool::new(false));
-    let rf_stats = Arc::new(std::sync::Mutex::new(RfStageStats::default()));
     let geometry = Geometry::linear_probe();
     let mut writer = RingWriter::create(&ring, geometry, 32)?;
     println!(
@@ -512,21 +545,7 @@ fn demo(config: &Config, seconds: Duration) -> CliResult {
             )
         })
     };
-    let rf_stage = {
-        let (stop, stats, ring, envelope) = (
-            stop_rf.clone(),
-            rf_stats.clone(),
-            ring.clone(),
-            c.envelope.clone(),
-        );
-        std::thread::spawn(move || {
-            run_rf_stage(&ring, &envelope, &stop, |_, s| {
-                if let Ok(mut shared) = stats.lock() {
-                    *shared = *s;
-                }
-            })
-        })
-    };
+    let rf_stage = RfStageThread::spawn(&ring, &c.envelope, stop_rf.clone())?;
     let rt = runtime()?;
     rt.block_on(async {
         let shutdown = shutdown_on_signal(Some(seconds));
@@ -553,7 +572,7 @@ fn demo(config: &Config, seconds: Duration) -> CliResult {
                 if let Some(s) = latest {
                     let (roll, pitch, yaw) = s.q_gs.euler_angles();
                     let st = *stats.borrow();
-                    let rf = rf_stats.lock().map(|r| *r).unwrap_or_default();
+                    let rf = rf_stage.latest();
                     println!(
                         "  t {:5.1} s  #{:<5} roll {:6.1}°  pitch {:6.1}°  yaw {:6.1}°  | samples {} dropped {} checksum errors {} gaps {} clock {:+.0} ppm | RF frames {} lost {} envelope {:.2} ms latency {:.0} µs",
                         start.elapsed().as_secs_f64(),
@@ -577,7 +596,7 @@ fn demo(config: &Config, seconds: Duration) -> CliResult {
         let session = task.await?;
         stop_rf.store(true, Ordering::SeqCst);
         let committed = digitiser.join().map_err(|_| "the digitiser emulator panicked")?;
-        let rf = rf_stage.join().map_err(|_| "the RF stage panicked")??;
+        let rf = rf_stage.finish()?;
         let _ = std::fs::remove_file(&ring);
         let s = session.stats();
         println!(

@@ -9,6 +9,14 @@ fn freehand() -> Command {
     Command::new(env!("CARGO_BIN_EXE_freehand"))
 }
 
+/// One JSON value per line (NDJSON output).
+fn json_lines(stdout: &[u8]) -> Vec<serde_json::Value> {
+    String::from_utf8_lossy(stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
 /// Runs a `freehand` command to completion; fails the test (with its stderr) if it fails.
 fn run_ok(cmd: &mut Command) -> std::process::Output {
     let out = cmd.output().unwrap();
@@ -47,11 +55,7 @@ fn xbus_decode_prints_one_object_per_message_and_a_summary() {
         .output()
         .unwrap();
     assert!(out.status.success());
-    let lines: Vec<serde_json::Value> = String::from_utf8(out.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines: Vec<serde_json::Value> = json_lines(&out.stdout);
     assert_eq!(lines.len(), 3);
     assert_eq!(lines[0]["name"], "GoToConfig");
     assert_eq!(lines[1]["name"], "Error");
@@ -155,11 +159,7 @@ fn emulate_then_probe_stream_record_and_replay() {
         .output()
         .unwrap();
     assert!(stream.status.success());
-    let samples: Vec<serde_json::Value> = String::from_utf8(stream.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let samples: Vec<serde_json::Value> = json_lines(&stream.stdout);
     assert!(samples.len() > 80, "{} samples", samples.len());
     let q = samples[0]["q_gs"].as_array().unwrap();
     let norm: f64 = q.iter().map(|v| v.as_f64().unwrap().powi(2)).sum();

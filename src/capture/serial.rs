@@ -106,7 +106,7 @@ pub fn replay(
             }
         })?;
     let mut session = Session::new(config);
-    let mut sent = Vec::new();
+    let mut replayed = Vec::new();
     let mut diverged = 0;
     let mut records = 0;
     let started = Instant::now();
@@ -139,13 +139,12 @@ pub fn replay(
                 bytes: &record.payload,
             },
             SENT => {
-                let mut replayed = Vec::new();
+                // What the replayed session would have sent must be what was recorded.
+                replayed.clear();
                 session.poll_transmit(&mut replayed);
-                sent.extend_from_slice(&replayed);
-                if !sent.starts_with(&record.payload) {
+                if !replayed.starts_with(&record.payload) {
                     diverged += 1;
                 }
-                sent.clear();
                 continue;
             }
             TIMER => LinkEvent::Timer { at },

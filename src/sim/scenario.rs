@@ -5,7 +5,7 @@ use super::phantom::PhantomSpec;
 use super::trajectory::{rotation, TrajectorySpec};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The emulated MT9-B of a session.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -123,29 +123,12 @@ fn yes() -> bool {
     true
 }
 
-/// Why a scenario was refused.
-#[derive(Debug, thiserror::Error)]
-pub enum ScenarioError {
-    #[error("{file}: cannot read: {source}")]
-    Read {
-        file: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{file}: key `{key}`: {reason}")]
-    Invalid {
-        file: PathBuf,
-        key: String,
-        reason: String,
-    },
-}
+/// Why a scenario was refused: the configuration's errors (file, key, line, reason).
+pub use crate::config::ConfigError as ScenarioError;
 
 impl Scenario {
     pub fn load(file: &Path) -> Result<Scenario, ScenarioError> {
-        let text = std::fs::read_to_string(file).map_err(|source| ScenarioError::Read {
-            file: file.into(),
-            source,
-        })?;
-        Scenario::parse(&text, file)
+        Scenario::parse(&crate::config::read_text(file)?, file)
     }
 
     pub fn parse(text: &str, file: &Path) -> Result<Scenario, ScenarioError> {
@@ -154,11 +137,7 @@ impl Scenario {
             key,
             reason,
         };
-        let scenario: Scenario = serde_path_to_error::deserialize(toml::Deserializer::new(text))
-            .map_err(|e| {
-                let key = e.path().to_string();
-                invalid(key, e.into_inner().message().to_string())
-            })?;
+        let scenario: Scenario = crate::config::parse_toml(text, file)?;
         scenario
             .trajectory
             .check()
@@ -203,10 +182,7 @@ impl Scenario {
             key: key.into(),
             reason,
         };
-        let text = std::fs::read_to_string(&file).map_err(|source| ScenarioError::Read {
-            file: file.clone(),
-            source,
-        })?;
+        let text = crate::config::read_text(&file)?;
         let meta: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| invalid("", e.to_string()))?;
         serde_json::from_value(meta["scenario"].clone())
