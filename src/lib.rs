@@ -4,8 +4,10 @@
 //! recorded captures, the calibration tools and the tests share one code path:
 //! - [`config`]: the typed, validated TOML configuration;
 //! - [`acquire`]: the RF stage: ring → envelope, with counters;
+//! - [`calibrate`]: line detection, spatial and temporal calibration of the orientation sensor;
 //! - [`capture`]: append-only, checksummed capture files, and serial capture record/replay;
 //! - [`logging`]: tracing set-up;
+//! - [`orientation`]: tilt, yaw and roll about B-scan axes, rotations between frame pairs;
 //! - [`signal`]: bandpass filtering and envelope detection of RF frames;
 //! - [`sim`]: the acquisition simulator (RF, phantoms, trajectories, sensor streams).
 //!
@@ -14,9 +16,11 @@
 //! time and device-clock models).
 
 pub mod acquire;
+pub mod calibrate;
 pub mod capture;
 pub mod config;
 pub mod logging;
+pub mod orientation;
 pub mod sensorless;
 pub mod signal;
 pub mod sim;

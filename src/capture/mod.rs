@@ -7,6 +7,7 @@
 //! record is reported with its offset and the reader resynchronises on the next record marker.
 
 pub mod rf;
+pub mod sequence;
 pub mod serial;
 pub mod tracker;
 

@@ -12,12 +12,7 @@ pub(crate) fn positive(x: f64) -> bool {
     x.is_finite() && x > 0.0
 }
 
-/// Rotation from (tilt, yaw, roll) in radians about the B-scan x, y, z axes.
-pub fn rotation(tilt: f64, yaw: f64, roll: f64) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll)
-        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), yaw)
-        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt)
-}
+pub use crate::orientation::rotation;
 
 /// How the probe moves.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
