@@ -20,6 +20,10 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
 
+mod cli {
+    pub mod calibrate;
+}
+
 type CliResult = Result<(), Box<dyn Error>>;
 
 #[derive(Parser)]
@@ -61,6 +65,23 @@ enum Command {
     /// Sensorless tracking tools.
     #[command(subcommand)]
     Sensorless(SensorlessCommand),
+    /// Calibration of the orientation sensor: spatial (R_SB) and temporal (lag).
+    #[command(subcommand)]
+    Calibrate(cli::calibrate::CalibrateCommand),
+    /// Export a session (images and poses) as sequence files for 3D Slicer / PLUS.
+    Export {
+        /// A session directory (rf.cap; truth and tracker.cap when present).
+        session: PathBuf,
+        /// The video sequence to write (.igs.mha, .mhd, .seq.nrrd, .igs.nrrd).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write the tracker's own stream as a tracker-only sequence.
+        #[arg(long)]
+        tracker_out: Option<PathBuf>,
+        /// Compress the pixel data (zlib; gzip in NRRD).
+        #[arg(long)]
+        compress: bool,
+    },
     /// Evaluations against ground truth.
     #[command(subcommand)]
     Evaluate(EvaluateCommand),
@@ -94,6 +115,43 @@ enum EvaluateCommand {
         /// Compensate the decorrelation caused by rotation (tilt) between frames.
         #[arg(long)]
         rotation_compensation: bool,
+    },
+    /// Repeated spatial calibrations: spread of roll, yaw and tilt about the mean (Table 1).
+    CalibrationPrecision {
+        /// Session directories, or a scenario (.toml) simulated `--repeats` times.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        #[arg(long, default_value_t = 25)]
+        repeats: usize,
+        /// Where simulated sessions go (kept; default: a temporary directory).
+        #[arg(long)]
+        work: Option<PathBuf>,
+        /// Added to the sensor's timestamps (from `calibrate temporal`).
+        #[arg(long, default_value_t = 0.0)]
+        sensor_offset_ms: f64,
+        /// Write each calibration here (calibration-NN.toml).
+        #[arg(long)]
+        out_dir: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The mechanism experiment: errors of the rotations between all pairs of held
+    /// orientations, with each calibration (Table 2).
+    OrientationAccuracy {
+        /// A mechanism session directory, or a scenario (.toml) to simulate.
+        input: PathBuf,
+        /// Calibration files, or directories of them.
+        #[arg(long)]
+        calibration: Vec<PathBuf>,
+        /// Also (or only) use the simulator's true R_SB.
+        #[arg(long)]
+        true_calibration: bool,
+        #[arg(long)]
+        work: Option<PathBuf>,
+        #[arg(long, default_value_t = 0.0)]
+        sensor_offset_ms: f64,
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -328,6 +386,43 @@ fn main() {
             plot.as_deref(),
             rotation_compensation,
         ),
+        Command::Evaluate(EvaluateCommand::CalibrationPrecision {
+            inputs,
+            repeats,
+            work,
+            sensor_offset_ms,
+            out_dir,
+            json,
+        }) => cli::calibrate::evaluate_precision(cli::calibrate::PrecisionArgs {
+            inputs,
+            repeats,
+            work,
+            sensor_offset_ms,
+            out_dir,
+            json,
+        }),
+        Command::Evaluate(EvaluateCommand::OrientationAccuracy {
+            input,
+            calibration,
+            true_calibration,
+            work,
+            sensor_offset_ms,
+            json,
+        }) => cli::calibrate::evaluate_accuracy(cli::calibrate::AccuracyArgs {
+            input,
+            calibrations: calibration,
+            true_calibration,
+            work,
+            sensor_offset_ms,
+            json,
+        }),
+        Command::Calibrate(c) => cli::calibrate::calibrate(c),
+        Command::Export {
+            session,
+            out,
+            tracker_out,
+            compress,
+        } => cli::calibrate::export(&session, &out, tracker_out.as_deref(), compress),
     };
     if let Err(e) = result {
         eprintln!("freehand: {e}");

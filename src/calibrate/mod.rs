@@ -5,6 +5,7 @@
 pub mod evaluate;
 pub mod file;
 pub mod line;
+pub mod session;
 pub mod spatial;
 pub mod streams;
 pub mod temporal;

@@ -10,7 +10,7 @@ use crate::capture::CaptureError;
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
 use crate::sim::Scenario;
 use freehand_digitiser::RfFrame;
-use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -26,6 +26,8 @@ pub enum EvaluateError {
     Session { file: PathBuf, reason: String },
     #[error(transparent)]
     Scenario(#[from] crate::sim::scenario::ScenarioError),
+    #[error(transparent)]
+    Truth(#[from] crate::sim::session::SessionError),
 }
 
 /// A session's frames with their true poses.
@@ -40,28 +42,10 @@ pub struct SessionFrames {
 pub fn load_session(dir: &Path) -> Result<SessionFrames, EvaluateError> {
     let bad = |file: PathBuf, reason: String| EvaluateError::Session { file, reason };
     let scenario = Scenario::of_session(dir)?;
-    let truth_path = dir.join("truth/frames.csv");
-    let text =
-        std::fs::read_to_string(&truth_path).map_err(|e| bad(truth_path.clone(), e.to_string()))?;
-    let mut truth = Vec::new();
-    for (n, line) in text.lines().enumerate().skip(1) {
-        let v: Vec<f64> = line
-            .split(',')
-            .skip(2)
-            .map(|x| x.parse().unwrap_or(f64::NAN))
-            .collect();
-        if v.len() != 7 || v.iter().any(|x| !x.is_finite()) {
-            return Err(bad(
-                truth_path.clone(),
-                format!("line {}: expected 9 numbers", n + 1),
-            ));
-        }
-        let q = UnitQuaternion::from_quaternion(Quaternion::new(v[3], v[4], v[5], v[6]));
-        truth.push(Isometry3::from_parts(
-            Translation3::new(v[0], v[1], v[2]),
-            q,
-        ));
-    }
+    let truth: Vec<Isometry3<f64>> = crate::sim::session::read_truth_frames(dir)?
+        .into_iter()
+        .map(|t| t.pose)
+        .collect();
     let mut reader = RfReader::open(&dir.join("rf.cap"))?;
     let g = *reader.geometry();
     let mut detector = EnvelopeDetector::new(g, &EnvelopeConfig::default())?;

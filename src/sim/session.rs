@@ -3,7 +3,7 @@
 //!
 //! Everything runs on a virtual host clock starting at [`SESSION_T0_NS`], so the same scenario and
 //! seed give the same bytes. The MT9-B stream is made by the real thing: the emulated device and
-//! the driver's session exchange bytes in virtual time (4 ms USB bursts), and every link event is
+//! the driver's session exchange bytes in virtual time (USB bursts about every 4 ms), and every link event is
 //! recorded, exactly as `freehand sensor record` does on a live port.
 
 use super::render::Renderer;
@@ -39,6 +39,8 @@ pub enum SessionError {
         path: PathBuf,
         source: std::io::Error,
     },
+    #[error("{path}: line {line}: expected frame, acquired_ns and 7 pose numbers")]
+    Truth { path: PathBuf, line: usize },
 }
 
 /// What a run wrote.
@@ -66,6 +68,44 @@ fn pose_fields(p: &Isometry3<f64>) -> String {
 
 fn quat_fields(q: &UnitQuaternion<f64>) -> String {
     format!("{:.12},{:.12},{:.12},{:.12}", q.w, q.i, q.j, q.k)
+}
+
+/// One frame's truth (`truth/frames.csv`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TruthFrame {
+    pub frame: u64,
+    pub acquired_ns: u64,
+    /// `phantom_from_bscan`.
+    pub pose: Isometry3<f64>,
+}
+
+/// Reads a session's `truth/frames.csv`; errors name the file and line.
+pub fn read_truth_frames(dir: &Path) -> Result<Vec<TruthFrame>, SessionError> {
+    let path = dir.join("truth/frames.csv");
+    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let fields: Vec<&str> = line.split(',').collect();
+        let v: Vec<f64> = fields
+            .iter()
+            .skip(2)
+            .map(|x| x.trim().parse().unwrap_or(f64::NAN))
+            .collect();
+        let ids = (fields[0].trim().parse::<u64>(), fields.get(1).map(|x| x.trim().parse::<u64>()));
+        let (Ok(frame), Some(Ok(acquired_ns))) = ids else {
+            return Err(SessionError::Truth { path, line: n + 1 });
+        };
+        if v.len() != 7 || v.iter().any(|x| !x.is_finite()) {
+            return Err(SessionError::Truth { path, line: n + 1 });
+        }
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(v[3], v[4], v[5], v[6]));
+        out.push(TruthFrame {
+            frame,
+            acquired_ns,
+            pose: Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), q),
+        });
+    }
+    Ok(out)
 }
 
 /// Writes the session of `scenario` into `dir` (created; existing capture files are never
@@ -201,11 +241,31 @@ fn write_sensor(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
     let end = origin + Duration::from_secs_f64(s.trajectory.duration_s() + 0.3);
     let (mut wire, mut to_device) = (Vec::new(), Vec::new());
     let mut now = start;
+    // The USB adapter delivers in bursts about every 4 ms; the interval varies by ±0.5 ms (the
+    // adapter's timer, the host's USB frames and scheduling), so the bursts are not locked to
+    // the device's sample period — locked, they would hide the device's clock drift from the
+    // host's clock model, which no real link does.
+    let mut usb = rand_pcg::Pcg64::seed_from_u64(s.seed ^ 0x05B_05B);
+    let mut next_burst = start + Duration::from_millis(4);
+    // The serial line: each byte takes 10 bits at 115200 baud, so a message's last byte reaches
+    // the adapter a wire time after the device sent its first (the driver removes that time).
+    const BYTE_NS: u64 = 10 * 1_000_000_000 / 115_200;
+    let mut line: std::collections::VecDeque<(u64, u8)> = std::collections::VecDeque::new();
+    let mut line_free_ns = 0u64;
     while now < end {
-        now = now + Duration::from_millis(1);
+        now = now + Duration::from_micros(100);
         mt9b.handle_timeout(now);
-        if (now.as_nanos() / 1_000_000) % 4 == 0 {
-            mt9b.take_output(&mut wire);
+        mt9b.take_output(&mut wire);
+        for &b in &wire {
+            line_free_ns = line_free_ns.max(now.as_nanos()) + BYTE_NS;
+            line.push_back((line_free_ns, b));
+        }
+        wire.clear();
+        if now >= next_burst {
+            next_burst = now + Duration::from_micros(rand::Rng::gen_range(&mut usb, 3500..4500));
+            while line.front().is_some_and(|&(at, _)| at <= now.as_nanos()) {
+                wire.push(line.pop_front().expect("front").1);
+            }
             if !wire.is_empty() {
                 feed(
                     &mut session,
