@@ -136,6 +136,9 @@ pub struct SensorConfig {
     pub reconnect_min_ms: u64,
     pub reconnect_max_ms: u64,
     pub clock_window: usize,
+    /// The sensor's calibration file (R_SB and the temporal offset, from `freehand calibrate`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub calibration: Option<PathBuf>,
 }
 
 impl Default for SensorConfig {
@@ -155,6 +158,7 @@ impl Default for SensorConfig {
             reconnect_min_ms: 100,
             reconnect_max_ms: 500,
             clock_window: 1000,
+            calibration: None,
         }
     }
 }
@@ -174,6 +178,16 @@ impl SensorConfig {
         c.stall_timeout = Duration::from_millis(self.stall_timeout_ms);
         c.clock_window = self.clock_window;
         c
+    }
+
+    /// Loads the calibration file named by `calibration`, if any.
+    pub fn load_calibration(
+        &self,
+    ) -> Result<Option<crate::calibrate::file::CalibrationFile>, ConfigError> {
+        self.calibration
+            .as_deref()
+            .map(crate::calibrate::file::CalibrationFile::load)
+            .transpose()
     }
 
     pub fn port_settings(&self) -> PortSettings {

@@ -127,7 +127,7 @@ enum EvaluateCommand {
         #[arg(long)]
         work: Option<PathBuf>,
         /// Added to the sensor's timestamps (from `calibrate temporal`).
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
         sensor_offset_ms: f64,
         /// Write each calibration here (calibration-NN.toml).
         #[arg(long)]
@@ -148,7 +148,7 @@ enum EvaluateCommand {
         true_calibration: bool,
         #[arg(long)]
         work: Option<PathBuf>,
-        #[arg(long, default_value_t = 0.0)]
+        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
         sensor_offset_ms: f64,
         #[arg(long)]
         json: bool,
@@ -559,6 +559,13 @@ impl RfStageThread {
 }
 
 fn run_daemon(config: &Config) -> CliResult {
+    match config.sensor.load_calibration()? {
+        Some(c) => {
+            let spatial = c.spatial.as_ref().map(|s| s.tilt_yaw_roll_deg);
+            tracing::info!(file = %config.sensor.calibration.as_ref().expect("named").display(), tilt_yaw_roll_deg = ?spatial, sensor_offset_s = ?c.sensor_offset_s(), "sensor calibration loaded");
+        }
+        None => tracing::warn!("no sensor calibration configured ([sensor] calibration): B-scan orientations are not available"),
+    }
     let rt = runtime()?;
     rt.block_on(async {
         let shutdown = shutdown_on_signal(None);

@@ -3,30 +3,10 @@
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 
-fn freehand() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_freehand"))
-}
-
-/// One JSON value per line (NDJSON output).
-fn json_lines(stdout: &[u8]) -> Vec<serde_json::Value> {
-    String::from_utf8_lossy(stdout)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
-/// Runs a `freehand` command to completion; fails the test (with its stderr) if it fails.
-fn run_ok(cmd: &mut Command) -> std::process::Output {
-    let out = cmd.output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
+mod common;
+use common::{freehand, json_lines, run_ok};
 
 #[test]
 fn xbus_decode_prints_one_object_per_message_and_a_summary() {

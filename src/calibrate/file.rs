@@ -74,7 +74,7 @@ impl CalibrationFile {
         }
         if let Some(s) = &c.spatial {
             let n = s.r_sb.iter().map(|x| x * x).sum::<f64>().sqrt();
-            if !((n - 1.0).abs() < 1e-6) {
+            if n.is_nan() || (n - 1.0).abs() >= 1e-6 {
                 return Err(bad(
                     "spatial.r_sb",
                     format!("expected a unit quaternion, its norm is {n}"),
@@ -82,7 +82,7 @@ impl CalibrationFile {
             }
         }
         if let Some(t) = &c.temporal {
-            if !(t.sensor_offset_s.abs() < 10.0) {
+            if t.sensor_offset_s.is_nan() || t.sensor_offset_s.abs() >= 10.0 {
                 return Err(bad(
                     "temporal.sensor_offset_s",
                     format!("expected a few milliseconds, found {} s", t.sensor_offset_s),

@@ -70,7 +70,9 @@ pub fn positions_of_sequence(seq: &Sequence, name: &str) -> Result<PositionTrack
             let t = seq.timestamp(k)?;
             if track.times_s.last().is_none_or(|&last| t > last) {
                 track.times_s.push(t);
-                track.positions.push(Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]));
+                track
+                    .positions
+                    .push(Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]));
             }
         }
     }
@@ -86,7 +88,9 @@ pub fn positions_of_sequence(seq: &Sequence, name: &str) -> Result<PositionTrack
 
 /// The MT9-B stream of a session directory.
 pub fn session_sensor(dir: &Path) -> Result<OrientationTrack, CalibrateError> {
-    Ok(OrientationTrack::of_serial_capture(&dir.join("sensor.cap"))?)
+    Ok(OrientationTrack::of_serial_capture(
+        &dir.join("sensor.cap"),
+    )?)
 }
 
 /// The tracker stream of a session directory.
@@ -113,7 +117,13 @@ pub fn held_orientations(
     let mut start = 0;
     while start < truth.len() {
         let mut end = start + 1;
-        while end < truth.len() && truth[end].pose.rotation.angle_to(&truth[start].pose.rotation) < 1e-9 {
+        while end < truth.len()
+            && truth[end]
+                .pose
+                .rotation
+                .angle_to(&truth[start].pose.rotation)
+                < 1e-9
+        {
             end += 1;
         }
         let t0 = seconds(truth[start].acquired_ns);
@@ -222,7 +232,10 @@ pub fn export_session(
         f.set("ImageToProbeTransform", transform_field(&image_to_probe));
         f.set("ImageToProbeTransformStatus", "OK");
         if let Some(p) = truth.as_ref().and_then(|tr| tr.get(k)) {
-            f.set("ProbeToReferenceTransform", transform_field(&p.pose.to_homogeneous()));
+            f.set(
+                "ProbeToReferenceTransform",
+                transform_field(&p.pose.to_homogeneous()),
+            );
             f.set("ProbeToReferenceTransformStatus", "OK");
         }
         if let (Some(samples), Some(dt)) = (&tracker, tracker_interval) {
@@ -238,11 +251,17 @@ pub fn export_session(
                 });
             match nearest.filter(|s| (seconds(s.at.as_nanos()) - t).abs() <= dt) {
                 Some(s) => {
-                    f.set("ProbeToTrackerTransform", transform_field(&s.pose.to_homogeneous()));
+                    f.set(
+                        "ProbeToTrackerTransform",
+                        transform_field(&s.pose.to_homogeneous()),
+                    );
                     f.set("ProbeToTrackerTransformStatus", "OK");
                 }
                 None => {
-                    f.set("ProbeToTrackerTransform", transform_field(&Matrix4::identity()));
+                    f.set(
+                        "ProbeToTrackerTransform",
+                        transform_field(&Matrix4::identity()),
+                    );
                     f.set("ProbeToTrackerTransformStatus", "INVALID");
                 }
             }
@@ -258,13 +277,22 @@ pub fn export_session(
             let mut f = SequenceFrame::default();
             f.set("FrameNumber", n.to_string());
             f.set("Timestamp", format!("{:.6}", seconds(s.at.as_nanos())));
-            f.set("UnfilteredTimestamp", format!("{:.6}", seconds(s.at.as_nanos())));
+            f.set(
+                "UnfilteredTimestamp",
+                format!("{:.6}", seconds(s.at.as_nanos())),
+            );
             f.set("ImageStatus", "INVALID");
-            f.set("ProbeToTrackerTransform", transform_field(&s.pose.to_homogeneous()));
+            f.set(
+                "ProbeToTrackerTransform",
+                transform_field(&s.pose.to_homogeneous()),
+            );
             f.set("ProbeToTrackerTransformStatus", "OK");
             // The simulated tracker measures in the phantom's frame: the reference is the
             // tracker itself.
-            f.set("ReferenceToTrackerTransform", transform_field(&Matrix4::identity()));
+            f.set(
+                "ReferenceToTrackerTransform",
+                transform_field(&Matrix4::identity()),
+            );
             f.set("ReferenceToTrackerTransformStatus", "OK");
             seq.push_frame(f, None);
         }

@@ -242,14 +242,14 @@ pub fn measure_lag(
     config: &TemporalConfig,
 ) -> Result<TemporalCalibration, TemporalError> {
     let (fixed_sd, moving_sd) = (fixed.detrended_sd(), moving.detrended_sd());
-    if !(fixed_sd >= config.min_fixed_sd) {
+    if fixed_sd.is_nan() || fixed_sd < config.min_fixed_sd {
         return Err(TemporalError::TooLittleMotion {
             stream: "fixed",
             sd: fixed_sd,
             needed: config.min_fixed_sd,
         });
     }
-    if !(moving_sd >= config.min_moving_sd) {
+    if moving_sd.is_nan() || moving_sd < config.min_moving_sd {
         return Err(TemporalError::TooLittleMotion {
             stream: "moving",
             sd: moving_sd,

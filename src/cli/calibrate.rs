@@ -32,7 +32,7 @@ pub enum CalibrateCommand {
         #[arg(long)]
         out: PathBuf,
         /// Added to the sensor's timestamps; default: the temporal calibration in `--out`, or 0.
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         sensor_offset_ms: Option<f64>,
         #[arg(long)]
         json: bool,
@@ -40,7 +40,11 @@ pub enum CalibrateCommand {
     /// Lag between the images and the MT9-B / a tracker, from periodic motion over the floor.
     Temporal {
         /// A session directory: the MT9-B's and the tracker's lag behind the frames.
-        #[arg(long, required_unless_present = "fixed_seq", conflicts_with = "fixed_seq")]
+        #[arg(
+            long,
+            required_unless_present = "fixed_seq",
+            conflicts_with = "fixed_seq"
+        )]
         session: Option<PathBuf>,
         /// Video sequence: the line height is the fixed signal.
         #[arg(long, requires_all = ["moving_seq", "moving_transform"])]
@@ -115,7 +119,8 @@ pub fn calibrate(command: CalibrateCommand) -> CliResult {
                 let tracker = Sequence::read(&moving)?;
                 let lines = session::lines_of_sequence(&video)?;
                 let positions = session::positions_of_sequence(&tracker, &name)?;
-                let lag = cal::position_lag(&cal::image_signal(&lines, ImageSignal::Height), &positions)?;
+                let lag =
+                    cal::position_lag(&cal::image_signal(&lines, ImageSignal::Height), &positions)?;
                 if json {
                     let mut v = serde_json::to_value(&lag)?;
                     v["tracker_lag_s"] = lag.lag_s.into();
@@ -132,7 +137,9 @@ pub fn calibrate(command: CalibrateCommand) -> CliResult {
                 }
                 Ok(())
             }
-            _ => Err("give --session, or --fixed-seq with --moving-seq and --moving-transform".into()),
+            _ => Err(
+                "give --session, or --fixed-seq with --moving-seq and --moving-transform".into(),
+            ),
         },
     }
 }
@@ -140,7 +147,11 @@ pub fn calibrate(command: CalibrateCommand) -> CliResult {
 fn temporal_session(dir: &Path, kind: ImageSignal, out: Option<&Path>, json: bool) -> CliResult {
     let lines = cal::session_lines(dir)?;
     let sensor = if dir.join("sensor.cap").exists() {
-        Some(cal::sensor_lag(&lines, &session::session_sensor(dir)?, kind)?)
+        Some(cal::sensor_lag(
+            &lines,
+            &session::session_sensor(dir)?,
+            kind,
+        )?)
     } else {
         None
     };
@@ -320,7 +331,9 @@ pub struct AccuracyArgs {
 }
 
 /// Calibration files given directly or as directories of `*.toml`.
-fn calibration_files(paths: &[PathBuf]) -> Result<Vec<nalgebra::UnitQuaternion<f64>>, Box<dyn Error>> {
+fn calibration_files(
+    paths: &[PathBuf],
+) -> Result<Vec<nalgebra::UnitQuaternion<f64>>, Box<dyn Error>> {
     let mut out = Vec::new();
     for p in paths {
         let files: Vec<PathBuf> = if p.is_dir() {
@@ -336,7 +349,10 @@ fn calibration_files(paths: &[PathBuf]) -> Result<Vec<nalgebra::UnitQuaternion<f
         };
         for f in files {
             let c = CalibrationFile::load(&f)?;
-            out.push(c.r_sb().ok_or_else(|| format!("{}: no [spatial] section", f.display()))?);
+            out.push(
+                c.r_sb()
+                    .ok_or_else(|| format!("{}: no [spatial] section", f.display()))?,
+            );
         }
     }
     Ok(out)
@@ -347,7 +363,9 @@ pub fn evaluate_accuracy(a: AccuracyArgs) -> CliResult {
     let dir = sessions(std::slice::from_ref(&a.input), 1, &work)?.remove(0);
     let mut r_sb = calibration_files(&a.calibrations)?;
     if a.true_calibration {
-        r_sb.push(true_r_sb(&dir).ok_or_else(|| format!("{}: not a simulator session", dir.display()))?);
+        r_sb.push(
+            true_r_sb(&dir).ok_or_else(|| format!("{}: not a simulator session", dir.display()))?,
+        );
     }
     if r_sb.is_empty() {
         return Err("give --calibration FILE|DIR (or --true-calibration)".into());

@@ -28,7 +28,7 @@ use std::time::Duration;
 /// Virtual host time of the session's first frame.
 pub const SESSION_T0_NS: u64 = 10_000_000_000;
 /// A frame is committed this long after it was acquired.
-const COMMIT_DELAY_NS: u64 = 1_000_000;
+pub const COMMIT_DELAY_NS: u64 = 1_000_000;
 
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
@@ -91,7 +91,10 @@ pub fn read_truth_frames(dir: &Path) -> Result<Vec<TruthFrame>, SessionError> {
             .skip(2)
             .map(|x| x.trim().parse().unwrap_or(f64::NAN))
             .collect();
-        let ids = (fields[0].trim().parse::<u64>(), fields.get(1).map(|x| x.trim().parse::<u64>()));
+        let ids = (
+            fields[0].trim().parse::<u64>(),
+            fields.get(1).map(|x| x.trim().parse::<u64>()),
+        );
         let (Ok(frame), Some(Ok(acquired_ns))) = ids else {
             return Err(SessionError::Truth { path, line: n + 1 });
         };
@@ -144,6 +147,7 @@ pub fn run(scenario: &Scenario, dir: &Path) -> Result<SessionSummary, SessionErr
         "truth": {
             "r_sb": [r_sb.w, r_sb.i, r_sb.j, r_sb.k],
             "global_from_phantom": [o.w, o.i, o.j, o.k],
+            "frame_commit_delay_ms": COMMIT_DELAY_NS as f64 * 1e-6,
             "sensor_latency_ms": scenario.sensor.latency_ms,
             "tracker_latency_ms": scenario.tracker.latency_ms,
             "sensor_clock_drift_ppm": scenario.sensor.clock_drift_ppm,

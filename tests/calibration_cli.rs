@@ -1,0 +1,224 @@
+//! The calibration commands as their users run them: a session's temporal and spatial
+//! calibration into one calibration file, the export of a session as PLUS sequence files and
+//! the temporal calibration on those files (with `--json`), and the refusals that name the file
+//! and the field: a truncated or malformed sequence file, a transform the file cannot provide.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+mod common;
+use common::{freehand, run_err, run_ok};
+
+/// `freehand calibrate temporal` on a video and a tracker sequence.
+fn temporal_on_sequences(video: &Path, tracker: &Path, transform: &str) -> Command {
+    let mut c = freehand();
+    c.args(["calibrate", "temporal", "--json", "--fixed-seq"])
+        .arg(video)
+        .arg("--moving-seq")
+        .arg(tracker)
+        .args(["--moving-transform", transform]);
+    c
+}
+
+fn scenario(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("config/scenarios/{name}.toml"))
+}
+
+/// The temporal-calibration scenario, shortened to 6 s, simulated with `freehand sim run`.
+fn temporal_session(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(scenario("temporal-calibration")).unwrap();
+    let short = dir.join("temporal.toml");
+    std::fs::write(
+        &short,
+        text.replace("duration_s = 10.0", "duration_s = 6.0"),
+    )
+    .unwrap();
+    let session = dir.join("temporal");
+    run_ok(
+        freehand()
+            .args(["sim", "run"])
+            .arg(&short)
+            .arg("--out")
+            .arg(&session),
+    );
+    session
+}
+
+#[test]
+fn session_calibrations_go_into_one_file_the_daemon_can_load() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = temporal_session(dir.path());
+    let cal = dir.path().join("cal.toml");
+    let out = run_ok(
+        freehand()
+            .args(["calibrate", "temporal", "--json", "--session"])
+            .arg(&session)
+            .arg("--out")
+            .arg(&cal),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // 12 ms sensor latency, 20 ms tracker latency, frames stamped 1 ms after acquisition.
+    let sensor = v["sensor_lag_s"].as_f64().unwrap();
+    let tracker = v["tracker_lag_s"].as_f64().unwrap();
+    assert!((sensor - 0.011).abs() < 1e-3, "{v}");
+    assert!((tracker - 0.019).abs() < 1e-3, "{v}");
+    assert!(v["sensor_quality"].as_f64().unwrap() > 0.95);
+
+    // The floor session, calibrated into the same file: the temporal section stays and is
+    // used as the sensor offset.
+    let plane = dir.path().join("plane");
+    let text = std::fs::read_to_string(scenario("plane-calibration")).unwrap();
+    let short = dir.path().join("plane.toml");
+    std::fs::write(
+        &short,
+        text.replace("duration_s = 20.0", "duration_s = 8.0"),
+    )
+    .unwrap();
+    run_ok(
+        freehand()
+            .args(["sim", "run"])
+            .arg(&short)
+            .arg("--out")
+            .arg(&plane),
+    );
+    let out = run_ok(
+        freehand()
+            .args(["calibrate", "spatial", "--session"])
+            .arg(&plane)
+            .arg("--out")
+            .arg(&cal),
+    );
+    let report = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        report.contains("roll") && report.contains("condition number"),
+        "{report}"
+    );
+    assert!(
+        report.contains(&format!("sensor offset {:.1} ms", -sensor * 1e3)),
+        "{report}"
+    );
+    let file = freehand::calibrate::file::CalibrationFile::load(&cal).unwrap();
+    let truth = freehand::sim::Scenario::load(&short).unwrap().sensor.r_sb();
+    assert!(file.r_sb().unwrap().angle_to(&truth).to_degrees() < 1.5);
+    assert!((file.sensor_offset_s().unwrap() + sensor).abs() < 1e-12);
+
+    // The daemon's configuration names the file; a damaged one is refused naming it.
+    let config = dir.path().join("cart.toml");
+    std::fs::write(
+        &config,
+        format!("[sensor]\ncalibration = \"{}\"\n", cal.display()),
+    )
+    .unwrap();
+    let c = freehand::config::Config::load(&config).unwrap();
+    assert!(c.sensor.load_calibration().unwrap().is_some());
+    std::fs::write(
+        &cal,
+        "format = \"freehand sensor calibration\"\nversion = 7\n",
+    )
+    .unwrap();
+    let e = c.sensor.load_calibration().unwrap_err().to_string();
+    assert!(e.contains("cal.toml") && e.contains("version"), "{e}");
+}
+
+#[test]
+fn sequence_files_export_and_temporal_calibration() {
+    let dir = tempfile::tempdir().unwrap();
+    let session = temporal_session(dir.path());
+    for (video, tracker, compress) in [
+        ("video.igs.mha", "tracker.igs.mha", true),
+        ("video.seq.nrrd", "tracker.igs.nrrd", false),
+    ] {
+        let video = dir.path().join(video);
+        let tracker = dir.path().join(tracker);
+        let mut export = freehand();
+        export
+            .arg("export")
+            .arg(&session)
+            .arg("--out")
+            .arg(&video)
+            .arg("--tracker-out")
+            .arg(&tracker);
+        if compress {
+            export.arg("--compress");
+        }
+        run_ok(&mut export);
+        let out = run_ok(&mut temporal_on_sequences(
+            &video,
+            &tracker,
+            "ProbeToReference",
+        ));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let lag = v["tracker_lag_s"].as_f64().unwrap();
+        assert!((lag - 0.019).abs() < 1e-3, "{v}");
+        assert!(v["quality"].as_f64().unwrap() > 0.95, "{v}");
+
+        // A transform the file cannot provide.
+        let e = run_err(&mut temporal_on_sequences(
+            &video,
+            &tracker,
+            "StylusToReference",
+        ));
+        assert!(
+            e.contains("StylusToReference") && e.contains("ProbeToTracker, ReferenceToTracker"),
+            "{e}"
+        );
+    }
+    // Truncated: the pixel data stops short.
+    let video = dir.path().join("video.igs.mha");
+    let bytes = std::fs::read(&video).unwrap();
+    let cut = dir.path().join("cut.igs.mha");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = run_err(&mut temporal_on_sequences(
+        &cut,
+        &dir.path().join("tracker.igs.mha"),
+        "ProbeToReference",
+    ));
+    assert!(e.contains("cut.igs.mha") && e.contains("truncated"), "{e}");
+    // Malformed: a timestamp that is not a number.
+    let tracker = dir.path().join("tracker.igs.mha");
+    let mut bytes = std::fs::read(&tracker).unwrap();
+    let key = b"Seq_Frame0003_Timestamp = ";
+    let at = bytes.windows(key.len()).position(|w| w == key).unwrap() + key.len();
+    bytes.insert(at, b'x');
+    let bad = dir.path().join("bad.igs.mha");
+    std::fs::write(&bad, bytes).unwrap();
+    let e = run_err(&mut temporal_on_sequences(&video, &bad, "ProbeToReference"));
+    assert!(
+        e.contains("bad.igs.mha") && e.contains("Seq_Frame0003_Timestamp"),
+        "{e}"
+    );
+}
+
+#[test]
+fn evaluations_print_the_papers_tables_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = std::fs::read_to_string(scenario("mechanism")).unwrap();
+    let short = dir.path().join("mechanism.toml");
+    std::fs::write(&short, text.replace("hold_s = 0.5", "hold_s = 0.25")).unwrap();
+    let out = run_ok(
+        freehand()
+            .args([
+                "evaluate",
+                "orientation-accuracy",
+                "--true-calibration",
+                "--json",
+            ])
+            .arg(&short)
+            .arg("--work")
+            .arg(dir.path()),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["pairs"], 77 * 76 / 2);
+    for axis in ["tilt_deg", "yaw_deg", "roll_deg"] {
+        assert!(v[axis]["mean"].as_f64().unwrap().abs() < 0.1, "{v}");
+        assert!(v[axis]["sd"].as_f64().unwrap() < 0.3, "{v}");
+    }
+    let e = run_err(
+        freehand()
+            .args(["evaluate", "orientation-accuracy"])
+            .arg(&short)
+            .arg("--work")
+            .arg(dir.path()),
+    );
+    assert!(e.contains("--calibration"), "{e}");
+}
