@@ -156,6 +156,7 @@ const OWN_FIELDS: &[&str] = &[
     "ElementType",
     "ElementDataFile",
     "UltrasoundImageOrientation",
+    "ultrasound image orientation",
 ];
 
 fn io(file: &Path) -> impl Fn(std::io::Error) -> SequenceError + '_ {
@@ -500,7 +501,10 @@ impl Header {
     }
 
     fn orientation(&self) -> Result<ImageOrientation, SequenceError> {
-        let code = self.get("UltrasoundImageOrientation").unwrap_or("MF");
+        let code = self
+            .get("UltrasoundImageOrientation")
+            .or(self.get("ultrasound image orientation"))
+            .unwrap_or("MF");
         ImageOrientation::parse(code).ok_or_else(|| {
             self.error(
                 "UltrasoundImageOrientation",
@@ -548,10 +552,15 @@ impl Header {
         for (k, f) in self.frames {
             frames[k] = f;
         }
+        // Fields this module writes itself are left out, and so is Slicer's list-axis index
+        // (`axis N index …`, made again from the timestamps).
         let extra = self
             .global
             .into_iter()
-            .filter(|(k, _)| !OWN_FIELDS.iter().any(|o| o.eq_ignore_ascii_case(k)))
+            .filter(|(k, _)| {
+                !OWN_FIELDS.iter().any(|o| o.eq_ignore_ascii_case(k))
+                    && !k.to_ascii_lowercase().starts_with("axis ")
+            })
             .collect();
         let mut pixels = pixels;
         pixels.truncate(expected);
@@ -699,13 +708,15 @@ fn read_metaio(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
     header.into_sequence([sizes[0], sizes[1], sizes[2]], element, spacing, pixels)
 }
 
-fn header_lines(seq: &Sequence, sep: &str) -> String {
+/// The key/value lines: extra header fields, the image orientation (under `orientation_key`)
+/// and every frame's fields.
+fn header_lines(seq: &Sequence, sep: &str, orientation_key: &str) -> String {
     let mut s = String::new();
     for (k, v) in &seq.extra {
         s += &format!("{k}{sep}{v}\n");
     }
     if let Some(g) = &seq.image {
-        s += &format!("UltrasoundImageOrientation{sep}{}\n", g.orientation.code);
+        s += &format!("{orientation_key}{sep}{}\n", g.orientation.code);
     }
     for (k, f) in seq.frames.iter().enumerate() {
         for (name, v) in &f.fields {
@@ -761,7 +772,7 @@ fn write_metaio(
         "ElementSpacing = {} {} {}\n",
         spacing[0], spacing[1], spacing[2]
     );
-    s += &header_lines(seq, " = ");
+    s += &header_lines(seq, " = ", "UltrasoundImageOrientation");
     s += &format!(
         "ElementType = {}\n",
         match element {
@@ -841,34 +852,84 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
     let dimension: usize = field("dimension")?
         .parse()
         .map_err(|_| header.error("dimension", "expected a number"))?;
-    if dimension != 3 {
-        return Err(header.error("dimension", format!("expected 3, found {dimension}")));
+    if !(3..=4).contains(&dimension) {
+        return Err(header.error("dimension", format!("expected 3 or 4, found {dimension}")));
     }
     let sizes: Vec<usize> = field("sizes")?
         .split_whitespace()
         .map(|x| x.parse())
         .collect::<Result<_, _>>()
-        .map_err(|_| header.error("sizes", "expected 3 numbers"))?;
-    if sizes.len() != 3 {
+        .map_err(|_| header.error("sizes", format!("expected {dimension} numbers")))?;
+    if sizes.len() != dimension {
         return Err(header.error(
             "sizes",
-            format!("expected 3 numbers, found {}", sizes.len()),
+            format!("expected {dimension} numbers, found {}", sizes.len()),
         ));
+    }
+    // Which axis is which: `kinds` (domain … list/time), else the last axis is the frames.
+    let kinds: Vec<String> = match fields.get("kinds") {
+        Some(k) => k
+            .split_whitespace()
+            .map(|x| x.to_ascii_lowercase())
+            .collect(),
+        None => (0..dimension)
+            .map(|i| if i + 1 == dimension { "list" } else { "domain" }.into())
+            .collect(),
+    };
+    if kinds.len() != dimension {
+        return Err(header.error(
+            "kinds",
+            format!("expected {dimension} kinds, found {}", kinds.len()),
+        ));
+    }
+    let (mut domain, mut frames) = (Vec::new(), None);
+    for (k, &size) in kinds.iter().zip(&sizes) {
+        match k.as_str() {
+            "domain" | "space" => domain.push(size),
+            "list" | "time" => frames = Some(size),
+            _ if size == 1 => {}
+            other => {
+                return Err(header.error(
+                    "kinds",
+                    format!("a `{other}` axis of {size} (one scalar per pixel is supported)"),
+                ))
+            }
+        }
+    }
+    let n = frames.ok_or_else(|| header.error("kinds", "no list or time axis"))?;
+    let (w, h) = (
+        domain.first().copied().unwrap_or(0),
+        domain.get(1).copied().unwrap_or(0),
+    );
+    if domain.iter().skip(2).any(|&d| d > 1) {
+        return Err(header.error("sizes", "a volume per frame (2-D frames are supported)"));
     }
     if element == Element::U16 && fields.get("endian").is_some_and(|e| e == "big") {
         return Err(header.error("endian", "big-endian pixels are not supported"));
     }
-    let spacing = fields
-        .get("spacings")
-        .and_then(|s| {
-            let v: Vec<f64> = s
-                .split_whitespace()
-                .filter_map(|x| x.parse().ok())
-                .collect();
-            let finite = |x: Option<&f64>| x.copied().filter(|x| x.is_finite()).unwrap_or(1.0);
-            (v.len() >= 2).then(|| [finite(v.first()), finite(v.get(1)), finite(v.get(2))])
-        })
-        .unwrap_or([1.0; 3]);
+    // Spacing from `space directions` (the vectors' lengths) or `spacings`.
+    let numbers = |s: &str| -> Vec<f64> {
+        s.split(|c: char| c.is_whitespace() || c == ',' || c == '(' || c == ')')
+            .filter_map(|x| x.parse().ok())
+            .collect()
+    };
+    let spacing = if let Some(d) = fields.get("space directions") {
+        let v = numbers(d);
+        let len = |i: usize| {
+            v.get(3 * i..3 * i + 3)
+                .map(|c| (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt())
+                .filter(|x| x.is_finite() && *x > 0.0)
+                .unwrap_or(1.0)
+        };
+        [len(0), len(1), len(2)]
+    } else if let Some(s) = fields.get("spacings") {
+        let v = numbers(s);
+        let at = |i: usize| v.get(i).copied().filter(|x| x.is_finite()).unwrap_or(1.0);
+        [at(0), at(1), at(2)]
+    } else {
+        [1.0; 3]
+    };
+    let sizes = [w, h, n];
     let raw_owned;
     let raw: &[u8] = match fields.get("data file").or(fields.get("datafile")) {
         Some(name) => {
@@ -879,7 +940,7 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
         None if ended => &bytes[pos..],
         None => return Err(header.error("header", "no blank line before the data")),
     };
-    let expected = sizes.iter().product::<usize>() * element.bytes();
+    let expected = w * h * n * element.bytes();
     let pixels = match field("encoding")? {
         "raw" => raw.to_vec(),
         "gzip" | "gz" => inflate(file, raw, true, expected)?,
@@ -887,7 +948,7 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
             return Err(header.error("encoding", format!("expected raw or gzip, found {other}")))
         }
     };
-    header.into_sequence([sizes[0], sizes[1], sizes[2]], element, spacing, pixels)
+    header.into_sequence(sizes, element, spacing, pixels)
 }
 
 fn write_nrrd(seq: &Sequence, file: &Path, compress: bool) -> Result<(), SequenceError> {
@@ -897,17 +958,34 @@ fn write_nrrd(seq: &Sequence, file: &Path, compress: bool) -> Result<(), Sequenc
     let mut s = String::from(
         "NRRD0004\n# Complete NRRD file format specification at:\n# http://teem.sourceforge.net/nrrd/format.html\n",
     );
+    // As Slicer writes volume sequences: three spatial axes (one slice) and a list axis indexed
+    // by time; PLUS reads the same layout.
     s += &format!(
-        "type: {}\ndimension: 3\nsizes: {w} {h} {n}\nkinds: domain domain list\n",
+        "type: {}\ndimension: 4\nspace: left-posterior-superior\nsizes: {w} {h} 1 {n}\n",
         match element {
             Element::U8 => "unsigned char",
             Element::U16 => "unsigned short",
         }
     );
-    s += &format!("spacings: {} {} nan\n", spacing[0], spacing[1]);
-    s += "endian: little\n";
+    s += &format!(
+        "space directions: ({},0,0) (0,{},0) (0,0,{}) none\n",
+        spacing[0], spacing[1], spacing[2]
+    );
+    s += "kinds: domain domain domain list\nlabels: \"\" \"\" \"\" \"time\"\nendian: little\n";
     s += &format!("encoding: {}\n", if compress { "gzip" } else { "raw" });
-    s += &header_lines(seq, ":=");
+    s += "space origin: (0,0,0)\n";
+    let index: Vec<String> = (0..n)
+        .map(|k| {
+            seq.frames[k]
+                .get("Timestamp")
+                .map_or_else(|| k.to_string(), |t| t.trim().to_string())
+        })
+        .collect();
+    s += &format!(
+        "axis 3 index type:=numeric\naxis 3 index values:={}\n",
+        index.join(" ")
+    );
+    s += &header_lines(seq, ":=", "ultrasound image orientation");
     s += "\n";
     let mut bytes = s.into_bytes();
     if compress {
@@ -1031,6 +1109,28 @@ mod tests {
             4.0
         );
         assert!(s.extra.iter().any(|(k, _)| k == "AnatomicalOrientation"));
+
+        // NRRD as PLUS writes it: four axes, padded keys, the orientation under its NRRD name.
+        let path = dir.path().join("video.seq.nrrd");
+        let mut bytes = b"NRRD0005\n# comment\ntype: uint8\ndimension: 4\nsizes: 3 2 1 2\n\
+            kinds: domain domain domain list\nspace directions: (0.5,0,0) (0,0.1,0) (0,0,1) none\n\
+            endian: little\nencoding: raw\nultrasound image orientation:=UF\n\
+            Seq_Frame0000_Timestamp      :=0.5\nSeq_Frame0001_Timestamp:=0.6\n\n"
+            .to_vec();
+        bytes.extend(0u8..12);
+        std::fs::write(&path, bytes).unwrap();
+        let s = Sequence::read(&path).unwrap();
+        let g = s.image.as_ref().unwrap();
+        assert_eq!(
+            (g.width, g.height, g.spacing[0], g.spacing[1]),
+            (3, 2, 0.5, 0.1)
+        );
+        assert_eq!(g.orientation.code, "UF");
+        assert_eq!(s.timestamp(1).unwrap(), 0.6);
+        // UF: the first column is on the unmarked side, so vector 0 is the last column.
+        let (b, vectors, samples) = s.bscan(1).unwrap();
+        assert_eq!((vectors, samples), (3, 2));
+        assert_eq!(&b[..2], &[8.0, 11.0]);
     }
 
     #[test]
