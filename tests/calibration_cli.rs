@@ -102,6 +102,36 @@ fn session_calibrations_go_into_one_file_the_daemon_can_load() {
     assert!(file.r_sb().unwrap().angle_to(&truth).to_degrees() < 1.5);
     assert!((file.sensor_offset_s().unwrap() + sensor).abs() < 1e-12);
 
+    // The same from a B-mode video sequence and the serial capture.
+    let video = dir.path().join("plane.igs.mha");
+    run_ok(
+        freehand()
+            .arg("export")
+            .arg(&plane)
+            .arg("--out")
+            .arg(&video),
+    );
+    let from_video = dir.path().join("from-video.toml");
+    let out = run_ok(
+        freehand()
+            .args(["calibrate", "spatial", "--json", "--images"])
+            .arg(&video)
+            .arg("--sensor")
+            .arg(plane.join("sensor.cap"))
+            .arg("--out")
+            .arg(&from_video)
+            .arg(format!("--sensor-offset-ms={}", -sensor * 1e3)),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["images_used"].as_u64().unwrap() > 200, "{v}");
+    // Within three of its own standard deviations (8 s of a small geometry: tilt sd ~0.5°).
+    let other = freehand::calibrate::file::CalibrationFile::load(&from_video).unwrap();
+    let sd = v["sd_tilt_yaw_roll_deg"][0].as_f64().unwrap();
+    assert!(
+        other.r_sb().unwrap().angle_to(&truth).to_degrees() < 3.0 * sd + 0.2,
+        "{v}"
+    );
+
     // The daemon's configuration names the file; a damaged one is refused naming it.
     let config = dir.path().join("cart.toml");
     std::fs::write(
