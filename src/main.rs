@@ -115,6 +115,9 @@ enum EvaluateCommand {
         /// Compensate the decorrelation caused by rotation (tilt) between frames.
         #[arg(long)]
         rotation_compensation: bool,
+        /// Leave out patches that are not fully developed speckle (intensity contrast > 1.5).
+        #[arg(long)]
+        speckle_selection: bool,
     },
     /// Repeated spatial calibrations: spread of roll, yaw and tilt about the mean (Table 1).
     CalibrationPrecision {
@@ -379,12 +382,16 @@ fn main() {
             json,
             plot,
             rotation_compensation,
+            speckle_selection,
         }) => evaluate_sensorless(
             &session,
             &curves,
             json,
             plot.as_deref(),
-            rotation_compensation,
+            freehand::sensorless::evaluate::BiasReduction {
+                rotation: rotation_compensation,
+                speckle_selection,
+            },
         ),
         Command::Evaluate(EvaluateCommand::CalibrationPrecision {
             inputs,
@@ -1094,7 +1101,7 @@ fn evaluate_sensorless(
     curves: &Path,
     json: bool,
     plot: Option<&Path>,
-    rotation_compensation: bool,
+    reduction: freehand::sensorless::evaluate::BiasReduction,
 ) -> CliResult {
     use freehand::sensorless::evaluate;
     let curves = freehand::sensorless::DecorrelationCurves::load(curves)?;
@@ -1103,7 +1110,7 @@ fn evaluate_sensorless(
         &frames,
         &curves,
         &freehand::sensorless::PatchGrid::default(),
-        rotation_compensation,
+        reduction,
     );
     if let Some(path) = plot {
         std::fs::write(path, evaluate::plot_svg(&e))

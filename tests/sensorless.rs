@@ -110,7 +110,10 @@ fn tracking_a_frame_allocates_nothing_after_the_first() {
         .map(|k| (k as f64 * 0.1, scanner.frame(k as f64 * 0.1, k)))
         .collect();
     let curves = calibrate(&steps, &grid(), 4.0, 0.1, 1.0).unwrap();
-    let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2, 3, 4]);
+    // With every bias reduction on: they too must not allocate.
+    let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2, 3, 4])
+        .with_rotation_compensation(0.2053)
+        .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST);
     let frames: Vec<EnvelopeFrame> = (0..8)
         .map(|k| scanner.frame(20.0 + k as f64 * 0.15, 50 + k))
         .collect();
@@ -169,4 +172,47 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
     // on the shallow side); with it, it comes within 0.6°.
     assert!(plain < 2.4, "{plain}");
     assert!((compensated - 3.0).abs() < 0.6, "{compensated}");
+}
+
+/// On the shipped tissue-like sweep (sparse scatterers, a specular layer, a strong point), speckle
+/// selection leaves out the patches dominated by strong scatterers, which read too short a
+/// distance and turn the depth-dependent bias into tilt: measured 2026-12-13, tilt error −11.8° →
+/// −3.1°, length −8.9% → +5.5%; with rotation compensation as well +1.6%, −1.3°.
+#[test]
+fn speckle_selection_removes_the_tilt_bias_of_strong_scatterers() {
+    use freehand::sensorless::evaluate::{self, BiasReduction};
+    use freehand::sim::{session, Scenario};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
+    let dir = tempfile::tempdir().unwrap();
+    let mut sessions = Vec::new();
+    for name in ["decorrelation-steps", "linear-sweep-tissue"] {
+        let s = Scenario::load(&root.join(format!("{name}.toml"))).unwrap();
+        let out = dir.path().join(name);
+        session::run(&s, &out).unwrap();
+        sessions.push(evaluate::load_session(&out).unwrap());
+    }
+    let g = PatchGrid::default();
+    let curves = evaluate::calibrate_session(&sessions[0], &g).unwrap();
+    let run = |rotation, speckle_selection| {
+        let e = evaluate::evaluate(
+            &sessions[1],
+            &curves,
+            &g,
+            BiasReduction {
+                rotation,
+                speckle_selection,
+            },
+        );
+        let p = &e.parts[0];
+        (p.length_error_percent, p.tilt_error_deg)
+    };
+    let (plain_len, plain_tilt) = run(false, false);
+    let (len, tilt) = run(false, true);
+    assert!(
+        tilt.abs() < 0.5 * plain_tilt.abs(),
+        "tilt {tilt} vs plain {plain_tilt}"
+    );
+    assert!(len.abs() <= 10.0, "length {len}% (plain {plain_len}%)");
+    let (len, tilt) = run(true, true);
+    assert!(len.abs() <= 5.0 && tilt.abs() < 2.0, "both: {len}% {tilt}°");
 }

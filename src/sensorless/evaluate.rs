@@ -112,17 +112,29 @@ pub struct Evaluation {
     pub tilt_deg: Vec<f64>,
 }
 
-/// Tracks the session's frames and compares with the truth. With `rotation_compensation`, the
-/// tracker divides out the rotational decorrelation (wavelength of the session's probe).
+/// The bias reductions beyond the plain method that an evaluation turns on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct BiasReduction {
+    /// Divide out the rotational decorrelation (wavelength of the session's probe).
+    pub rotation: bool,
+    /// Leave out patches that are not fully developed speckle (intensity contrast above
+    /// [`super::tracker::MAX_SPECKLE_CONTRAST`]).
+    pub speckle_selection: bool,
+}
+
+/// Tracks the session's frames and compares with the truth.
 pub fn evaluate(
     session: &SessionFrames,
     curves: &DecorrelationCurves,
     grid: &PatchGrid,
-    rotation_compensation: bool,
+    reduction: BiasReduction,
 ) -> Evaluation {
     let mut tracker = SensorlessTracker::new(curves.clone(), grid.clone(), vec![1, 2, 3, 4]);
-    if rotation_compensation {
+    if reduction.rotation {
         tracker = tracker.with_rotation_compensation(session.scenario.probe.wavelength_mm());
+    }
+    if reduction.speckle_selection {
+        tracker = tracker.with_speckle_selection(super::tracker::MAX_SPECKLE_CONTRAST);
     }
     let (mut elevation, mut tilt) = (Vec::new(), Vec::new());
     for e in &session.envelopes {

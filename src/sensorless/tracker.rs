@@ -138,13 +138,34 @@ pub struct SensorlessTracker {
     scratch: (Vec<f64>, Vec<f64>),
     /// Wavelength for the rotational-decorrelation compensation (off when `None`).
     rotation_wavelength_mm: Option<f64>,
+    /// Speckle selection: patches of a higher intensity contrast are left out (off: `None`).
+    max_contrast: Option<f64>,
 }
+
+/// The uncertainty given to a distance that carries no information (beyond the curve, or left
+/// out): it then weighs nothing in the plane fit.
+const EXCLUDED_SIGMA_MM: f64 = 10.0;
+
+/// Speckle selection's default limit on a patch's intensity contrast (sd / mean): fully developed
+/// speckle has 1 (exponential intensity); 1.5 passes its estimation spread over a patch of ~20
+/// cells and stops patches dominated by a few strong scatterers.
+pub const MAX_SPECKLE_CONTRAST: f64 = 1.5;
 
 impl SensorlessTracker {
     /// Turns on the compensation of rotational decorrelation (see `fit`) for a probe of
     /// wavelength `lambda_mm` (0.205 mm at 7.5 MHz).
     pub fn with_rotation_compensation(mut self, lambda_mm: f64) -> SensorlessTracker {
         self.rotation_wavelength_mm = Some(lambda_mm);
+        self
+    }
+
+    /// Turns on speckle selection for patches that are not fully developed speckle: a patch
+    /// whose intensity contrast (sd / mean, 1 for fully developed speckle) exceeds `max_contrast`
+    /// is dominated by a few strong scatterers or by structure. Its correlation stays high while
+    /// the probe moves (a bright point correlates with itself, only scaled by the beam profile),
+    /// so the curve would read too short a distance; it is left out of the plane fit.
+    pub fn with_speckle_selection(mut self, max_contrast: f64) -> SensorlessTracker {
+        self.max_contrast = Some(max_contrast);
         self
     }
 
@@ -187,6 +208,7 @@ impl SensorlessTracker {
             matches: Vec::new(),
             scratch: (Vec::new(), Vec::new()),
             rotation_wavelength_mm: None,
+            max_contrast: None,
         }
     }
 
@@ -398,19 +420,24 @@ impl SensorlessTracker {
                     rho = (rho / loss).min(0.999);
                 }
                 let (d, slope) = self.curves.distance(rho, m.depth_mm);
+
                 // σ_ρ for a patch of ~20 independent speckle cells.
                 let sigma_rho = (1.0 - rho * rho).max(0.01) / 20f64.sqrt();
-                let sigma = if slope < -1e-6 {
+                let mut sigma = if slope < -1e-6 {
                     sigma_rho / -slope
                 } else {
-                    10.0
+                    EXCLUDED_SIGMA_MM
                 };
+                // Not fully developed speckle: left out of the plane (see `with_speckle_selection`).
+                if self.max_contrast.is_some_and(|limit| m.contrast > limit) {
+                    sigma = EXCLUDED_SIGMA_MM;
+                }
                 fit.patches.push(PatchEstimate {
                     x_mm: x - cx,
                     y_mm: m.depth_mm - cy,
                     correlation: rho,
                     distance_mm: d,
-                    sigma_mm: sigma.min(10.0),
+                    sigma_mm: sigma.min(EXCLUDED_SIGMA_MM),
                     dx_mm: m.dv * self.pitch_mm,
                     dy_mm: m.ds * self.spacing_mm,
                 });
@@ -456,6 +483,9 @@ pub struct PatchMatch {
     pub correlation: f64,
     pub dv: f64,
     pub ds: f64,
+    /// Intensity contrast (sd / mean) of the patch in the new frame: 1 for fully developed
+    /// speckle, above for a patch dominated by a few strong scatterers.
+    pub contrast: f64,
 }
 
 /// Every patch of the grid of intensity frame `cur` matched against `reference` (both
@@ -527,7 +557,7 @@ fn match_patches_into(
     while v0 + g.patch_vectors + g.search_vectors <= vectors {
         let mut s0 = first_s;
         while s0 <= last_s {
-            if let Some((correlation, dv, ds)) =
+            if let Some((correlation, dv, ds, contrast)) =
                 patch(g, samples, cur, reference, (cur_sums, ref_sums), v0, s0)
             {
                 let depth_mm = (s0 as f64 + (g.patch_samples - 1) as f64 / 2.0) * spacing_mm;
@@ -538,6 +568,7 @@ fn match_patches_into(
                     correlation,
                     dv,
                     ds,
+                    contrast,
                 });
             }
             s0 += g.step_samples;
@@ -602,7 +633,7 @@ fn patch(
     (cur_sums, ref_sums): (&PrefixSums, &PrefixSums),
     v0: usize,
     s0: usize,
-) -> Option<(f64, f64, f64)> {
+) -> Option<(f64, f64, f64, f64)> {
     let (pv, ps) = (g.patch_vectors, g.patch_samples);
     let (m1, s1) = cur_sums.stats(v0, s0, pv, ps);
     if s1 <= 0.0 {
@@ -665,5 +696,5 @@ fn patch(
     let (ov, pv) = refine(at(dv - 1, ds), at(dv + 1, ds));
     let (os, ps) = refine(at(dv, ds - 1), at(dv, ds + 1));
     let peak = (pv + ps - rho).clamp(-1.0, 1.0);
-    Some((peak, dv as f64 + ov, ds as f64 + os))
+    Some((peak, dv as f64 + ov, ds as f64 + os, s1 / m1))
 }
