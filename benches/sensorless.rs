@@ -39,9 +39,26 @@ fn bench(c: &mut Criterion) {
     let sweep = frames(12, 0.15);
     let mut g = c.benchmark_group("sensorless-frame");
     g.sample_size(20);
-    for refs in [vec![1, 2, 3, 4], vec![1]] {
-        let label = format!("references-{}", refs.len());
+    for (refs, reductions) in [
+        (vec![1, 2, 3, 4], true),
+        (vec![1, 2, 3, 4], false),
+        (vec![1], false),
+    ] {
+        let label = format!(
+            "references-{}{}",
+            refs.len(),
+            if reductions {
+                "-rotation-selection"
+            } else {
+                ""
+            }
+        );
         let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), refs);
+        if reductions {
+            tracker = tracker
+                .with_rotation_compensation(0.2053)
+                .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST);
+        }
         for (_, e) in &sweep[..5] {
             tracker.push(e);
         }

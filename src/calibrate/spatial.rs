@@ -384,8 +384,6 @@ pub fn observations(
     sensor_offset_s: f64,
     frame_interval_s: f64,
 ) -> (Vec<LineObservation>, usize) {
-    // The smoothed sensor's own uncertainty is not known here; the floor covers it.
-    let sensor_sd = 0.0;
     let mut rejected = 0;
     let mut out = Vec::with_capacity(lines.len());
     for f in lines {
@@ -393,7 +391,8 @@ pub fn observations(
         match (f.line.line(), q) {
             (Some(l), Some(q_gs)) => out.push(LineObservation {
                 angle: l.angle,
-                angle_sd: l.angle_sd.hypot(sensor_sd),
+                // The smoothed sensor's own uncertainty is covered by MIN_ANGLE_SD_DEG.
+                angle_sd: l.angle_sd,
                 q_gs,
             }),
             _ => rejected += 1,
