@@ -47,17 +47,14 @@ fn bench(c: &mut Criterion) {
         let label = format!(
             "references-{}{}",
             refs.len(),
-            if reductions {
-                "-rotation-selection"
-            } else {
-                ""
-            }
+            if reductions { "-all-reductions" } else { "" }
         );
         let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), refs);
         if reductions {
             tracker = tracker
                 .with_rotation_compensation(0.2053)
-                .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST);
+                .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST)
+                .with_noise_compensation();
         }
         for (_, e) in &sweep[..5] {
             tracker.push(e);

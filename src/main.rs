@@ -118,6 +118,10 @@ enum EvaluateCommand {
         /// Leave out patches that are not fully developed speckle (intensity contrast > 1.5).
         #[arg(long)]
         speckle_selection: bool,
+        /// Compensate the correlation lost to electronic noise (per-patch SNR from the RF above
+        /// the band).
+        #[arg(long)]
+        noise_compensation: bool,
     },
     /// Repeated spatial calibrations: spread of roll, yaw and tilt about the mean (Table 1).
     CalibrationPrecision {
@@ -383,6 +387,7 @@ fn main() {
             plot,
             rotation_compensation,
             speckle_selection,
+            noise_compensation,
         }) => evaluate_sensorless(
             &session,
             &curves,
@@ -391,6 +396,7 @@ fn main() {
             freehand::sensorless::evaluate::BiasReduction {
                 rotation: rotation_compensation,
                 speckle_selection,
+                noise: noise_compensation,
             },
         ),
         Command::Evaluate(EvaluateCommand::CalibrationPrecision {

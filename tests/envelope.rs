@@ -200,3 +200,53 @@ fn impossible_configurations_are_refused() {
     .unwrap();
     assert!(e.to_string().contains("Nyquist"), "{e}");
 }
+
+/// The noise estimate from the RF above the band: for white noise it equals the noise the
+/// envelope itself sees; an echo in the band does not change it.
+#[test]
+fn noise_estimate_from_above_the_band_matches_the_in_band_noise() {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let g = Geometry::new(32, 3818, 14, 66.67e6, 0.3);
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+    let noise = Normal::new(0.0, 200.0).unwrap();
+    let mut d = EnvelopeDetector::new(g, &EnvelopeConfig::default()).unwrap();
+    let mut out = d.new_frame();
+    let mut without_echo = f64::NAN;
+    for echo in [0.0, 2000.0] {
+        let mut rf = RfFrame::new(g);
+        for (i, s) in rf.samples_mut().iter_mut().enumerate() {
+            let t = (i % 3818) as f64 / g.sample_rate_hz;
+            *s = (noise.sample(&mut rng) + echo * (TAU * 7.5e6 * t).cos()).round() as i16;
+        }
+        d.process(&rf, &mut out);
+        let n = out.geometry.samples as usize;
+        let inner = |v: &[f32]| -> f64 {
+            let mut s = 0.0;
+            let mut c = 0.0;
+            for k in 0..32 {
+                for x in &v[k * n + n / 10..(k + 1) * n - n / 10] {
+                    s += *x as f64;
+                    c += 1.0;
+                }
+            }
+            s / c
+        };
+        let estimated = inner(&out.noise);
+        if echo == 0.0 {
+            let intensity: Vec<f32> = out.data.iter().map(|e| e * e).collect();
+            let seen = inner(&intensity);
+            assert!(
+                (estimated / seen - 1.0).abs() < 0.05,
+                "estimated {estimated}, the envelope sees {seen}"
+            );
+            without_echo = estimated;
+        } else {
+            // A tone 20 dB above the noise, in the band: the estimate does not move.
+            assert!(
+                (estimated / without_echo - 1.0).abs() < 0.05,
+                "{estimated} with the echo, {without_echo} without"
+            );
+        }
+    }
+}

@@ -113,7 +113,8 @@ fn tracking_a_frame_allocates_nothing_after_the_first() {
     // With every bias reduction on: they too must not allocate.
     let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2, 3, 4])
         .with_rotation_compensation(0.2053)
-        .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST);
+        .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST)
+        .with_noise_compensation();
     let frames: Vec<EnvelopeFrame> = (0..8)
         .map(|k| scanner.frame(20.0 + k as f64 * 0.15, 50 + k))
         .collect();
@@ -174,19 +175,30 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
     assert!((compensated - 3.0).abs() < 0.6, "{compensated}");
 }
 
-/// On the shipped tissue-like sweep (sparse scatterers, a specular layer, a strong point), speckle
-/// selection leaves out the patches dominated by strong scatterers, which read too short a
-/// distance and turn the depth-dependent bias into tilt: measured 2026-12-13, tilt error −11.8° →
-/// −3.1°, length −8.9% → +5.5%; with rotation compensation as well +1.6%, −1.3°.
+/// Bias reductions on the shipped sessions (measured 2026-12-13, docs/sensorless.md).
+/// - Speckle selection on the tissue-like sweep (sparse scatterers, a specular layer, a strong
+///   point) leaves out the patches dominated by strong scatterers, which read too short a
+///   distance and turn the depth-dependent bias into tilt: tilt error −11.8° → −3.1°, length
+///   −8.9% → +5.5%; with rotation compensation as well +1.6%, −1.3°.
+/// - Noise compensation on the speckle sweep scanned 15 dB noisier than the calibration: length
+///   +19.6% → −3.8%.
 #[test]
-fn speckle_selection_removes_the_tilt_bias_of_strong_scatterers() {
+fn bias_reductions_on_the_shipped_sessions() {
     use freehand::sensorless::evaluate::{self, BiasReduction};
     use freehand::sim::{session, Scenario};
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
     let dir = tempfile::tempdir().unwrap();
     let mut sessions = Vec::new();
-    for name in ["decorrelation-steps", "linear-sweep-tissue"] {
-        let s = Scenario::load(&root.join(format!("{name}.toml"))).unwrap();
+    for name in [
+        "decorrelation-steps",
+        "linear-sweep-tissue",
+        "speckle-rotation",
+    ] {
+        let mut s = Scenario::load(&root.join(format!("{name}.toml"))).unwrap();
+        if name == "speckle-rotation" {
+            s.probe.snr_db_at_10mm -= 15.0;
+            s.probe.snr_db_at_40mm -= 15.0;
+        }
         let out = dir.path().join(name);
         session::run(&s, &out).unwrap();
         sessions.push(evaluate::load_session(&out).unwrap());
@@ -201,6 +213,7 @@ fn speckle_selection_removes_the_tilt_bias_of_strong_scatterers() {
             BiasReduction {
                 rotation,
                 speckle_selection,
+                noise: false,
             },
         );
         let p = &e.parts[0];

@@ -42,6 +42,38 @@ pub fn calibrate(
             }
         }
     }
+    // The signal fraction S / (S + N) of every patch of every frame, per band, from the
+    // envelope's noise estimate (patch positions are the grid's, the same in every frame).
+    let mut fractions: BTreeMap<i64, (f64, f64)> = BTreeMap::new();
+    if frames.len() >= 2 {
+        let g0 = frames[0].1.geometry;
+        let (nv, ns) = (g0.vectors as usize, g0.samples as usize);
+        let positions = match_patches(
+            grid,
+            &intensity[1],
+            &intensity[0],
+            nv,
+            ns,
+            g0.axial_spacing_mm,
+        );
+        for ((_, f), i) in frames.iter().zip(&intensity) {
+            for m in &positions {
+                let (mut s_i, mut s_n) = (0.0f64, 0.0f64);
+                for v in m.vector..m.vector + grid.patch_vectors {
+                    let row = v * ns + m.sample..v * ns + m.sample + grid.patch_samples;
+                    s_i += i[row.clone()].iter().map(|&x| x as f64).sum::<f64>();
+                    s_n += f.noise[row].iter().map(|&x| x as f64).sum::<f64>();
+                }
+                if s_i > 0.0 && s_n.is_finite() {
+                    let e = fractions
+                        .entry((m.depth_mm / band_mm) as i64)
+                        .or_insert((0.0, 0.0));
+                    e.0 += (1.0 - s_n / s_i).clamp(0.05, 1.0);
+                    e.1 += 1.0;
+                }
+            }
+        }
+    }
     let mut bands: BTreeMap<i64, Vec<(f64, f64)>> = BTreeMap::new();
     for ((band, step), (sum, n)) in sums {
         bands
@@ -52,7 +84,10 @@ pub fn calibrate(
     DecorrelationCurves::new(
         bands
             .into_iter()
-            .map(|(b, points)| BandCurve::new((b as f64 + 0.5) * band_mm, points))
+            .map(|(b, points)| BandCurve {
+                signal_fraction: fractions.get(&b).map(|(sum, n)| sum / n),
+                ..BandCurve::new((b as f64 + 0.5) * band_mm, points)
+            })
             .collect(),
     )
 }

@@ -16,6 +16,11 @@ pub struct BandCurve {
     pub depth_mm: f64,
     /// (distance mm, correlation), distances increasing, correlations non-increasing.
     pub points: Vec<(f64, f64)>,
+    /// Mean S / (S + N) of the calibration's patches in this band (echo over echo plus
+    /// electronic noise, from the envelope's noise estimate): the correlation the calibration's
+    /// noise cost is its square. Absent in curves calibrated without a noise estimate.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub signal_fraction: Option<f64>,
 }
 
 /// The set of curves.
@@ -46,7 +51,11 @@ impl BandCurve {
         if points.first().is_none_or(|p| p.0 > 0.0) {
             points.insert(0, (0.0, 1.0));
         }
-        BandCurve { depth_mm, points }
+        BandCurve {
+            depth_mm,
+            points,
+            signal_fraction: None,
+        }
     }
 
     /// Correlation at distance `d`.
@@ -94,6 +103,22 @@ impl DecorrelationCurves {
         })
     }
 
+    /// The calibration's signal fraction S / (S + N) at `depth_mm` (interpolated between bands);
+    /// `None` when the curves have none.
+    pub fn signal_fraction(&self, depth_mm: f64) -> Option<f64> {
+        let b = &self.bands;
+        if depth_mm <= b[0].depth_mm || b.len() == 1 {
+            return b[0].signal_fraction;
+        }
+        for w in b.windows(2) {
+            if depth_mm <= w[1].depth_mm {
+                let t = (depth_mm - w[0].depth_mm) / (w[1].depth_mm - w[0].depth_mm);
+                return Some(w[0].signal_fraction? * (1.0 - t) + w[1].signal_fraction? * t);
+            }
+        }
+        b[b.len() - 1].signal_fraction
+    }
+
     /// Distance and slope for correlation `rho` at `depth_mm` (interpolating between bands).
     pub fn distance(&self, rho: f64, depth_mm: f64) -> (f64, f64) {
         let b = &self.bands;
@@ -136,7 +161,10 @@ impl DecorrelationCurves {
         DecorrelationCurves::new(
             c.bands
                 .into_iter()
-                .map(|b| BandCurve::new(b.depth_mm, b.points))
+                .map(|b| BandCurve {
+                    signal_fraction: b.signal_fraction,
+                    ..BandCurve::new(b.depth_mm, b.points)
+                })
                 .collect(),
         )
         .map_err(|e| err(e.to_string()))

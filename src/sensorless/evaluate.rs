@@ -120,6 +120,9 @@ pub struct BiasReduction {
     /// Leave out patches that are not fully developed speckle (intensity contrast above
     /// [`super::tracker::MAX_SPECKLE_CONTRAST`]).
     pub speckle_selection: bool,
+    /// Compensate the correlation lost to electronic noise (per-patch S / (S + N) from the
+    /// envelope's noise estimate, against the calibration's).
+    pub noise: bool,
 }
 
 /// Tracks the session's frames and compares with the truth.
@@ -135,6 +138,9 @@ pub fn evaluate(
     }
     if reduction.speckle_selection {
         tracker = tracker.with_speckle_selection(super::tracker::MAX_SPECKLE_CONTRAST);
+    }
+    if reduction.noise {
+        tracker = tracker.with_noise_compensation();
     }
     let (mut elevation, mut tilt) = (Vec::new(), Vec::new());
     for e in &session.envelopes {

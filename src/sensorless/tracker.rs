@@ -9,6 +9,10 @@
 //! 3. the weighted least-squares plane d = a + b·x + c·y (x, y from the frame centre) gives the
 //!    elevational offset a, yaw −atan(b) and tilt atan(c) of f relative to r.
 //!
+//! Bias reductions, each off by default: rotational-decorrelation compensation, speckle selection
+//! (patches that are not fully developed speckle left out) and noise compensation (per-patch
+//! S / (S + N) from the envelope's noise estimate); see their `with_…` constructors.
+//!
 //! Estimates from the references are combined by their variances. The sign of elevational motion
 //! comes from the pattern of distances: with a = |f − (f−1)|, a' = |(f−1) − (f−2)| and
 //! a₂ = |f − (f−2)|, continuing motion gives a₂ ≈ a + a', a reversal a₂ ≈ |a − a'|.
@@ -105,6 +109,8 @@ struct Slot {
     index: usize,
     intensity: Vec<f32>,
     sums: PrefixSums,
+    /// Summed-area tables of the frame's noise estimate (noise compensation only).
+    noise: PrefixSums,
     state: TrackedFrame,
 }
 
@@ -140,7 +146,14 @@ pub struct SensorlessTracker {
     rotation_wavelength_mm: Option<f64>,
     /// Speckle selection: patches of a higher intensity contrast are left out (off: `None`).
     max_contrast: Option<f64>,
+    /// Compensate the correlation lost to electronic noise (see `with_noise_compensation`).
+    noise_compensation: bool,
 }
+
+/// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
+/// correlation, inflated by the alignment search's maximum, cannot be scaled back — and is left
+/// out of the plane fit.
+const MIN_NOISE_FACTOR: f64 = 0.5;
 
 /// The uncertainty given to a distance that carries no information (beyond the curve, or left
 /// out): it then weighs nothing in the plane fit.
@@ -166,6 +179,18 @@ impl SensorlessTracker {
     /// so the curve would read too short a distance; it is left out of the plane fit.
     pub fn with_speckle_selection(mut self, max_contrast: f64) -> SensorlessTracker {
         self.max_contrast = Some(max_contrast);
+        self
+    }
+
+    /// Turns on the compensation of correlation lost to electronic noise. With independent noise
+    /// of intensity N on echoes of intensity S, the intensity correlation of two patches is
+    /// scaled by η₁η₂, η = S / (S + N); each patch's η comes from its mean intensity and the
+    /// envelope's noise estimate ([`EnvelopeFrame::noise`], measured above the band), and the
+    /// correlation is scaled by η_cal² / (η₁η₂), η_cal the calibration's own (the curves'
+    /// `signal_fraction`), so that a scan noisier or cleaner than the calibration phantom reads
+    /// the same distances. Without a `signal_fraction` in the curves it does nothing.
+    pub fn with_noise_compensation(mut self) -> SensorlessTracker {
+        self.noise_compensation = true;
         self
     }
 
@@ -209,6 +234,7 @@ impl SensorlessTracker {
             scratch: (Vec::new(), Vec::new()),
             rotation_wavelength_mm: None,
             max_contrast: None,
+            noise_compensation: false,
         }
     }
 
@@ -243,6 +269,7 @@ impl SensorlessTracker {
                     index: usize::MAX,
                     intensity: vec![0.0; nv * ns],
                     sums: PrefixSums::zeroed(nv, ns),
+                    noise: PrefixSums::zeroed(nv, ns),
                     state: TrackedFrame::default(),
                 })
                 .collect();
@@ -263,6 +290,9 @@ impl SensorlessTracker {
                 *i = e * e;
             }
             s.sums.fill(&s.intensity, nv, ns);
+            if self.noise_compensation {
+                s.noise.fill(&frame.noise, nv, ns);
+            }
             s.index = index;
         }
         self.used = 0;
@@ -419,6 +449,25 @@ impl SensorlessTracker {
                     let loss = (-(q * sigma_el).powi(2) / 2.0).exp().max(MIN_ROTATION_LOSS);
                     rho = (rho / loss).min(0.999);
                 }
+                let mut noisy = false;
+                if self.noise_compensation {
+                    if let Some(cal) = self.curves.signal_fraction(m.depth_mm) {
+                        let (pv, ps) = (g.patch_vectors, g.patch_samples);
+                        let eta = |slot: &Slot| {
+                            let i = slot.sums.stats(m.vector, m.sample, pv, ps).0;
+                            let n = slot.noise.stats(m.vector, m.sample, pv, ps).0;
+                            if i > 0.0 && n.is_finite() {
+                                (1.0 - n / i).clamp(0.0, 1.0)
+                            } else {
+                                cal
+                            }
+                        };
+                        let (c, rf) = (&self.slots[cur], &self.slots[reference]);
+                        let loss = eta(c) * eta(rf);
+                        noisy = loss < MIN_NOISE_FACTOR;
+                        rho = (rho * cal * cal / loss.max(MIN_NOISE_FACTOR)).min(0.999);
+                    }
+                }
                 let (d, slope) = self.curves.distance(rho, m.depth_mm);
 
                 // σ_ρ for a patch of ~20 independent speckle cells.
@@ -428,8 +477,9 @@ impl SensorlessTracker {
                 } else {
                     EXCLUDED_SIGMA_MM
                 };
-                // Not fully developed speckle: left out of the plane (see `with_speckle_selection`).
-                if self.max_contrast.is_some_and(|limit| m.contrast > limit) {
+                // Not fully developed speckle, or mostly noise: left out of the plane (see
+                // `with_speckle_selection`, `with_noise_compensation`).
+                if noisy || self.max_contrast.is_some_and(|limit| m.contrast > limit) {
                     sigma = EXCLUDED_SIGMA_MM;
                 }
                 fit.patches.push(PatchEstimate {

@@ -74,6 +74,11 @@ pub struct EnvelopeFrame {
     pub digitiser_ticks: u64,
     pub committed: HostTime,
     pub data: Vec<f32>,
+    /// Electronic-noise intensity in the band, per envelope sample (same layout as `data`, in
+    /// linear intensity even when `data` is log-compressed): estimated from the RF above the
+    /// band, where there is no echo and white noise has the same density. NaN where the
+    /// sampling rate leaves no room above the band.
+    pub noise: Vec<f32>,
 }
 
 impl EnvelopeFrame {
@@ -100,7 +105,18 @@ pub struct EnvelopeDetector {
     base: Vec<Complex32>,
     forward_scratch: Vec<Complex32>,
     inverse_scratch: Vec<Complex32>,
+    /// The noise estimate: first bin and bin count of the noise band above the echo band,
+    /// the factor from its power to the in-band noise intensity, and its baseband buffer.
+    noise_first: usize,
+    noise_bins: usize,
+    noise_scale: f32,
+    noise_base: Vec<Complex32>,
 }
+
+/// The noise band starts this far above the echo band's last weighted bin (the pulse spectrum is
+/// below −60 dB there) and ends short of the Nyquist frequency (anti-aliasing roll-off).
+const NOISE_GUARD_HZ: f64 = 3e6;
+const NOISE_TOP_FRACTION: f64 = 0.95;
 
 impl EnvelopeDetector {
     pub fn new(rf: Geometry, config: &EnvelopeConfig) -> Result<EnvelopeDetector, EnvelopeError> {
@@ -135,7 +151,7 @@ impl EnvelopeDetector {
                 needed: (hi - lo + 2.0 * t) / 1e6,
             });
         }
-        let weights = (first..=last)
+        let weights: Vec<f32> = (first..=last)
             .map(|k| {
                 let f = k as f64 * df;
                 // Flat in the band; raised cosine from 1 at an edge to 0 a transition beyond it.
@@ -155,6 +171,19 @@ impl EnvelopeDetector {
                 (2.0 * h / n_fft as f64) as f32
             })
             .collect();
+        // Noise band: above the echo band, at most as wide as the baseband buffer. White noise has
+        // the same density there; its power times Σ w² (band) / Σ w² (noise band) is the noise
+        // the envelope sees.
+        let w0 = 2.0 / n_fft as f64;
+        let noise_first = last + (NOISE_GUARD_HZ / df).ceil() as usize;
+        let noise_last = ((NOISE_TOP_FRACTION * nyquist / df) as usize).min(n_fft / 2);
+        let noise_bins = noise_last.saturating_sub(noise_first).min(m);
+        let band_power: f64 = weights.iter().map(|&w: &f32| (w as f64).powi(2)).sum();
+        let noise_scale = if noise_bins >= 16 {
+            (band_power / (noise_bins as f64 * w0 * w0)) as f32
+        } else {
+            f32::NAN
+        };
         // Centre the band on DC in the baseband buffer (the shift only changes the phase).
         let centre = (first + last) / 2;
         let base_offset = (m + (first % m) - (centre % m)) % m;
@@ -179,6 +208,10 @@ impl EnvelopeDetector {
             inverse_scratch: vec![Complex32::default(); inverse.get_inplace_scratch_len()],
             time: forward.make_input_vec(),
             base: vec![Complex32::default(); m],
+            noise_first,
+            noise_bins,
+            noise_scale,
+            noise_base: vec![Complex32::default(); m],
             rf,
             out,
             forward,
@@ -207,6 +240,7 @@ impl EnvelopeDetector {
             digitiser_ticks: 0,
             committed: HostTime::from_nanos(0),
             data: vec![0.0; self.out.vectors as usize * self.out.samples as usize],
+            noise: vec![0.0; self.out.vectors as usize * self.out.samples as usize],
         }
     }
 
@@ -225,6 +259,28 @@ impl EnvelopeDetector {
         for v in 0..self.rf.vectors as usize {
             let samples = rf.vector(v);
             self.vector_envelope(samples, &mut out.data[v * n_out..(v + 1) * n_out]);
+            self.vector_noise(&mut out.noise[v * n_out..(v + 1) * n_out]);
+        }
+    }
+
+    /// The in-band noise intensity of the vector last transformed (see [`EnvelopeFrame::noise`]).
+    fn vector_noise(&mut self, out: &mut [f32]) {
+        if self.noise_scale.is_nan() {
+            out.fill(f32::NAN);
+            return;
+        }
+        // 2 / n_fft, as the band weights (the real FFT has n_fft / 2 + 1 bins).
+        let w0 = 1.0 / (self.spectrum.len() - 1) as f32;
+        let band = &self.spectrum[self.noise_first..self.noise_first + self.noise_bins];
+        self.noise_base.fill(Complex32::default());
+        for (b, x) in self.noise_base.iter_mut().zip(band) {
+            *b = x * w0;
+        }
+        self.inverse
+            .process_with_scratch(&mut self.noise_base, &mut self.inverse_scratch);
+        let n = out.len().min(self.noise_base.len());
+        for (o, z) in out[..n].iter_mut().zip(&self.noise_base) {
+            *o = z.norm_sqr() * self.noise_scale;
         }
     }
 

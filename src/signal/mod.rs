@@ -8,6 +8,11 @@
 //! inverse transform is exact and does most of the saving. Optional log compression maps the
 //! envelope to a display dynamic range.
 //!
+//! The same spectrum gives each frame's electronic-noise estimate: the bins above the band,
+//! where there is no echo and white noise has the band's density, brought to baseband by a
+//! second short inverse transform and scaled to the noise the envelope sees
+//! ([`EnvelopeFrame::noise`], used by the sensorless tracker's noise compensation).
+//!
 //! Real-time: plans, weights and buffers are made once in [`EnvelopeDetector::new`];
 //! [`EnvelopeDetector::process`] allocates nothing (tested with a counting allocator).
 
