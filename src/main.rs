@@ -130,7 +130,8 @@ enum EvaluateCommand {
         inputs: Vec<PathBuf>,
         #[arg(long, default_value_t = 25)]
         repeats: usize,
-        /// Where simulated sessions go (kept; default: a temporary directory).
+        /// Where simulated sessions go (kept, and reused when already there; default: a
+        /// temporary directory).
         #[arg(long)]
         work: Option<PathBuf>,
         /// Added to the sensor's timestamps (from `calibrate temporal`).

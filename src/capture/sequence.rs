@@ -113,6 +113,23 @@ pub struct ImageGeometry {
     pub orientation: ImageOrientation,
 }
 
+impl ImageGeometry {
+    /// The image column and row of B-scan vector `v`, sample `s` (the file's orientation).
+    fn pixel_of(&self, v: usize, s: usize) -> (usize, usize) {
+        let x = if self.orientation.x_toward_marked {
+            v
+        } else {
+            self.width - 1 - v
+        };
+        let y = if self.orientation.y_toward_far {
+            s
+        } else {
+            self.height - 1 - s
+        };
+        (x, y)
+    }
+}
+
 /// One frame's fields, without the `Seq_FrameNNNN_` prefix.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct SequenceFrame {
@@ -375,17 +392,8 @@ impl Sequence {
         };
         let mut out = Vec::with_capacity(w * h);
         for v in 0..w {
-            let x = if g.orientation.x_toward_marked {
-                v
-            } else {
-                w - 1 - v
-            };
             for s in 0..h {
-                let y = if g.orientation.y_toward_far {
-                    s
-                } else {
-                    h - 1 - s
-                };
+                let (x, y) = g.pixel_of(v, s);
                 out.push(value(x, y));
             }
         }
@@ -400,17 +408,8 @@ impl Sequence {
             let start = self.pixels.len();
             self.pixels.resize(start + w * h * g.element.bytes(), 0);
             for v in 0..w {
-                let x = if g.orientation.x_toward_marked {
-                    v
-                } else {
-                    w - 1 - v
-                };
                 for s in 0..h {
-                    let y = if g.orientation.y_toward_far {
-                        s
-                    } else {
-                        h - 1 - s
-                    };
+                    let (x, y) = g.pixel_of(v, s);
                     let i = y * w + x;
                     let value = b[v * h + s];
                     match g.element {
