@@ -21,6 +21,11 @@ pub enum ConfigError {
         file: PathBuf,
         source: std::io::Error,
     },
+    #[error("{file}: cannot write: {source}")]
+    Write {
+        file: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{file}: line {line}: {reason}")]
     Syntax {
         file: PathBuf,

@@ -124,43 +124,10 @@ enum EvaluateCommand {
         noise_compensation: bool,
     },
     /// Repeated spatial calibrations: spread of roll, yaw and tilt about the mean (Table 1).
-    CalibrationPrecision {
-        /// Session directories, or a scenario (.toml) simulated `--repeats` times.
-        #[arg(required = true)]
-        inputs: Vec<PathBuf>,
-        #[arg(long, default_value_t = 25)]
-        repeats: usize,
-        /// Where simulated sessions go (kept, and reused when already there; default: a
-        /// temporary directory).
-        #[arg(long)]
-        work: Option<PathBuf>,
-        /// Added to the sensor's timestamps (from `calibrate temporal`).
-        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-        sensor_offset_ms: f64,
-        /// Write each calibration here (calibration-NN.toml).
-        #[arg(long)]
-        out_dir: Option<PathBuf>,
-        #[arg(long)]
-        json: bool,
-    },
+    CalibrationPrecision(cli::calibrate::PrecisionArgs),
     /// The mechanism experiment: errors of the rotations between all pairs of held
     /// orientations, with each calibration (Table 2).
-    OrientationAccuracy {
-        /// A mechanism session directory, or a scenario (.toml) to simulate.
-        input: PathBuf,
-        /// Calibration files, or directories of them.
-        #[arg(long)]
-        calibration: Vec<PathBuf>,
-        /// Also (or only) use the simulator's true R_SB.
-        #[arg(long)]
-        true_calibration: bool,
-        #[arg(long)]
-        work: Option<PathBuf>,
-        #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-        sensor_offset_ms: f64,
-        #[arg(long)]
-        json: bool,
-    },
+    OrientationAccuracy(cli::calibrate::AccuracyArgs),
 }
 
 #[derive(Subcommand)]
@@ -400,36 +367,12 @@ fn main() {
                 noise: noise_compensation,
             },
         ),
-        Command::Evaluate(EvaluateCommand::CalibrationPrecision {
-            inputs,
-            repeats,
-            work,
-            sensor_offset_ms,
-            out_dir,
-            json,
-        }) => cli::calibrate::evaluate_precision(cli::calibrate::PrecisionArgs {
-            inputs,
-            repeats,
-            work,
-            sensor_offset_ms,
-            out_dir,
-            json,
-        }),
-        Command::Evaluate(EvaluateCommand::OrientationAccuracy {
-            input,
-            calibration,
-            true_calibration,
-            work,
-            sensor_offset_ms,
-            json,
-        }) => cli::calibrate::evaluate_accuracy(cli::calibrate::AccuracyArgs {
-            input,
-            calibrations: calibration,
-            true_calibration,
-            work,
-            sensor_offset_ms,
-            json,
-        }),
+        Command::Evaluate(EvaluateCommand::CalibrationPrecision(args)) => {
+            cli::calibrate::evaluate_precision(args)
+        }
+        Command::Evaluate(EvaluateCommand::OrientationAccuracy(args)) => {
+            cli::calibrate::evaluate_accuracy(args)
+        }
         Command::Calibrate(c) => cli::calibrate::calibrate(c),
         Command::Export {
             session,

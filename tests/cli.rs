@@ -107,9 +107,15 @@ impl Drop for Emulator {
 }
 
 fn emulate(link: &Path) -> Emulator {
+    emulate_with(link, &[])
+}
+
+/// An emulated MT9-B at `link` with extra `freehand sensor emulate` arguments.
+fn emulate_with(link: &Path, extra: &[&std::ffi::OsStr]) -> Emulator {
     let mut child = freehand()
         .args(["sensor", "emulate", "--link"])
         .arg(link)
+        .args(extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -336,20 +342,7 @@ fn sim_run_then_both_emulators_play_the_session() {
 
     // The MT9-B emulator follows the session's trajectory: probe it.
     let link = dir.path().join("mt9b");
-    let mut child = freehand()
-        .args(["sensor", "emulate", "--link"])
-        .arg(&link)
-        .arg("--source")
-        .arg(&session)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut pty = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut pty)
-        .unwrap();
-    let _emulator = Emulator(child);
+    let _emulator = emulate_with(&link, &["--source".as_ref(), session.as_os_str()]);
     let stream = freehand()
         .args(["sensor", "stream", "--seconds", "1", "--port"])
         .arg(&link)

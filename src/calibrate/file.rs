@@ -108,7 +108,7 @@ impl CalibrationFile {
             toml::to_string(self).expect("serialisable")
         );
         let tmp = file.with_extension("toml.tmp");
-        let io = |source| ConfigError::Read {
+        let io = |source| ConfigError::Write {
             file: file.into(),
             source,
         };

@@ -14,7 +14,7 @@
 //! fit's covariance, and the range of motion about each B-scan axis, with a warning naming the
 //! motion that is missing.
 
-use crate::orientation::{mean_rotation, rotation, tilt_yaw_roll};
+use crate::orientation::{mean_rotation, tilt_yaw_roll};
 use nalgebra::{DMatrix, DVector, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use serde::Serialize;
@@ -401,15 +401,15 @@ pub fn observations(
     (out, rejected)
 }
 
-/// Rotation from degrees (tilt, yaw, roll), for callers and tests.
-pub fn from_degrees(tilt_yaw_roll_deg: [f64; 3]) -> UnitQuaternion<f64> {
-    let [t, y, r] = tilt_yaw_roll_deg.map(f64::to_radians);
-    rotation(t, y, r)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Rotation from degrees (tilt, yaw, roll).
+    fn from_degrees(tilt_yaw_roll_deg: [f64; 3]) -> UnitQuaternion<f64> {
+        let [t, y, r] = tilt_yaw_roll_deg.map(f64::to_radians);
+        crate::orientation::rotation(t, y, r)
+    }
     use rand_distr::{Distribution, Normal};
 
     /// Observations of a floor with normal `n` in G for orientations of the B-scan

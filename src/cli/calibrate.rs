@@ -2,7 +2,7 @@
 //! evaluations (`evaluate calibration-precision`, `evaluate orientation-accuracy`). The work is
 //! done by `freehand::calibrate`; this file parses, prints and writes files.
 
-use clap::Subcommand;
+use clap::{Args, Subcommand};
 use freehand::calibrate::evaluate::{calibration_precision, orientation_accuracy};
 use freehand::calibrate::file::{CalibrationFile, TemporalSection};
 use freehand::calibrate::session::{self, export_session};
@@ -272,12 +272,24 @@ fn true_r_sb(dir: &Path) -> Option<nalgebra::UnitQuaternion<f64>> {
     Scenario::of_session(dir).ok().map(|s| s.sensor.r_sb())
 }
 
+#[derive(Args)]
 pub struct PrecisionArgs {
+    /// Session directories, or a scenario (.toml) simulated `--repeats` times.
+    #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
+    #[arg(long, default_value_t = 25)]
     pub repeats: usize,
+    /// Where simulated sessions go (kept, and reused when already there; default: a
+    /// temporary directory).
+    #[arg(long)]
     pub work: Option<PathBuf>,
+    /// Added to the sensor's timestamps (from `calibrate temporal`).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub sensor_offset_ms: f64,
+    /// Write each calibration here (calibration-NN.toml).
+    #[arg(long)]
     pub out_dir: Option<PathBuf>,
+    #[arg(long)]
     pub json: bool,
 }
 
@@ -321,12 +333,21 @@ pub fn evaluate_precision(a: PrecisionArgs) -> CliResult {
     Ok(())
 }
 
+#[derive(Args)]
 pub struct AccuracyArgs {
+    /// A mechanism session directory, or a scenario (.toml) to simulate.
     pub input: PathBuf,
+    /// Calibration files, or directories of them.
+    #[arg(long = "calibration")]
     pub calibrations: Vec<PathBuf>,
+    /// Also (or only) use the simulator's true R_SB.
+    #[arg(long)]
     pub true_calibration: bool,
+    #[arg(long)]
     pub work: Option<PathBuf>,
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub sensor_offset_ms: f64,
+    #[arg(long)]
     pub json: bool,
 }
 
