@@ -14,9 +14,11 @@ use crate::capture::tracker::{TrackerRecorder, TrackerSample};
 use crate::capture::CaptureError;
 use freehand_clock::HostTime;
 use freehand_digitiser::RfFrame;
-use freehand_xbus::emulator::{DeviceSpec, EmittedSample, StoredSettings, VirtualMt9b};
+use freehand_xbus::emulator::{
+    DeviceSpec, EmittedSample, LineFaults, LinkTiming, StoredSettings, VirtualLink, VirtualMt9b,
+};
 use freehand_xbus::message::{DataFormat, OrientationMode};
-use freehand_xbus::{LinkEvent, LinkObserver, Session, SessionConfig};
+use freehand_xbus::{Session, SessionConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -229,80 +231,20 @@ fn write_sensor(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
 
     let mut recorder =
         SerialRecorder::create(&dir.join("sensor.cap"), Path::new("simulated"), &config)?;
-    let mut session = Session::new(config);
-    let feed = |session: &mut Session, rec: &mut SerialRecorder, e: LinkEvent<'_>| {
-        rec.observe(&e);
-        session.handle(&e);
-    };
-    feed(
-        &mut session,
+    // The line paced at 115200 baud, USB bursts about every 4 ms: the driver removes a wire time
+    // that is there, and its clock model sees the device's drift.
+    let mut link = VirtualLink::open(
+        mt9b,
+        Session::new(config),
+        LineFaults::new(0.0, 0.0, 0),
+        LinkTiming::realistic(115_200),
+        start,
+        s.seed ^ 0x05B_05B,
         &mut recorder,
-        LinkEvent::Opened {
-            at: start,
-            baud: 115_200,
-        },
     );
     let end = origin + Duration::from_secs_f64(s.trajectory.duration_s() + 0.3);
-    let (mut wire, mut to_device) = (Vec::new(), Vec::new());
-    let mut now = start;
-    // The USB adapter delivers in bursts about every 4 ms; the interval varies by ±0.5 ms (the
-    // adapter's timer, the host's USB frames and scheduling), so the bursts are not locked to
-    // the device's sample period — locked, they would hide the device's clock drift from the
-    // host's clock model, which no real link does.
-    let mut usb = rand_pcg::Pcg64::seed_from_u64(s.seed ^ 0x05B_05B);
-    let mut next_burst = start + Duration::from_millis(4);
-    // The serial line: each byte takes 10 bits at 115200 baud, so a message's last byte reaches
-    // the adapter a wire time after the device sent its first (the driver removes that time).
-    const BYTE_NS: u64 = 10 * 1_000_000_000 / 115_200;
-    let mut line: std::collections::VecDeque<(u64, u8)> = std::collections::VecDeque::new();
-    let mut line_free_ns = 0u64;
-    while now < end {
-        now = now + Duration::from_micros(100);
-        mt9b.handle_timeout(now);
-        mt9b.take_output(&mut wire);
-        for &b in &wire {
-            line_free_ns = line_free_ns.max(now.as_nanos()) + BYTE_NS;
-            line.push_back((line_free_ns, b));
-        }
-        wire.clear();
-        if now >= next_burst {
-            next_burst = now + Duration::from_micros(rand::Rng::gen_range(&mut usb, 3500..4500));
-            while line.front().is_some_and(|&(at, _)| at <= now.as_nanos()) {
-                wire.push(line.pop_front().expect("front").1);
-            }
-            if !wire.is_empty() {
-                feed(
-                    &mut session,
-                    &mut recorder,
-                    LinkEvent::Received {
-                        at: now,
-                        bytes: &wire,
-                    },
-                );
-                wire.clear();
-            }
-        }
-        if session.poll_timeout().is_some_and(|t| t <= now) {
-            feed(&mut session, &mut recorder, LinkEvent::Timer { at: now });
-        }
-        if session.poll_transmit(&mut to_device) {
-            recorder.observe(&LinkEvent::Sent {
-                at: now,
-                bytes: &to_device,
-            });
-            mt9b.handle_input(&to_device, now);
-            to_device.clear();
-        }
-        while session.poll_event().is_some() {}
-    }
-    feed(
-        &mut session,
-        &mut recorder,
-        LinkEvent::Closed {
-            at: now,
-            reason: "end of simulation",
-        },
-    );
+    link.run_until(end, &mut recorder, |_| {});
+    link.close("end of simulation", &mut recorder);
     recorder.finish()?;
 
     let truth_path = dir.join("truth/sensor.csv");

@@ -8,9 +8,15 @@
 //! - [`timing`]: sample counters unwrapped, dropped samples counted, acquisition times estimated;
 //! - [`session`]: the device session as a sans-IO state machine (handshake, identify, configure,
 //!   measure, stall detection);
-//! - [`port`]: the thin I/O adapter: a serial port (serialport) driven from tokio, with baud
-//!   autodetection and reconnection;
-//! - [`emulator`]: a virtual MT9-B (sans-IO) and its pseudo-terminal adapter, with fault injection.
+//! - [`connection`]: the connection policy, sans-IO (baud autodetection, when a rate is wrong,
+//!   reconnection backoff);
+//! - [`port`] (feature `port`): the thin I/O adapter: a serial port (serialport) driven from
+//!   tokio, carrying out the connection policy;
+//! - [`emulator`] (feature `emulator`): a virtual MT9-B (sans-IO), a virtual link joining it to a
+//!   session in virtual time, and a pseudo-terminal adapter, with fault injection.
+//!
+//! Without default features the crate is the protocol, the session and the policy alone: no
+//! tokio, serialport or rand.
 
 pub mod data;
 pub mod frame;
@@ -22,10 +28,17 @@ pub mod mtdata2;
 pub use data::{CoordinateFrame, DataPacket};
 pub use frame::{Decoder, DecoderStats, Frame};
 pub use message::{ErrorCode, Message};
+pub mod connection;
+#[cfg(feature = "emulator")]
 pub mod emulator;
+#[cfg(feature = "port")]
 pub mod port;
 pub mod session;
 pub mod timing;
 
-pub use port::{Baud, Driver, DriverStats, LinkObserver, PortSettings, StopBits};
-pub use session::{Event, LinkEvent, Sample, Session, SessionConfig, SessionError, SessionStats};
+pub use connection::{Baud, PortSettings, StopBits};
+#[cfg(feature = "port")]
+pub use port::{Driver, DriverStats};
+pub use session::{
+    Event, LinkEvent, LinkObserver, Sample, Session, SessionConfig, SessionError, SessionStats,
+};

@@ -7,67 +7,19 @@
 //! [`LinkObserver`] — the capture recorder — so that a recorded session replays exactly.
 //!
 //! Never blocking on a consumer: events go out with `try_send`; when the consumer's queue is full
-//! the event is dropped and counted. Opening fails or the line drops: the driver reopens with
-//! exponential backoff; a failed handshake with nothing intelligible heard moves baud
-//! autodetection to the next rate.
+//! the event is dropped and counted. Which rate to try, when a rate is wrong and how long to wait
+//! before reopening are the sans-IO [`ConnectionPolicy`]'s decisions; this loop carries them out.
 
-use crate::session::{Event, LinkEvent, Session, SessionStats, Step};
+use crate::connection::{Attempt, ConnectionPolicy, Ended, Next, PortSettings, StopBits};
+use crate::session::{Event, LinkEvent, LinkObserver, Session, SessionStats};
 use freehand_clock::HostTime;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use serialport::SerialPort;
 use std::io::{ErrorKind, Read};
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
-
-/// Baud rates tried by autodetection, most likely first.
-pub const AUTODETECT_BAUDS: [u32; 8] = [
-    115_200, 460_800, 230_400, 921_600, 57_600, 38_400, 19_200, 9_600,
-];
-
-/// Baud rate: fixed, or found by trying [`AUTODETECT_BAUDS`].
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum Baud {
-    Auto,
-    Fixed(u32),
-}
-
-/// Stop bits: MTi/MTx devices made before 2008 need two.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum StopBits {
-    One,
-    Two,
-}
-
-/// Where and how to open the port.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct PortSettings {
-    pub path: PathBuf,
-    pub baud: Baud,
-    pub stop_bits: StopBits,
-    /// First and longest wait between reconnection attempts.
-    pub reconnect_min: Duration,
-    pub reconnect_max: Duration,
-}
-
-impl PortSettings {
-    pub fn new(path: impl Into<PathBuf>) -> PortSettings {
-        PortSettings {
-            path: path.into(),
-            baud: Baud::Auto,
-            stop_bits: StopBits::One,
-            reconnect_min: Duration::from_millis(100),
-            reconnect_max: Duration::from_millis(500),
-        }
-    }
-}
-
-/// Receives every link event, in order (the capture recorder).
-pub trait LinkObserver: Send {
-    fn observe(&mut self, event: &LinkEvent<'_>);
-}
 
 /// Counters of the transport, with the session's.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -86,8 +38,6 @@ pub struct DriverStats {
 const CHUNK: usize = 512;
 /// How often the counters are published while connected.
 const STATS_EVERY: Duration = Duration::from_millis(100);
-/// Bytes of garbage, with no valid frame among them, after which autodetection moves on.
-const GARBAGE_BEFORE_NEXT_BAUD: usize = 600;
 
 // Chunks carry their bytes inline: the reader thread allocates nothing per read.
 #[allow(clippy::large_enum_variant)]
@@ -110,26 +60,18 @@ pub struct Driver {
     observer: Option<Box<dyn LinkObserver>>,
     stats: watch::Sender<DriverStats>,
     counters: DriverStats,
-    last_good_baud: Option<u32>,
-}
-
-/// Why a connection attempt ended.
-enum Ended {
-    Shutdown,
-    /// Nothing intelligible was heard at this baud rate: try the next.
-    WrongBaud,
-    Lost,
+    policy: ConnectionPolicy,
 }
 
 impl Driver {
     pub fn new(settings: PortSettings, session: Session) -> Driver {
         Driver {
+            policy: ConnectionPolicy::new(&settings),
             settings,
             session,
             observer: None,
             stats: watch::channel(DriverStats::default()).0,
             counters: DriverStats::default(),
-            last_good_baud: None,
         }
     }
 
@@ -150,53 +92,38 @@ impl Driver {
         events: mpsc::Sender<Event>,
         mut shutdown: watch::Receiver<bool>,
     ) -> Session {
-        let mut backoff = self.settings.reconnect_min;
         'reconnect: loop {
             if *shutdown.borrow() {
                 break;
             }
-            for baud in self.baud_candidates() {
-                match self.connect(baud, &events, &mut shutdown).await {
-                    Ok(Ended::Shutdown) => break 'reconnect,
-                    Ok(Ended::WrongBaud) => continue,
-                    Ok(Ended::Lost) => {
-                        self.counters.link_losses += 1;
-                        if self.session.stats().samples > 0 {
-                            backoff = self.settings.reconnect_min;
+            for baud in self.policy.bauds() {
+                let next = match self.connect(baud, &events, &mut shutdown).await {
+                    Ok(ended) => {
+                        if ended == Ended::Lost {
+                            self.counters.link_losses += 1;
                         }
-                        break;
+                        self.policy.ended(ended, &self.session)
                     }
                     Err(e) => {
                         self.counters.open_failures += 1;
                         tracing::debug!(port = %self.settings.path.display(), %e, "cannot open the MT port");
-                        break;
+                        self.policy.open_failed()
                     }
+                };
+                match next {
+                    Next::NextBaud => continue,
+                    Next::Wait => break,
+                    Next::Stop => break 'reconnect,
                 }
             }
             self.publish_stats();
             tokio::select! {
-                _ = tokio::time::sleep(backoff) => {}
+                _ = tokio::time::sleep(self.policy.backoff()) => {}
                 _ = shutdown.changed() => break,
             }
-            backoff = (backoff * 2).min(self.settings.reconnect_max);
         }
         self.publish_stats();
         self.session
-    }
-
-    fn baud_candidates(&self) -> Vec<u32> {
-        match self.settings.baud {
-            Baud::Fixed(b) => vec![b],
-            Baud::Auto => {
-                let mut v: Vec<u32> = self.last_good_baud.into_iter().collect();
-                v.extend(
-                    AUTODETECT_BAUDS
-                        .iter()
-                        .filter(|&&b| Some(b) != self.last_good_baud),
-                );
-                v
-            }
-        }
     }
 
     fn observe(&mut self, event: &LinkEvent<'_>) {
@@ -241,42 +168,23 @@ impl Driver {
         };
         tracing::info!(port = %path, baud, "MT port open");
         self.counters.baud = baud;
-        let frames_at_open = self.session.stats().decoder.frames;
         self.observe(&LinkEvent::Opened {
             at: HostTime::now(),
             baud,
         });
+        let mut attempt: Attempt = self.policy.attempt(baud, &self.session);
         let mut out = Vec::with_capacity(256);
         let mut link_closed = false;
-        let mut bytes_heard = 0usize;
         let mut last_publish = std::time::Instant::now();
 
         let ended = loop {
             self.flush(&mut *port, &mut out);
             self.forward(events);
-            if self.session.has_failed() {
-                let heard = self.session.stats().decoder.frames > frames_at_open;
-                let at_first_step = self
-                    .session
-                    .awaiting()
-                    .is_none_or(|s| s == Step::EnterConfig);
-                break if !heard && at_first_step && self.settings.baud == Baud::Auto {
-                    Ended::WrongBaud
-                } else {
-                    Ended::Lost
-                };
-            }
-            if self.session.is_measuring() {
-                self.last_good_baud = Some(baud);
-            }
-            // A device streaming at another rate sends garbage: no need to wait out the
-            // handshake's timeouts to know.
-            if self.settings.baud == Baud::Auto
-                && bytes_heard > GARBAGE_BEFORE_NEXT_BAUD
-                && self.session.stats().decoder.frames == frames_at_open
-            {
-                tracing::debug!(baud, "only garbage at this baud rate");
-                break Ended::WrongBaud;
+            if let Some(ended) = self.policy.check(&attempt, &self.session) {
+                if ended == Ended::WrongBaud {
+                    tracing::debug!(baud, "nothing intelligible at this baud rate");
+                }
+                break ended;
             }
             let deadline = self.session.poll_timeout();
             let sleep = async {
@@ -292,7 +200,7 @@ impl Driver {
                 _ = shutdown.changed() => break Ended::Shutdown,
                 chunk = rx.recv() => match chunk {
                     Some(Chunk::Data { at, len, bytes }) => {
-                        bytes_heard += len;
+                        attempt.received(len);
                         self.observe(&LinkEvent::Received { at, bytes: &bytes[..len] });
                     }
                     Some(Chunk::Closed { at, reason }) => {

@@ -254,6 +254,11 @@ impl LinkEvent<'_> {
     }
 }
 
+/// Receives every link event, in order (the capture recorder).
+pub trait LinkObserver: Send {
+    fn observe(&mut self, event: &LinkEvent<'_>);
+}
+
 /// Counters of everything that can go wrong, over the session's whole life.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct SessionStats {

@@ -3,18 +3,16 @@
 
 use freehand_clock::HostTime;
 use freehand_xbus::emulator::{
-    DeviceSpec, EmittedSample, LineFaults, ProbeWobble, SensorErrors, VirtualMt9b,
+    DeviceSpec, EmittedSample, LineFaults, LinkTiming, NoObserver, ProbeWobble, SensorErrors,
+    VirtualLink, VirtualMt9b,
 };
 use freehand_xbus::message::{DataFormat, ErrorCode, OrientationMode};
-use freehand_xbus::session::{Event, LinkEvent, Session, SessionConfig, SessionError, Step};
+use freehand_xbus::session::{Event, Session, SessionConfig, SessionError, Step};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 struct Bench {
-    device: VirtualMt9b,
-    session: Session,
-    faults: LineFaults,
-    now: HostTime,
+    link: VirtualLink,
     emitted: Arc<Mutex<Vec<EmittedSample>>>,
     events: Vec<Event>,
 }
@@ -31,16 +29,17 @@ impl Bench {
         let log = emitted.clone();
         device.on_sample(move |s| log.lock().unwrap().push(*s));
         device.power_on(now);
-        let mut session = Session::new(config);
-        session.handle(&LinkEvent::Opened {
-            at: now,
-            baud: 115_200,
-        });
-        Bench {
+        let link = VirtualLink::open(
             device,
-            session,
+            Session::new(config),
             faults,
+            LinkTiming::coarse(),
             now,
+            1,
+            &mut NoObserver,
+        );
+        Bench {
+            link,
             emitted,
             events: Vec::new(),
         }
@@ -48,34 +47,10 @@ impl Bench {
 
     /// Advances virtual time in 1 ms steps, the USB adapter delivering every 4 ms.
     fn run_for(&mut self, duration: Duration) {
-        let end = self.now + duration;
-        let mut wire = Vec::new();
-        let mut to_device = Vec::new();
-        while self.now < end {
-            self.now = self.now + Duration::from_millis(1);
-            self.device.handle_timeout(self.now);
-            if self.now.as_nanos() / 1_000_000 % 4 == 0 {
-                self.device.take_output(&mut wire);
-                self.faults.apply(&mut wire);
-                if !wire.is_empty() {
-                    self.session.handle(&LinkEvent::Received {
-                        at: self.now,
-                        bytes: &wire,
-                    });
-                    wire.clear();
-                }
-            }
-            if self.session.poll_timeout().is_some_and(|t| t <= self.now) {
-                self.session.handle(&LinkEvent::Timer { at: self.now });
-            }
-            if self.session.poll_transmit(&mut to_device) {
-                self.device.handle_input(&to_device, self.now);
-                to_device.clear();
-            }
-            while let Some(e) = self.session.poll_event() {
-                self.events.push(e);
-            }
-        }
+        let end = self.link.now() + duration;
+        let events = &mut self.events;
+        self.link
+            .run_until(end, &mut NoObserver, |e| events.push(e));
     }
 
     fn samples(&self) -> Vec<freehand_xbus::Sample> {
@@ -145,7 +120,7 @@ fn configures_and_streams_every_representation_and_format() {
             assert!(samples
                 .windows(2)
                 .all(|w| w[1].time.counter == w[0].time.counter + 1));
-            assert_eq!(bench.session.stats().dropped_samples, 0);
+            assert_eq!(bench.link.session.stats().dropped_samples, 0);
         }
     }
 }
@@ -177,7 +152,7 @@ fn estimated_acquisition_times_track_the_device_clock() {
     // constant offset, and the offset is below one burst.
     assert!(spread < 0.5, "max deviation {spread} ms");
     assert!(mean.abs() < 4.0, "offset {mean} ms");
-    let ppm = bench.session.clock_rate_error_ppm().unwrap();
+    let ppm = bench.link.session.clock_rate_error_ppm().unwrap();
     assert!((ppm - 1000.0).abs() < 30.0, "{ppm} ppm");
 }
 
@@ -202,7 +177,7 @@ fn corrupted_line_never_yields_a_corrupt_sample() {
             s.q_gs.angle_to(&sent.measured).to_degrees()
         );
     }
-    let stats = bench.session.stats();
+    let stats = bench.link.session.stats();
     assert!(stats.decoder.checksum_errors > 0);
     let span = samples.last().unwrap().time.counter - samples[0].time.counter + 1;
     assert_eq!(stats.dropped_samples + stats.samples, span);
@@ -224,7 +199,7 @@ fn dropped_bytes_lose_samples_but_never_corrupt_one() {
         assert_eq!(s.packet.packet_counter, Some(sent.counter));
         assert!(s.q_gs.angle_to(&sent.measured).to_degrees() < 0.01, "{s:?}");
     }
-    let stats = bench.session.stats();
+    let stats = bench.link.session.stats();
     // 23-byte frames: about 2.3% of them lose a byte.
     let lost = stats.dropped_samples as f64 / (stats.samples + stats.dropped_samples) as f64;
     assert!((0.01..0.05).contains(&lost), "{lost}");
@@ -256,9 +231,9 @@ fn power_cycle_while_measuring_reconfigures_and_reports_the_gap() {
     let mut bench = Bench::new(quiet_spec(), SessionConfig::default(), 0.0);
     bench.run_for(Duration::from_secs(2));
     let before = bench.samples().len();
-    bench.device.power_off();
+    bench.link.device.power_off();
     bench.run_for(Duration::from_millis(300));
-    bench.device.power_on(bench.now);
+    bench.link.device.power_on(bench.link.now());
     bench.run_for(Duration::from_secs(2));
     let gap = bench.events.iter().find_map(|e| match e {
         Event::Gap(g) => Some(*g),

@@ -172,7 +172,7 @@ impl VirtualMt9b {
     }
 
     /// Bytes from the host.
-    pub fn handle_input(&mut self, bytes: &[u8], now: HostTime) {
+    pub fn handle_received(&mut self, bytes: &[u8], now: HostTime) {
         if self.mode == Mode::Off {
             return;
         }
@@ -219,9 +219,11 @@ impl VirtualMt9b {
         }
     }
 
-    /// Moves the bytes the device sent into `out`.
-    pub fn take_output(&mut self, out: &mut Vec<u8>) {
+    /// Appends the bytes the device sent to `out`; false when it sent nothing.
+    pub fn poll_transmit(&mut self, out: &mut Vec<u8>) -> bool {
+        let sent = !self.out.is_empty();
         out.append(&mut self.out);
+        sent
     }
 
     fn period_ns(&self) -> f64 {
@@ -463,9 +465,9 @@ mod tests {
     fn replies(dev: &mut VirtualMt9b, msg: Message<'_>, now: HostTime) -> Vec<(u8, Vec<u8>)> {
         let mut bytes = Vec::new();
         msg.encode(&mut bytes).unwrap();
-        dev.handle_input(&bytes, now);
+        dev.handle_received(&bytes, now);
         let mut out = Vec::new();
-        dev.take_output(&mut out);
+        dev.poll_transmit(&mut out);
         let mut frames = Vec::new();
         Decoder::default().decode(&out, |f| frames.push((f.mid, f.payload.to_vec())));
         frames
@@ -476,13 +478,13 @@ mod tests {
         let mut dev = device();
         dev.power_on(at(0));
         let mut out = Vec::new();
-        dev.take_output(&mut out);
+        dev.poll_transmit(&mut out);
         assert_eq!(out, [0xFA, 0xFF, 0x3E, 0x00, 0xC3]);
         dev.handle_timeout(at(499));
         assert!(!dev.is_measuring());
         dev.handle_timeout(at(1500));
         let mut out = Vec::new();
-        dev.take_output(&mut out);
+        dev.poll_transmit(&mut out);
         let mut counters = Vec::new();
         let layout = dev.layout();
         Decoder::default().decode(&out, |f| {
@@ -497,7 +499,7 @@ mod tests {
     fn answers_configuration_like_the_device() {
         let mut dev = device();
         dev.power_on(at(0));
-        dev.take_output(&mut Vec::new());
+        dev.poll_transmit(&mut Vec::new());
         assert_eq!(replies(&mut dev, Message::WakeUpAck, at(10)), vec![]);
         assert_eq!(
             replies(&mut dev, Message::ReqDid, at(11)),

@@ -9,11 +9,13 @@
 //! the wrong rate does, which is what baud autodetection has to cope with.
 
 mod device;
+mod link;
 mod motion;
 
 pub use device::{
     DeviceSpec, EmittedSample, SampleObserver, StoredSettings, VirtualMt9b, PERIOD_RANGE,
 };
+pub use link::{LinkTiming, NoObserver, VirtualLink};
 pub use motion::{ErrorState, OrientationScript, ProbeWobble, SensorErrors};
 
 use freehand_clock::HostTime;
@@ -341,10 +343,10 @@ fn run(options: EmulatorOptions, mut device: VirtualMt9b, plug: Plug, control: A
             if !baud_matches {
                 faults.garble(input);
             }
-            device.handle_input(input, now);
+            device.handle_received(input, now);
         }
         device.handle_timeout(now);
-        device.take_output(&mut fresh);
+        device.poll_transmit(&mut fresh);
         if stalled_until.is_some_and(|t| now < t) {
             fresh.clear();
         }
