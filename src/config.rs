@@ -5,75 +5,13 @@
 //! unknown key, a value of the wrong type, a value out of range.
 
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
+use crate::toml_file::{parse_toml, read_text, TomlFileError};
 use freehand_digitiser::Geometry;
-use freehand_xbus::emulator::PERIOD_RANGE;
-use freehand_xbus::message::{baud_code, DataFormat, OrientationMode, PERIOD_CLOCK_HZ};
+use freehand_xbus::message::{baud_code, period_for_rate, DataFormat, OrientationMode};
 use freehand_xbus::{Baud, PortSettings, SessionConfig, StopBits};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::time::Duration;
-
-/// Why a configuration was refused.
-#[derive(Debug, thiserror::Error)]
-pub enum ConfigError {
-    #[error("{file}: cannot read: {source}")]
-    Read {
-        file: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{file}: cannot write: {source}")]
-    Write {
-        file: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{file}: line {line}: {reason}")]
-    Syntax {
-        file: PathBuf,
-        line: usize,
-        reason: String,
-    },
-    #[error("{file}: key `{key}`: {reason}")]
-    Invalid {
-        file: PathBuf,
-        key: String,
-        reason: String,
-    },
-}
-
-/// The text of a TOML file, or an error naming it.
-pub(crate) fn read_text(file: &Path) -> Result<String, ConfigError> {
-    std::fs::read_to_string(file).map_err(|source| ConfigError::Read {
-        file: file.into(),
-        source,
-    })
-}
-
-/// Deserialises TOML text into `T`; errors name `file`, the key path and the line.
-pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(
-    text: &str,
-    file: &Path,
-) -> Result<T, ConfigError> {
-    serde_path_to_error::deserialize(toml::Deserializer::new(text)).map_err(|e| {
-        let key = e.path().to_string();
-        let inner = e.into_inner();
-        let line = inner.span().map_or(0, |s| {
-            text[..s.start.min(text.len())].lines().count().max(1)
-        });
-        if key.is_empty() || key == "." {
-            ConfigError::Syntax {
-                file: file.into(),
-                line,
-                reason: inner.message().to_string(),
-            }
-        } else {
-            ConfigError::Invalid {
-                file: file.into(),
-                key,
-                reason: format!("{} (line {line})", inner.message()),
-            }
-        }
-    })
-}
 
 /// The whole configuration.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -185,16 +123,6 @@ impl SensorConfig {
         c
     }
 
-    /// Loads the calibration file named by `calibration`, if any.
-    pub fn load_calibration(
-        &self,
-    ) -> Result<Option<crate::calibrate::file::CalibrationFile>, ConfigError> {
-        self.calibration
-            .as_deref()
-            .map(crate::calibrate::file::CalibrationFile::load)
-            .transpose()
-    }
-
     pub fn port_settings(&self) -> PortSettings {
         PortSettings {
             path: self.port.clone(),
@@ -215,20 +143,20 @@ impl SensorConfig {
 
 impl Config {
     /// Reads and validates a configuration file.
-    pub fn load(file: &Path) -> Result<Config, ConfigError> {
+    pub fn load(file: &Path) -> Result<Config, TomlFileError> {
         Config::parse(&read_text(file)?, file)
     }
 
     /// Parses and validates configuration text; `file` names it in errors.
-    pub fn parse(text: &str, file: &Path) -> Result<Config, ConfigError> {
+    pub fn parse(text: &str, file: &Path) -> Result<Config, TomlFileError> {
         let config: Config = parse_toml(text, file)?;
         config.validate(file)?;
         Ok(config)
     }
 
     /// Checks every value that the types alone do not.
-    pub fn validate(&self, file: &Path) -> Result<(), ConfigError> {
-        let invalid = |key: &str, reason: String| ConfigError::Invalid {
+    pub fn validate(&self, file: &Path) -> Result<(), TomlFileError> {
+        let invalid = |key: &str, reason: String| TomlFileError::Invalid {
             file: file.into(),
             key: key.into(),
             reason,
@@ -259,18 +187,8 @@ impl Config {
                 format!("expected 1 or 2, found {}", s.stop_bits),
             ));
         }
-        let period = PERIOD_CLOCK_HZ as f64 / s.rate_hz;
-        let (lo, hi) = (*PERIOD_RANGE.start() as f64, *PERIOD_RANGE.end() as f64);
-        if !s.rate_hz.is_finite() || !(lo..=hi).contains(&period.round()) {
-            return Err(invalid(
-                "sensor.rate_hz",
-                format!(
-                    "{} Hz is outside the device's {:.0}–{:.0} Hz",
-                    s.rate_hz,
-                    PERIOD_CLOCK_HZ as f64 / hi,
-                    PERIOD_CLOCK_HZ as f64 / lo
-                ),
-            ));
+        if let Err(reason) = period_for_rate(s.rate_hz) {
+            return Err(invalid("sensor.rate_hz", reason));
         }
         if !(1..=60_000).contains(&s.reply_timeout_ms) {
             return Err(invalid(

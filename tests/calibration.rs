@@ -3,18 +3,21 @@
 //! orientation accuracy of the mechanism experiment, and the refusals (no line, too little
 //! motion). The sessions are simulated once per test run.
 
-use freehand::calibrate::evaluate::{calibration_precision, orientation_accuracy};
+use freehand::calibrate::inputs::{session_sensor, session_tracker};
 use freehand::calibrate::line::LineResult;
-use freehand::calibrate::session::{held_orientations, session_sensor, session_tracker};
 use freehand::calibrate::{self as cal, ImageSignal};
+use freehand::evaluate::calibration::{
+    calibration_precision, held_orientations, orientation_accuracy,
+};
+use freehand::session_dir::SessionDir;
 use freehand::sim::session::{self, COMMIT_DELAY_NS};
 use freehand::sim::Scenario;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Mutex, OnceLock};
 
 /// The shipped scenario `config/scenarios/<name>.toml` (changed by `edit`), simulated once into
 /// a directory shared by the tests of this run.
-fn simulated(name: &str, edit: impl FnOnce(&mut Scenario)) -> PathBuf {
+fn simulated(name: &str, edit: impl FnOnce(&mut Scenario)) -> SessionDir {
     static ROOT: OnceLock<tempfile::TempDir> = OnceLock::new();
     static LOCK: Mutex<()> = Mutex::new(());
     let root = ROOT.get_or_init(|| tempfile::tempdir().unwrap());
@@ -24,9 +27,9 @@ fn simulated(name: &str, edit: impl FnOnce(&mut Scenario)) -> PathBuf {
     )
     .unwrap();
     edit(&mut s);
-    let dir = root.path().join(&s.name);
-    if !dir.join("session.json").exists() {
-        session::run(&s, &dir).unwrap();
+    let dir = SessionDir::new(root.path().join(&s.name));
+    if !dir.exists() {
+        session::run(&s, dir.root()).unwrap();
     }
     dir
 }

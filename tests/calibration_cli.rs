@@ -140,13 +140,17 @@ fn session_calibrations_go_into_one_file_the_daemon_can_load() {
     )
     .unwrap();
     let c = freehand::config::Config::load(&config).unwrap();
-    assert!(c.sensor.load_calibration().unwrap().is_some());
+    assert!(freehand::daemon::load_sensor_calibration(&c)
+        .unwrap()
+        .is_some());
     std::fs::write(
         &cal,
         "format = \"freehand sensor calibration\"\nversion = 7\n",
     )
     .unwrap();
-    let e = c.sensor.load_calibration().unwrap_err().to_string();
+    let e = freehand::daemon::load_sensor_calibration(&c)
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("cal.toml") && e.contains("version"), "{e}");
 }
 

@@ -184,7 +184,8 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
 ///   +19.6% → −3.8%.
 #[test]
 fn bias_reductions_on_the_shipped_sessions() {
-    use freehand::sensorless::evaluate::{self, BiasReduction};
+    use freehand::evaluate::sensorless::{self as evaluate, BiasReduction};
+    use freehand::session_dir::SessionDir;
     use freehand::sim::{session, Scenario};
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
     let dir = tempfile::tempdir().unwrap();
@@ -201,7 +202,7 @@ fn bias_reductions_on_the_shipped_sessions() {
         }
         let out = dir.path().join(name);
         session::run(&s, &out).unwrap();
-        sessions.push(evaluate::load_session(&out).unwrap());
+        sessions.push(evaluate::load_session(&SessionDir::new(out)).unwrap());
     }
     let g = PatchGrid::default();
     let curves = evaluate::calibrate_session(&sessions[0], &g).unwrap();

@@ -2,7 +2,7 @@
 //! spatial calibration R_SB and its temporal offset, each with the figures that say how good it
 //! is. Written by `freehand calibrate`, loaded by the daemon (`[sensor] calibration = "…"`).
 
-use crate::config::{parse_toml, read_text, ConfigError};
+use crate::toml_file::{parse_toml, read_text, TomlFileError};
 use nalgebra::{Quaternion, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -55,10 +55,10 @@ impl Default for CalibrationFile {
 }
 
 impl CalibrationFile {
-    pub fn load(file: &Path) -> Result<CalibrationFile, ConfigError> {
+    pub fn load(file: &Path) -> Result<CalibrationFile, TomlFileError> {
         let text = read_text(file)?;
         let c: CalibrationFile = parse_toml(&text, file)?;
-        let bad = |key: &str, reason: String| ConfigError::Invalid {
+        let bad = |key: &str, reason: String| TomlFileError::Invalid {
             file: file.into(),
             key: key.into(),
             reason,
@@ -93,7 +93,7 @@ impl CalibrationFile {
     }
 
     /// Loads `file` if it exists, for updating one section and keeping the other.
-    pub fn load_or_default(file: &Path) -> Result<CalibrationFile, ConfigError> {
+    pub fn load_or_default(file: &Path) -> Result<CalibrationFile, TomlFileError> {
         if file.exists() {
             CalibrationFile::load(file)
         } else {
@@ -102,13 +102,13 @@ impl CalibrationFile {
     }
 
     /// Writes the file (through a temporary file and a rename, so a reader never sees half).
-    pub fn save(&self, file: &Path) -> Result<(), ConfigError> {
+    pub fn save(&self, file: &Path) -> Result<(), TomlFileError> {
         let text = format!(
             "# freehand orientation-sensor calibration (docs/calibration-file.md)\n{}",
             toml::to_string(self).expect("serialisable")
         );
         let tmp = file.with_extension("toml.tmp");
-        let io = |source| ConfigError::Write {
+        let io = |source| TomlFileError::Write {
             file: file.into(),
             source,
         };

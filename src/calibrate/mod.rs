@@ -1,18 +1,18 @@
 //! Calibration of the orientation sensor against the B-scans: line detection of the water-bath
 //! floor, plane-based spatial calibration (R_SB), temporal calibration (the lag between two
-//! streams), the calibration file, and the accuracy evaluations of the reference paper.
+//! streams), the calibration file, and the calibration inputs read from recordings. The paper's
+//! accuracy evaluations are in [`crate::evaluate::calibration`].
 
-pub mod evaluate;
 pub mod file;
+pub mod inputs;
 pub mod line;
-pub mod session;
 pub mod spatial;
 pub mod streams;
 pub mod temporal;
 
+use crate::session_dir::SessionDir;
 use line::{LineDetector, LineDetectorConfig};
 use spatial::{SpatialCalibration, SpatialError};
-use std::path::Path;
 use streams::{FrameLine, OrientationTrack, PositionTrack, StreamError};
 use temporal::{Signal, TemporalCalibration, TemporalConfig, TemporalError};
 
@@ -28,7 +28,7 @@ pub enum CalibrateError {
         source: TemporalError,
     },
     #[error(transparent)]
-    Config(#[from] crate::config::ConfigError),
+    Config(#[from] crate::toml_file::TomlFileError),
     #[error(transparent)]
     Sequence(#[from] crate::capture::sequence::SequenceError),
     #[error("{0}")]
@@ -36,7 +36,7 @@ pub enum CalibrateError {
 }
 
 /// Which property of the floor's line the image signal is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum ImageSignal {
     /// Depth of the line at mid-width (mm): follows the probe's height over the floor.
@@ -74,12 +74,9 @@ pub fn frame_interval(lines: &[FrameLine]) -> f64 {
 }
 
 /// Lines of every frame of a session directory's RF capture.
-pub fn session_lines(dir: &Path) -> Result<Vec<FrameLine>, CalibrateError> {
+pub fn session_lines(dir: &SessionDir) -> Result<Vec<FrameLine>, CalibrateError> {
     let mut detector = LineDetector::new(LineDetectorConfig::default());
-    Ok(streams::lines_of_capture(
-        &dir.join("rf.cap"),
-        &mut detector,
-    )?)
+    Ok(streams::lines_of_capture(&dir.rf_capture(), &mut detector)?)
 }
 
 /// Spatial calibration from the lines and the sensor's orientations (offset added to the

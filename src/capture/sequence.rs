@@ -19,6 +19,10 @@ use std::collections::{BTreeMap, VecDeque};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
+/// 8-bit images are B-mode: log-compressed over this range (as `session_dir::export` writes them);
+/// the line detector works on amplitudes, so they are expanded back.
+pub const BMODE_DYNAMIC_RANGE_DB: f32 = 50.0;
+
 #[derive(Debug, thiserror::Error)]
 pub enum SequenceError {
     #[error("{file}: {source}")]

@@ -1,16 +1,16 @@
 //! Sensorless tracking: probe motion from the images (in-plane registration, out-of-plane
-//! speckle decorrelation). Work in progress (issue 5): curves and the streaming tracker are here;
-//! the bias reduction (noise compensation, coherency) and the evaluation goals are not yet met.
+//! speckle decorrelation), with its bias reductions (rotation compensation, speckle selection,
+//! noise compensation); docs/sensorless.md.
 //!
 //! - [`curves`]: decorrelation curves per depth band, calibration file, monotone look-up;
 //! - [`tracker`]: the streaming tracker (patch matching, distances, plane fits, references,
 //!   direction of motion);
-//! - [`calibrate`]: curves from frames at known elevational positions (the simulator's);
-//! - [`evaluate`]: the tracker over a simulated session against its ground truth.
+//! - [`calibrate`]: curves from frames at known elevational positions.
+//!
+//! The evaluation against a simulated session's truth is [`crate::evaluate::sensorless`].
 
 pub mod calibrate;
 pub mod curves;
-pub mod evaluate;
 pub mod tracker;
 
 pub use curves::DecorrelationCurves;

@@ -123,21 +123,21 @@ fn yes() -> bool {
     true
 }
 
-/// Why a scenario was refused: the configuration's errors (file, key, line, reason).
-pub use crate::config::ConfigError as ScenarioError;
+use crate::session_dir::{SessionDir, SessionDirError};
+use crate::toml_file::TomlFileError;
 
 impl Scenario {
-    pub fn load(file: &Path) -> Result<Scenario, ScenarioError> {
-        Scenario::parse(&crate::config::read_text(file)?, file)
+    pub fn load(file: &Path) -> Result<Scenario, TomlFileError> {
+        Scenario::parse(&crate::toml_file::read_text(file)?, file)
     }
 
-    pub fn parse(text: &str, file: &Path) -> Result<Scenario, ScenarioError> {
-        let invalid = |key: String, reason: String| ScenarioError::Invalid {
+    pub fn parse(text: &str, file: &Path) -> Result<Scenario, TomlFileError> {
+        let invalid = |key: String, reason: String| TomlFileError::Invalid {
             file: file.into(),
             key,
             reason,
         };
-        let scenario: Scenario = crate::config::parse_toml(text, file)?;
+        let scenario: Scenario = crate::toml_file::parse_toml(text, file)?;
         scenario
             .trajectory
             .check()
@@ -159,14 +159,8 @@ impl Scenario {
                 "must not be negative".into(),
             ));
         }
-        if !(10.0..=512.0).contains(&scenario.sensor.rate_hz) {
-            return Err(invalid(
-                "sensor.rate_hz".into(),
-                format!(
-                    "{} Hz is outside the MT9-B's 10–512 Hz",
-                    scenario.sensor.rate_hz
-                ),
-            ));
+        if let Err(reason) = freehand_xbus::message::period_for_rate(scenario.sensor.rate_hz) {
+            return Err(invalid("sensor.rate_hz".into(), reason));
         }
         if !super::trajectory::positive(scenario.tracker.rate_hz) {
             return Err(invalid("tracker.rate_hz".into(), "must be positive".into()));
@@ -175,18 +169,17 @@ impl Scenario {
     }
 
     /// The scenario a session directory was made from (its `session.json`).
-    pub fn of_session(dir: &Path) -> Result<Scenario, ScenarioError> {
-        let file = dir.join("session.json");
-        let invalid = |key: &str, reason: String| ScenarioError::Invalid {
-            file: file.clone(),
+    pub fn of_session(dir: &SessionDir) -> Result<Scenario, TomlFileError> {
+        let invalid = |key: &str, reason: String| TomlFileError::Invalid {
+            file: dir.metadata_file(),
             key: key.into(),
             reason,
         };
-        let text = crate::config::read_text(&file)?;
-        let meta: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| invalid("", e.to_string()))?;
-        serde_json::from_value(meta["scenario"].clone())
-            .map_err(|e| invalid("scenario", e.to_string()))
+        let meta = dir.read_metadata().map_err(|e| match e {
+            SessionDirError::Io { path, source } => TomlFileError::Read { file: path, source },
+            other => invalid("", other.to_string()),
+        })?;
+        serde_json::from_value(meta.scenario).map_err(|e| invalid("scenario", e.to_string()))
     }
 
     pub fn frames(&self) -> usize {

@@ -12,6 +12,10 @@ use crate::capture::rf::RfRecorder;
 use crate::capture::serial::SerialRecorder;
 use crate::capture::tracker::{TrackerRecorder, TrackerSample};
 use crate::capture::CaptureError;
+use crate::session_dir::{
+    self, SessionDir, SessionDirError, SessionFiles, SessionMetadata, SessionSummary, SessionTruth,
+    TruthFrame, TruthSensorSample, TruthTrackerSample, TruthWriter,
+};
 use freehand_clock::HostTime;
 use freehand_digitiser::RfFrame;
 use freehand_xbus::emulator::{
@@ -22,8 +26,7 @@ use freehand_xbus::{Session, SessionConfig};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -36,87 +39,15 @@ pub const COMMIT_DELAY_NS: u64 = 1_000_000;
 pub enum SessionError {
     #[error(transparent)]
     Capture(#[from] CaptureError),
-    #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
-    #[error("{path}: line {line}: expected frame, acquired_ns and 7 pose numbers")]
-    Truth { path: PathBuf, line: usize },
-}
-
-/// What a run wrote.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
-pub struct SessionSummary {
-    pub frames: usize,
-    pub sensor_samples: usize,
-    pub tracker_samples: usize,
-}
-
-fn io(path: &Path) -> impl Fn(std::io::Error) -> SessionError + '_ {
-    move |source| SessionError::Io {
-        path: path.into(),
-        source,
-    }
-}
-
-fn pose_fields(p: &Isometry3<f64>) -> String {
-    let (t, q) = (p.translation.vector, p.rotation);
-    format!(
-        "{:.9},{:.9},{:.9},{:.12},{:.12},{:.12},{:.12}",
-        t.x, t.y, t.z, q.w, q.i, q.j, q.k
-    )
-}
-
-fn quat_fields(q: &UnitQuaternion<f64>) -> String {
-    format!("{:.12},{:.12},{:.12},{:.12}", q.w, q.i, q.j, q.k)
-}
-
-/// One frame's truth (`truth/frames.csv`).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct TruthFrame {
-    pub frame: u64,
-    pub acquired_ns: u64,
-    /// `phantom_from_bscan`.
-    pub pose: Isometry3<f64>,
-}
-
-/// Reads a session's `truth/frames.csv`; errors name the file and line.
-pub fn read_truth_frames(dir: &Path) -> Result<Vec<TruthFrame>, SessionError> {
-    let path = dir.join("truth/frames.csv");
-    let text = std::fs::read_to_string(&path).map_err(io(&path))?;
-    let mut out = Vec::new();
-    for (n, line) in text.lines().enumerate().skip(1) {
-        let fields: Vec<&str> = line.split(',').collect();
-        let v: Vec<f64> = fields
-            .iter()
-            .skip(2)
-            .map(|x| x.trim().parse().unwrap_or(f64::NAN))
-            .collect();
-        let ids = (
-            fields[0].trim().parse::<u64>(),
-            fields.get(1).map(|x| x.trim().parse::<u64>()),
-        );
-        let (Ok(frame), Some(Ok(acquired_ns))) = ids else {
-            return Err(SessionError::Truth { path, line: n + 1 });
-        };
-        if v.len() != 7 || v.iter().any(|x| !x.is_finite()) {
-            return Err(SessionError::Truth { path, line: n + 1 });
-        }
-        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(v[3], v[4], v[5], v[6]));
-        out.push(TruthFrame {
-            frame,
-            acquired_ns,
-            pose: Isometry3::from_parts(Translation3::new(v[0], v[1], v[2]), q),
-        });
-    }
-    Ok(out)
+    #[error(transparent)]
+    SessionDir(#[from] SessionDirError),
 }
 
 /// Writes the session of `scenario` into `dir` (created; existing capture files are never
 /// overwritten).
 pub fn run(scenario: &Scenario, dir: &Path) -> Result<SessionSummary, SessionError> {
-    std::fs::create_dir_all(dir.join("truth")).map_err(io(dir))?;
+    let dir = &SessionDir::new(dir);
+    dir.create()?;
     let frames = write_rf(scenario, dir)?;
     let sensor_samples = if scenario.sensor.enabled {
         write_sensor(scenario, dir)?
@@ -135,46 +66,34 @@ pub fn run(scenario: &Scenario, dir: &Path) -> Result<SessionSummary, SessionErr
     };
     let r_sb = scenario.sensor.r_sb();
     let o = scenario.sensor.global_from_phantom();
-    let meta = serde_json::json!({
-        "format": "freehand simulator session",
-        "version": 1,
-        "scenario": scenario,
-        "geometry": scenario.probe.geometry(),
-        "t0_ns": SESSION_T0_NS,
-        "files": {
-            "rf": "rf.cap", "sensor": if scenario.sensor.enabled { Some("sensor.cap") } else { None },
-            "tracker": if scenario.tracker.enabled { Some("tracker.cap") } else { None },
-            "frames": "truth/frames.csv", "sensor_truth": "truth/sensor.csv", "tracker_truth": "truth/tracker.csv",
+    let meta = SessionMetadata {
+        format: session_dir::FORMAT.into(),
+        version: 1,
+        scenario: serde_json::to_value(scenario).expect("a scenario serialises"),
+        geometry: scenario.probe.geometry(),
+        t0_ns: SESSION_T0_NS,
+        files: SessionFiles::standard(scenario.sensor.enabled, scenario.tracker.enabled),
+        truth: SessionTruth {
+            r_sb: [r_sb.w, r_sb.i, r_sb.j, r_sb.k],
+            global_from_phantom: [o.w, o.i, o.j, o.k],
+            frame_commit_delay_ms: COMMIT_DELAY_NS as f64 * 1e-6,
+            sensor_latency_ms: scenario.sensor.latency_ms,
+            tracker_latency_ms: scenario.tracker.latency_ms,
+            sensor_clock_drift_ppm: scenario.sensor.clock_drift_ppm,
         },
-        "truth": {
-            "r_sb": [r_sb.w, r_sb.i, r_sb.j, r_sb.k],
-            "global_from_phantom": [o.w, o.i, o.j, o.k],
-            "frame_commit_delay_ms": COMMIT_DELAY_NS as f64 * 1e-6,
-            "sensor_latency_ms": scenario.sensor.latency_ms,
-            "tracker_latency_ms": scenario.tracker.latency_ms,
-            "sensor_clock_drift_ppm": scenario.sensor.clock_drift_ppm,
-        },
-        "summary": summary,
-    });
-    let path = dir.join("session.json");
-    std::fs::write(
-        &path,
-        serde_json::to_string_pretty(&meta).expect("JSON") + "\n",
-    )
-    .map_err(io(&path))?;
+        summary: summary.clone(),
+    };
+    dir.write_metadata(&meta)?;
     Ok(summary)
 }
 
 /// The frames: rendered one by one (bounded memory) into `rf.cap`, truth in `truth/frames.csv`.
-fn write_rf(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
+fn write_rf(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
     let mut renderer = Renderer::new(s.probe.clone(), s.phantom.clone(), s.seed);
     renderer.add_noise = s.electronic_noise;
     let g = renderer.geometry();
-    let mut recorder = RfRecorder::create(&dir.join("rf.cap"), g)?;
-    let truth_path = dir.join("truth/frames.csv");
-    let mut truth =
-        std::io::BufWriter::new(std::fs::File::create(&truth_path).map_err(io(&truth_path))?);
-    writeln!(truth, "frame,acquired_ns,tx_mm,ty_mm,tz_mm,qw,qx,qy,qz").map_err(io(&truth_path))?;
+    let mut recorder = RfRecorder::create(&dir.rf_capture(), g)?;
+    let mut truth = TruthWriter::create(&dir.truth_frames())?;
     let mut rf = RfFrame::new(g);
     let n = s.frames();
     for f in 0..n {
@@ -191,15 +110,19 @@ fn write_rf(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
         rf.digitiser_ticks = (t * g.sample_rate_hz).round() as u64;
         rf.committed = HostTime::from_nanos(acquired + COMMIT_DELAY_NS);
         recorder.append(&rf)?;
-        writeln!(truth, "{f},{acquired},{}", pose_fields(&pose)).map_err(io(&truth_path))?;
+        truth.append(&TruthFrame {
+            frame: f as u64,
+            acquired_ns: acquired,
+            pose,
+        })?;
     }
     recorder.finish()?;
-    truth.flush().map_err(io(&truth_path))?;
+    truth.finish()?;
     Ok(n)
 }
 
 /// The MT9-B: emulated device ↔ driver session in virtual time, recorded into `sensor.cap`.
-fn write_sensor(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
+fn write_sensor(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
     let spec = &s.sensor;
     let config = SessionConfig::orientation(
         spec.rate_hz,
@@ -230,7 +153,7 @@ fn write_sensor(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
     mt9b.power_on(start);
 
     let mut recorder =
-        SerialRecorder::create(&dir.join("sensor.cap"), Path::new("simulated"), &config)?;
+        SerialRecorder::create(&dir.sensor_capture(), Path::new("simulated"), &config)?;
     // The line paced at 115200 baud, USB bursts about every 4 ms: the driver removes a wire time
     // that is there, and its clock model sees the device's drift.
     let mut link = VirtualLink::open(
@@ -247,42 +170,29 @@ fn write_sensor(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
     link.close("end of simulation", &mut recorder);
     recorder.finish()?;
 
-    let truth_path = dir.join("truth/sensor.csv");
-    let mut truth =
-        std::io::BufWriter::new(std::fs::File::create(&truth_path).map_err(io(&truth_path))?);
-    writeln!(truth, "counter,acquired_ns,true_qw,true_qx,true_qy,true_qz,measured_qw,measured_qx,measured_qy,measured_qz").map_err(io(&truth_path))?;
+    let mut truth = TruthWriter::create(&dir.truth_sensor())?;
     let emitted = emitted.lock().map(|v| v.clone()).unwrap_or_default();
     for e in &emitted {
-        writeln!(
-            truth,
-            "{},{},{},{}",
-            e.counter,
-            e.acquired.as_nanos(),
-            quat_fields(&e.truth),
-            quat_fields(&e.measured)
-        )
-        .map_err(io(&truth_path))?;
+        truth.append(&TruthSensorSample {
+            counter: e.counter as u64,
+            acquired_ns: e.acquired.as_nanos(),
+            truth: e.truth,
+            measured: e.measured,
+        })?;
     }
-    truth.flush().map_err(io(&truth_path))?;
+    truth.finish()?;
     Ok(emitted.len())
 }
 
 /// The optical tracker: poses of the B-scan at its rate with noise, stamped after its latency.
-fn write_tracker(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
+fn write_tracker(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
     let spec = &s.tracker;
     let mut recorder = TrackerRecorder::create(
-        &dir.join("tracker.cap"),
+        &dir.tracker_capture(),
         spec.rate_hz,
         "probe (phantom_from_bscan)",
     )?;
-    let truth_path = dir.join("truth/tracker.csv");
-    let mut truth =
-        std::io::BufWriter::new(std::fs::File::create(&truth_path).map_err(io(&truth_path))?);
-    writeln!(
-        truth,
-        "counter,true_ns,stamped_ns,tx_mm,ty_mm,tz_mm,qw,qx,qy,qz"
-    )
-    .map_err(io(&truth_path))?;
+    let mut truth = TruthWriter::create(&dir.truth_tracker())?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed ^ 0x7AC4_E400);
     // Per-axis σ giving the configured RMS (3D) error.
     let pos = Normal::new(0.0, spec.position_rms_mm / 3f64.sqrt()).expect("σ ≥ 0");
@@ -310,10 +220,14 @@ fn write_tracker(s: &Scenario, dir: &Path) -> Result<usize, SessionError> {
             at: HostTime::from_nanos(stamped),
             pose: noise * pose,
         })?;
-        writeln!(truth, "{k},{true_ns},{stamped},{}", pose_fields(&pose))
-            .map_err(io(&truth_path))?;
+        truth.append(&TruthTrackerSample {
+            counter: k,
+            true_ns,
+            stamped_ns: stamped,
+            pose,
+        })?;
     }
     recorder.finish()?;
-    truth.flush().map_err(io(&truth_path))?;
+    truth.finish()?;
     Ok(n as usize)
 }

@@ -210,6 +210,26 @@ pub fn baud_code(baud: u32) -> Option<u8> {
 /// The sample-period clock: periods are counted in units of 1/115200 s.
 pub const PERIOD_CLOCK_HZ: u32 = 115_200;
 
+/// The sample periods the device accepts (SetPeriod), in ticks of [`PERIOD_CLOCK_HZ`]:
+/// 10 to 512 samples per second.
+pub const PERIOD_RANGE: std::ops::RangeInclusive<u16> = 225..=11520;
+
+/// The SetPeriod value for `rate_hz` samples per second, or why the device cannot sample at that
+/// rate.
+pub fn period_for_rate(rate_hz: f64) -> Result<u16, String> {
+    let period = (PERIOD_CLOCK_HZ as f64 / rate_hz).round();
+    let (lo, hi) = (*PERIOD_RANGE.start() as f64, *PERIOD_RANGE.end() as f64);
+    if rate_hz.is_finite() && (lo..=hi).contains(&period) {
+        Ok(period as u16)
+    } else {
+        Err(format!(
+            "{rate_hz} Hz is outside the device's {:.0}–{:.0} Hz",
+            PERIOD_CLOCK_HZ as f64 / hi,
+            PERIOD_CLOCK_HZ as f64 / lo
+        ))
+    }
+}
+
 /// Legacy output mode (SetOutputMode, 16 bits): which blocks MTData carries.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(transparent)]

@@ -13,7 +13,7 @@ use crate::data::{from_nwu, CoordinateFrame, DataPacket};
 use crate::frame::Decoder;
 use crate::message::{
     baud_from_code, DeviceConfiguration, ErrorCode, Message, OrientationMode, OutputMode,
-    OutputSettings, Setting, PERIOD_CLOCK_HZ,
+    OutputSettings, Setting, PERIOD_CLOCK_HZ, PERIOD_RANGE,
 };
 use crate::mtdata::MtDataLayout;
 use freehand_clock::HostTime;
@@ -21,7 +21,6 @@ use nalgebra::{UnitQuaternion, Vector3};
 use std::time::Duration;
 
 /// Valid sample periods (512 Hz down to 10 Hz).
-pub const PERIOD_RANGE: std::ops::RangeInclusive<u16> = 225..=11520;
 const WAKE_UP_WINDOW: Duration = Duration::from_millis(500);
 /// Earth's field in G (north, west, up), normalised units as the MT9 reports them.
 const EARTH_FIELD: [f64; 3] = [0.48, 0.0, -0.88];

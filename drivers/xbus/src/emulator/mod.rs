@@ -12,9 +12,7 @@ mod device;
 mod link;
 mod motion;
 
-pub use device::{
-    DeviceSpec, EmittedSample, SampleObserver, StoredSettings, VirtualMt9b, PERIOD_RANGE,
-};
+pub use device::{DeviceSpec, EmittedSample, SampleObserver, StoredSettings, VirtualMt9b};
 pub use link::{LinkTiming, NoObserver, VirtualLink};
 pub use motion::{ErrorState, OrientationScript, ProbeWobble, SensorErrors};
 

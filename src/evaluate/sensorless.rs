@@ -2,17 +2,18 @@
 //! accumulated elevational length and tilt, separately for the forward and reverse parts of a
 //! sweep (the form of the paper's Tables 3 and 4), and an SVG plot.
 
-use super::calibrate::calibrate;
-use super::curves::{CurveError, DecorrelationCurves};
-use super::tracker::{PatchGrid, SensorlessTracker};
 use crate::capture::rf::{RfReader, RfRecord};
 use crate::capture::CaptureError;
+use crate::sensorless::calibrate::calibrate;
+use crate::sensorless::curves::{CurveError, DecorrelationCurves};
+use crate::sensorless::tracker::{PatchGrid, SensorlessTracker, MAX_SPECKLE_CONTRAST};
+use crate::session_dir::{SessionDir, SessionDirError};
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
 use crate::sim::Scenario;
 use freehand_digitiser::RfFrame;
 use nalgebra::{Isometry3, Point3};
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvaluateError {
@@ -25,9 +26,9 @@ pub enum EvaluateError {
     #[error("{file}: {reason}")]
     Session { file: PathBuf, reason: String },
     #[error(transparent)]
-    Scenario(#[from] crate::sim::scenario::ScenarioError),
+    Scenario(#[from] crate::toml_file::TomlFileError),
     #[error(transparent)]
-    Truth(#[from] crate::sim::session::SessionError),
+    Truth(#[from] SessionDirError),
 }
 
 /// A session's frames with their true poses.
@@ -39,14 +40,15 @@ pub struct SessionFrames {
 }
 
 /// Loads a session directory: envelopes of its RF frames and the true poses.
-pub fn load_session(dir: &Path) -> Result<SessionFrames, EvaluateError> {
+pub fn load_session(dir: &SessionDir) -> Result<SessionFrames, EvaluateError> {
     let bad = |file: PathBuf, reason: String| EvaluateError::Session { file, reason };
     let scenario = Scenario::of_session(dir)?;
-    let truth: Vec<Isometry3<f64>> = crate::sim::session::read_truth_frames(dir)?
+    let truth: Vec<Isometry3<f64>> = dir
+        .read_truth_frames()?
         .into_iter()
         .map(|t| t.pose)
         .collect();
-    let mut reader = RfReader::open(&dir.join("rf.cap"))?;
+    let mut reader = RfReader::open(&dir.rf_capture())?;
     let g = *reader.geometry();
     let mut detector = EnvelopeDetector::new(g, &EnvelopeConfig::default())?;
     let mut rf = RfFrame::new(g);
@@ -60,7 +62,7 @@ pub fn load_session(dir: &Path) -> Result<SessionFrames, EvaluateError> {
     }
     if envelopes.len() != truth.len() {
         return Err(bad(
-            dir.join("rf.cap"),
+            dir.rf_capture(),
             format!("{} frames, truth has {}", envelopes.len(), truth.len()),
         ));
     }
@@ -118,7 +120,7 @@ pub struct BiasReduction {
     /// Divide out the rotational decorrelation (wavelength of the session's probe).
     pub rotation: bool,
     /// Leave out patches that are not fully developed speckle (intensity contrast above
-    /// [`super::tracker::MAX_SPECKLE_CONTRAST`]).
+    /// [`MAX_SPECKLE_CONTRAST`]).
     pub speckle_selection: bool,
     /// Compensate the correlation lost to electronic noise (per-patch S / (S + N) from the
     /// envelope's noise estimate, against the calibration's).
@@ -137,7 +139,7 @@ pub fn evaluate(
         tracker = tracker.with_rotation_compensation(session.scenario.probe.wavelength_mm());
     }
     if reduction.speckle_selection {
-        tracker = tracker.with_speckle_selection(super::tracker::MAX_SPECKLE_CONTRAST);
+        tracker = tracker.with_speckle_selection(MAX_SPECKLE_CONTRAST);
     }
     if reduction.noise {
         tracker = tracker.with_noise_compensation();

@@ -1,9 +1,12 @@
 //! The accuracy evaluations of the reference paper: calibration precision (Table 1: the spread
 //! of repeated calibrations about their mean) and orientation accuracy (Table 2: the error in
 //! the rotation between every pair of a known set of orientations, about the pair's average
-//! axes, with each calibration).
+//! axes, with each calibration), and the held orientations of a mechanism session.
 
+use crate::calibrate::streams::{seconds, OrientationTrack};
+use crate::calibrate::CalibrateError;
 use crate::orientation::{about_average_axes, mean_rotation, tilt_yaw_roll};
+use crate::session_dir::SessionDir;
 use nalgebra::UnitQuaternion;
 use serde::Serialize;
 
@@ -169,6 +172,63 @@ impl AccuracyReport {
             cell(&self.tilt_deg),
         )
     }
+}
+
+/// The held orientations of a mechanism session: consecutive frames with the same true
+/// orientation form a hold; the sensor's q_GS is averaged over the middle of it (a fifth of the
+/// hold, at most 0.1 s, is left at each end for the settling and the smoothing), with
+/// `sensor_offset_s` added to the sensor's timestamps.
+pub fn held_orientations(
+    dir: &SessionDir,
+    sensor: &OrientationTrack,
+    sensor_offset_s: f64,
+) -> Result<Vec<HeldOrientation>, CalibrateError> {
+    let truth = dir
+        .read_truth_frames()
+        .map_err(|e| CalibrateError::Session(e.to_string()))?;
+    let interval = truth
+        .windows(2)
+        .map(|w| seconds(w[1].acquired_ns) - seconds(w[0].acquired_ns))
+        .fold(f64::INFINITY, f64::min);
+    let mut held = Vec::new();
+    let mut start = 0;
+    while start < truth.len() {
+        let mut end = start + 1;
+        while end < truth.len()
+            && truth[end]
+                .pose
+                .rotation
+                .angle_to(&truth[start].pose.rotation)
+                < 1e-9
+        {
+            end += 1;
+        }
+        let t0 = seconds(truth[start].acquired_ns);
+        let t1 = seconds(truth[end - 1].acquired_ns) + interval;
+        let margin = (0.2 * (t1 - t0)).min(0.1);
+        let samples: Vec<_> = sensor
+            .times_s
+            .iter()
+            .zip(&sensor.q)
+            .filter(|(t, _)| (t0 + margin..=t1 - margin).contains(&(**t + sensor_offset_s)))
+            .map(|(_, q)| *q)
+            .collect();
+        if let Some(q_gs) = mean_rotation(&samples) {
+            held.push(HeldOrientation {
+                truth: truth[start].pose.rotation,
+                q_gs,
+            });
+        }
+        start = end;
+    }
+    if held.len() < 2 {
+        return Err(CalibrateError::Session(format!(
+            "{}: {} held orientations with sensor readings, at least 2 needed",
+            dir.root().display(),
+            held.len()
+        )));
+    }
+    Ok(held)
 }
 
 #[cfg(test)]

@@ -1,6 +1,6 @@
 //! The RF acquisition stage: frames from the digitiser's ring, their envelopes, and counters.
 //!
-//! Owns the loop that the daemon and the demo run on a thread of its own: attach to the ring
+//! Owns the loop that the daemon and the demo run on a thread of its own ([`RfStageThread`]): attach to the ring
 //! (waiting for the producer), read every frame into a preallocated buffer, make its envelope,
 //! hand it on, and count what went wrong (lost and torn frames, producer restarts). Buffers are
 //! remade only when a restarted producer changes the geometry.
@@ -11,15 +11,18 @@ use freehand_digitiser::{ReadEvent, RfFrame, RingError, RingReader};
 use serde::Serialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Why the stage stopped.
 #[derive(Debug, thiserror::Error)]
-pub enum AcquireError {
+pub enum RfStageError {
     #[error(transparent)]
     Ring(#[from] RingError),
     #[error("{ring}: envelope for this ring's geometry: {source}")]
     Envelope { ring: String, source: EnvelopeError },
+    #[error("the RF stage panicked")]
+    Panicked,
 }
 
 /// Counters of the RF stage.
@@ -42,7 +45,7 @@ pub fn run_rf_stage(
     config: &EnvelopeConfig,
     stop: &AtomicBool,
     mut on_frame: impl FnMut(&EnvelopeFrame, &RfStageStats),
-) -> Result<RfStageStats, AcquireError> {
+) -> Result<RfStageStats, RfStageError> {
     let mut stats = RfStageStats::default();
     let mut reader = loop {
         match RingReader::open(ring) {
@@ -56,9 +59,9 @@ pub fn run_rf_stage(
         }
     };
     let make =
-        |reader: &RingReader| -> Result<(EnvelopeDetector, RfFrame, EnvelopeFrame), AcquireError> {
+        |reader: &RingReader| -> Result<(EnvelopeDetector, RfFrame, EnvelopeFrame), RfStageError> {
             let detector = EnvelopeDetector::new(*reader.geometry(), config).map_err(|source| {
-                AcquireError::Envelope {
+                RfStageError::Envelope {
                     ring: ring.display().to_string(),
                     source,
                 }
@@ -97,4 +100,50 @@ pub fn run_rf_stage(
         }
     }
     Ok(stats)
+}
+
+/// The RF stage on a thread of its own, its latest counters shared.
+pub struct RfStageThread {
+    stop: Arc<AtomicBool>,
+    stats: Arc<Mutex<RfStageStats>>,
+    handle: std::thread::JoinHandle<Result<RfStageStats, RfStageError>>,
+}
+
+impl RfStageThread {
+    /// Starts reading `ring`; it runs until [`RfStageThread::finish`].
+    pub fn spawn(ring: &Path, envelope: &EnvelopeConfig) -> std::io::Result<RfStageThread> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let stats = Arc::new(Mutex::new(RfStageStats::default()));
+        let (ring, envelope, flag, shared) = (
+            ring.to_path_buf(),
+            envelope.clone(),
+            stop.clone(),
+            stats.clone(),
+        );
+        let handle = std::thread::Builder::new()
+            .name("rf-stage".into())
+            .spawn(move || {
+                run_rf_stage(&ring, &envelope, &flag, |_, s| {
+                    if let Ok(mut latest) = shared.lock() {
+                        *latest = *s;
+                    }
+                })
+            })?;
+        Ok(RfStageThread {
+            stop,
+            stats,
+            handle,
+        })
+    }
+
+    /// The counters after the latest frame.
+    pub fn latest(&self) -> RfStageStats {
+        self.stats.lock().map(|s| *s).unwrap_or_default()
+    }
+
+    /// Stops the stage and returns its final counters.
+    pub fn finish(self) -> Result<RfStageStats, RfStageError> {
+        self.stop.store(true, Ordering::SeqCst);
+        self.handle.join().map_err(|_| RfStageError::Panicked)?
+    }
 }

@@ -1,0 +1,254 @@
+//! `freehand evaluate …`: algorithms against a session's truth — sensorless tracking (the
+//! paper's Tables 3–4), calibration precision (Table 1) and orientation accuracy (Table 2).
+
+use anyhow::{anyhow, bail, Context};
+use clap::{Args, Subcommand};
+use freehand::calibrate::file::CalibrationFile;
+use freehand::calibrate::{self as cal, inputs};
+use freehand::evaluate::calibration::{
+    calibration_precision, held_orientations, orientation_accuracy,
+};
+use freehand::evaluate::sensorless::{self, BiasReduction};
+use freehand::sensorless::{DecorrelationCurves, PatchGrid};
+use freehand::session_dir::SessionDir;
+use freehand::sim::Scenario;
+use std::path::{Path, PathBuf};
+
+#[derive(Subcommand)]
+pub enum EvaluateCommand {
+    /// Track a simulated session from its images and compare with the truth (length and tilt,
+    /// forward and reverse parts).
+    Sensorless(SensorlessArgs),
+    /// Repeated spatial calibrations: spread of roll, yaw and tilt about the mean (Table 1).
+    CalibrationPrecision(PrecisionArgs),
+    /// The mechanism experiment: errors of the rotations between all pairs of held
+    /// orientations, with each calibration (Table 2).
+    OrientationAccuracy(AccuracyArgs),
+}
+
+pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
+    match command {
+        EvaluateCommand::Sensorless(a) => sensorless(a),
+        EvaluateCommand::CalibrationPrecision(a) => precision(a),
+        EvaluateCommand::OrientationAccuracy(a) => accuracy(a),
+    }
+}
+
+#[derive(Args)]
+pub struct SensorlessArgs {
+    session: PathBuf,
+    /// Decorrelation curves (from `freehand sensorless calibrate`).
+    #[arg(long)]
+    curves: PathBuf,
+    #[arg(long)]
+    json: bool,
+    /// Write the plot of elevational offset and tilt against frame number (SVG).
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Compensate the decorrelation caused by rotation (tilt) between frames.
+    #[arg(long)]
+    rotation_compensation: bool,
+    /// Leave out patches that are not fully developed speckle (intensity contrast > 1.5).
+    #[arg(long)]
+    speckle_selection: bool,
+    /// Compensate the correlation lost to electronic noise (per-patch SNR from the RF above
+    /// the band).
+    #[arg(long)]
+    noise_compensation: bool,
+}
+
+fn sensorless(a: SensorlessArgs) -> anyhow::Result<()> {
+    let curves = DecorrelationCurves::load(&a.curves)?;
+    let frames = sensorless::load_session(&SessionDir::new(&a.session))?;
+    let reduction = BiasReduction {
+        rotation: a.rotation_compensation,
+        speckle_selection: a.speckle_selection,
+        noise: a.noise_compensation,
+    };
+    let e = sensorless::evaluate(&frames, &curves, &PatchGrid::default(), reduction);
+    if let Some(path) = &a.plot {
+        std::fs::write(path, sensorless::plot_svg(&e))
+            .with_context(|| path.display().to_string())?;
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string(
+                &serde_json::json!({ "session": e.session, "frames": e.frames, "parts": e.parts })
+            )?
+        );
+    } else {
+        print!("{}", e.table());
+    }
+    Ok(())
+}
+
+/// Session directories for an evaluation: given directories, or a scenario simulated `repeats`
+/// times (seeds seed, seed + 1, …) under `work`.
+fn sessions(inputs: &[PathBuf], repeats: usize, work: &Path) -> anyhow::Result<Vec<SessionDir>> {
+    let mut dirs = Vec::new();
+    for input in inputs {
+        if input.extension().is_some_and(|e| e == "toml") {
+            let scenario = Scenario::load(input)?;
+            for k in 0..repeats {
+                let mut s = scenario.clone();
+                s.seed = scenario.seed + k as u64;
+                let dir = SessionDir::new(work.join(format!("{}-{k:02}", s.name)));
+                if !dir.exists() {
+                    freehand::sim::session::run(&s, dir.root())?;
+                }
+                dirs.push(dir);
+            }
+        } else {
+            dirs.push(SessionDir::new(input));
+        }
+    }
+    if dirs.is_empty() {
+        bail!("no sessions given");
+    }
+    Ok(dirs)
+}
+
+fn work_dir(work: Option<PathBuf>) -> anyhow::Result<(PathBuf, Option<tempfile::TempDir>)> {
+    match work {
+        Some(w) => Ok((w, None)),
+        None => {
+            let t = tempfile::tempdir()?;
+            Ok((t.path().into(), Some(t)))
+        }
+    }
+}
+
+/// The true R_SB of a simulator session, when it is one.
+fn true_r_sb(dir: &SessionDir) -> Option<nalgebra::UnitQuaternion<f64>> {
+    Scenario::of_session(dir).ok().map(|s| s.sensor.r_sb())
+}
+
+#[derive(Args)]
+pub struct PrecisionArgs {
+    /// Session directories, or a scenario (.toml) simulated `--repeats` times.
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    #[arg(long, default_value_t = 25)]
+    pub repeats: usize,
+    /// Where simulated sessions go (kept, and reused when already there; default: a
+    /// temporary directory).
+    #[arg(long)]
+    pub work: Option<PathBuf>,
+    /// Added to the sensor's timestamps (from `calibrate temporal`).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub sensor_offset_ms: f64,
+    /// Write each calibration here (calibration-NN.toml).
+    #[arg(long)]
+    pub out_dir: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
+    let (work, _keep) = work_dir(a.work)?;
+    let dirs = sessions(&a.inputs, a.repeats, &work)?;
+    let mut r_sb = Vec::new();
+    let mut runs = Vec::new();
+    for (k, dir) in dirs.iter().enumerate() {
+        let lines = cal::session_lines(dir)?;
+        let track = inputs::session_sensor(dir)?;
+        let c = cal::spatial_calibration(&lines, &track, a.sensor_offset_ms * 1e-3)
+            .with_context(|| dir.root().display().to_string())?;
+        tracing::info!(session = %dir.root().display(), tilt_yaw_roll = ?c.tilt_yaw_roll_deg, "calibrated");
+        if let Some(out) = &a.out_dir {
+            std::fs::create_dir_all(out).with_context(|| out.display().to_string())?;
+            let file = CalibrationFile {
+                spatial: Some((&c).into()),
+                ..CalibrationFile::default()
+            };
+            file.save(&out.join(format!("calibration-{k:02}.toml")))?;
+        }
+        r_sb.push(c.r_sb);
+        runs.push(c);
+    }
+    let truth = true_r_sb(&dirs[0]);
+    let report = calibration_precision(&r_sb, truth).ok_or_else(|| anyhow!("no calibrations"))?;
+    if a.json {
+        let v = serde_json::json!({
+            "report": report,
+            "residual_rms_deg": runs.iter().map(|c| c.residual_rms_deg).collect::<Vec<_>>(),
+            "sessions": dirs.iter().map(|d| d.root()).collect::<Vec<_>>(),
+        });
+        println!("{v}");
+    } else {
+        print!("{}", report.table());
+        if let Some(out) = &a.out_dir {
+            println!("calibrations written to {}", out.display());
+        }
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct AccuracyArgs {
+    /// A mechanism session directory, or a scenario (.toml) to simulate.
+    pub input: PathBuf,
+    /// Calibration files, or directories of them.
+    #[arg(long = "calibration")]
+    pub calibrations: Vec<PathBuf>,
+    /// Also (or only) use the simulator's true R_SB.
+    #[arg(long)]
+    pub true_calibration: bool,
+    #[arg(long)]
+    pub work: Option<PathBuf>,
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub sensor_offset_ms: f64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Calibration files given directly or as directories of `*.toml`.
+fn calibration_files(paths: &[PathBuf]) -> anyhow::Result<Vec<nalgebra::UnitQuaternion<f64>>> {
+    let mut out = Vec::new();
+    for p in paths {
+        let files: Vec<PathBuf> = if p.is_dir() {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| p.display().to_string())?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.extension().is_some_and(|e| e == "toml"))
+                .collect();
+            v.sort();
+            v
+        } else {
+            vec![p.clone()]
+        };
+        for f in files {
+            let c = CalibrationFile::load(&f)?;
+            out.push(
+                c.r_sb()
+                    .ok_or_else(|| anyhow!("{}: no [spatial] section", f.display()))?,
+            );
+        }
+    }
+    Ok(out)
+}
+
+fn accuracy(a: AccuracyArgs) -> anyhow::Result<()> {
+    let (work, _keep) = work_dir(a.work)?;
+    let dir = sessions(std::slice::from_ref(&a.input), 1, &work)?.remove(0);
+    let mut r_sb = calibration_files(&a.calibrations)?;
+    if a.true_calibration {
+        r_sb.push(
+            true_r_sb(&dir)
+                .ok_or_else(|| anyhow!("{}: not a simulator session", dir.root().display()))?,
+        );
+    }
+    if r_sb.is_empty() {
+        bail!("give --calibration FILE|DIR (or --true-calibration)");
+    }
+    let track = inputs::session_sensor(&dir)?;
+    let held = held_orientations(&dir, &track, a.sensor_offset_ms * 1e-3)?;
+    let report = orientation_accuracy(&held, &r_sb);
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", report.table());
+    }
+    Ok(())
+}

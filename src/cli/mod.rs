@@ -1,0 +1,94 @@
+//! The `freehand` command line: one file per command group, each with its arguments and its
+//! `run`. The work is done by the library; these files parse, print and write files.
+
+pub mod calibrate;
+pub mod daemon;
+pub mod demo;
+pub mod digitiser;
+pub mod evaluate;
+pub mod export;
+pub mod sensor;
+pub mod sensorless;
+pub mod sim;
+pub mod xbus;
+
+use clap::{Parser, Subcommand};
+use freehand::config::Config;
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Parser)]
+#[command(
+    name = "freehand",
+    version,
+    about = "Acquisition daemon for hybrid freehand 3D ultrasound"
+)]
+pub struct Cli {
+    /// Configuration file (TOML); built-in defaults (config/freehand.toml) when absent.
+    #[arg(long, global = true)]
+    pub config: Option<PathBuf>,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Run the daemon: stream the orientation sensor named in the configuration.
+    Run,
+    /// Run the whole chain on simulated hardware and print what it does.
+    Demo(demo::DemoArgs),
+    /// The MT9-B orientation sensor.
+    #[command(subcommand)]
+    Sensor(sensor::SensorCommand),
+    /// Xbus protocol tools.
+    #[command(subcommand)]
+    Xbus(xbus::XbusCommand),
+    /// The digitiser's shared-memory RF ring.
+    #[command(subcommand)]
+    Digitiser(digitiser::DigitiserCommand),
+    /// The acquisition simulator.
+    #[command(subcommand)]
+    Sim(sim::SimCommand),
+    /// Sensorless tracking tools.
+    #[command(subcommand)]
+    Sensorless(sensorless::SensorlessCommand),
+    /// Calibration of the orientation sensor: spatial (R_SB) and temporal (lag).
+    #[command(subcommand)]
+    Calibrate(calibrate::CalibrateCommand),
+    /// Export a session (images and poses) as sequence files for 3D Slicer / PLUS.
+    Export(export::ExportArgs),
+    /// Evaluations against ground truth.
+    #[command(subcommand)]
+    Evaluate(evaluate::EvaluateCommand),
+}
+
+impl Command {
+    /// The demo narrates for a person: only warnings from the log unless a configuration asks
+    /// otherwise.
+    pub fn log_level<'a>(&self, config: &'a Config, configured: bool) -> &'a str {
+        match self {
+            Command::Demo(_) if !configured => "warn",
+            _ => config.log.level.as_str(),
+        }
+    }
+
+    pub fn run(self, config: &Config) -> anyhow::Result<()> {
+        match self {
+            Command::Run => daemon::run(config),
+            Command::Demo(args) => demo::run(config, args),
+            Command::Sensor(c) => sensor::run(config, c),
+            Command::Xbus(c) => xbus::run(c),
+            Command::Digitiser(c) => digitiser::run(c),
+            Command::Sim(c) => sim::run(c),
+            Command::Sensorless(c) => sensorless::run(c),
+            Command::Calibrate(c) => calibrate::run(c),
+            Command::Export(args) => export::run(args),
+            Command::Evaluate(c) => evaluate::run(c),
+        }
+    }
+}
+
+/// Seconds from the command line as a duration (negative: zero).
+pub fn secs(s: f64) -> Duration {
+    Duration::from_secs_f64(s.max(0.0))
+}

@@ -1,0 +1,182 @@
+//! A session directory as sequence files that 3D Slicer and PLUS open (docs/sequence-files.md):
+//! the frames as a B-mode video with their poses, and the tracker's own stream.
+
+use super::SessionDir;
+use crate::capture::rf::{RfReader, RfRecord};
+use crate::capture::sequence::{
+    transform_field, Element, ImageGeometry, ImageOrientation, Sequence, SequenceError,
+    SequenceFrame, BMODE_DYNAMIC_RANGE_DB,
+};
+use crate::capture::{tracker, CaptureError};
+use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
+use freehand_digitiser::RfFrame;
+use nalgebra::Matrix4;
+use std::path::{Path, PathBuf};
+
+/// Why an export failed; every error names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error(transparent)]
+    Capture(#[from] CaptureError),
+    #[error("{file}: {source}")]
+    Envelope {
+        file: PathBuf,
+        source: EnvelopeError,
+    },
+    #[error(transparent)]
+    Sequence(#[from] SequenceError),
+}
+
+fn seconds(ns: u64) -> f64 {
+    ns as f64 * 1e-9
+}
+
+/// What an export wrote.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ExportSummary {
+    pub frames: usize,
+    pub tracker_samples: usize,
+}
+
+/// Exports a session's frames as a B-mode video sequence (8-bit, log-compressed to 50 dB, MF),
+/// with per frame `ImageToProbeTransform` (pixels to millimetres), `ProbeToReferenceTransform`
+/// (the truth, when the session has one: Reference is the phantom) and the tracker sample
+/// nearest in time as `ProbeToTrackerTransform` (INVALID when none is within a tracker
+/// interval); and, when `tracker_out` is given, the tracker's own stream as a tracker-only
+/// sequence, every sample at its own time. Timestamps are host seconds.
+pub fn export_session(
+    dir: &SessionDir,
+    video_out: &Path,
+    tracker_out: Option<&Path>,
+    compress: bool,
+) -> Result<ExportSummary, ExportError> {
+    let rf_path = dir.rf_capture();
+    let mut reader = RfReader::open(&rf_path)?;
+    let g = *reader.geometry();
+    let config = EnvelopeConfig {
+        log_compression: true,
+        dynamic_range_db: BMODE_DYNAMIC_RANGE_DB as f64,
+        ..EnvelopeConfig::default()
+    };
+    let mut envelope =
+        EnvelopeDetector::new(g, &config).map_err(|source| ExportError::Envelope {
+            file: rf_path.clone(),
+            source,
+        })?;
+    let mut e = envelope.new_frame();
+    let eg = e.geometry;
+    let image = ImageGeometry {
+        width: eg.vectors as usize,
+        height: eg.samples as usize,
+        element: Element::U8,
+        spacing: [eg.vector_pitch_mm, eg.axial_spacing_mm, 1.0],
+        orientation: ImageOrientation::parse("MF").expect("MF"),
+    };
+    let mut video = Sequence::new(video_out, Some(image));
+    let truth = dir.read_truth_frames().ok();
+    let tracker_path = dir.tracker_capture();
+    let tracker = if tracker_path.exists() {
+        Some(tracker::read_all(&tracker_path)?.0)
+    } else {
+        None
+    };
+    let tracker_interval = tracker.as_ref().and_then(|t| {
+        t.windows(2)
+            .map(|w| seconds(w[1].at.as_nanos()) - seconds(w[0].at.as_nanos()))
+            .reduce(f64::min)
+    });
+    let mut image_to_probe = Matrix4::identity();
+    image_to_probe[(0, 0)] = eg.vector_pitch_mm;
+    image_to_probe[(1, 1)] = eg.axial_spacing_mm;
+    let mut rf = RfFrame::new(g);
+    let mut scaled = vec![0.0f32; e.data.len()];
+    let mut k = 0usize;
+    while let Some(r) = reader.next(&mut rf) {
+        if r? != RfRecord::Frame {
+            continue;
+        }
+        envelope.process(&rf, &mut e);
+        for (s, v) in scaled.iter_mut().zip(&e.data) {
+            *s = v * 255.0;
+        }
+        let t = seconds(e.committed.as_nanos());
+        let mut f = SequenceFrame::default();
+        f.set("FrameNumber", k.to_string());
+        f.set("Timestamp", format!("{t:.6}"));
+        f.set("UnfilteredTimestamp", format!("{t:.6}"));
+        f.set("ImageStatus", "OK");
+        f.set("ImageToProbeTransform", transform_field(&image_to_probe));
+        f.set("ImageToProbeTransformStatus", "OK");
+        if let Some(p) = truth.as_ref().and_then(|tr| tr.get(k)) {
+            f.set(
+                "ProbeToReferenceTransform",
+                transform_field(&p.pose.to_homogeneous()),
+            );
+            f.set("ProbeToReferenceTransformStatus", "OK");
+        }
+        if let (Some(samples), Some(dt)) = (&tracker, tracker_interval) {
+            let i = samples.partition_point(|s| seconds(s.at.as_nanos()) < t);
+            let nearest = [i.checked_sub(1), Some(i)]
+                .into_iter()
+                .flatten()
+                .filter_map(|i| samples.get(i))
+                .min_by(|a, b| {
+                    (seconds(a.at.as_nanos()) - t)
+                        .abs()
+                        .total_cmp(&(seconds(b.at.as_nanos()) - t).abs())
+                });
+            match nearest.filter(|s| (seconds(s.at.as_nanos()) - t).abs() <= dt) {
+                Some(s) => {
+                    f.set(
+                        "ProbeToTrackerTransform",
+                        transform_field(&s.pose.to_homogeneous()),
+                    );
+                    f.set("ProbeToTrackerTransformStatus", "OK");
+                }
+                None => {
+                    f.set(
+                        "ProbeToTrackerTransform",
+                        transform_field(&Matrix4::identity()),
+                    );
+                    f.set("ProbeToTrackerTransformStatus", "INVALID");
+                }
+            }
+        }
+        video.push_frame(f, Some(&scaled));
+        k += 1;
+    }
+    video.write(video_out, compress)?;
+    let mut tracker_samples = 0;
+    if let (Some(out), Some(samples)) = (tracker_out, &tracker) {
+        let mut seq = Sequence::new(out, None);
+        for (n, s) in samples.iter().enumerate() {
+            let mut f = SequenceFrame::default();
+            f.set("FrameNumber", n.to_string());
+            f.set("Timestamp", format!("{:.6}", seconds(s.at.as_nanos())));
+            f.set(
+                "UnfilteredTimestamp",
+                format!("{:.6}", seconds(s.at.as_nanos())),
+            );
+            f.set("ImageStatus", "INVALID");
+            f.set(
+                "ProbeToTrackerTransform",
+                transform_field(&s.pose.to_homogeneous()),
+            );
+            f.set("ProbeToTrackerTransformStatus", "OK");
+            // The simulated tracker measures in the phantom's frame: the reference is the
+            // tracker itself.
+            f.set(
+                "ReferenceToTrackerTransform",
+                transform_field(&Matrix4::identity()),
+            );
+            f.set("ReferenceToTrackerTransformStatus", "OK");
+            seq.push_frame(f, None);
+        }
+        seq.write(out, compress)?;
+        tracker_samples = samples.len();
+    }
+    Ok(ExportSummary {
+        frames: k,
+        tracker_samples,
+    })
+}
