@@ -9,7 +9,8 @@
 //! lower convex hull, found in O(n). Its slope follows the device's clock drift (Xsens devices drift
 //! by up to ms per s); its offset is the minimum delay, which a temporal calibration absorbs.
 //!
-//! Real-time: after construction, [`ClockModel::push`] allocates nothing; it is O(window).
+//! Real-time: after construction, [`ClockModel::push`] allocates nothing (tests/no_allocation.rs);
+//! it is O(window).
 
 use crate::HostTime;
 use std::collections::VecDeque;

@@ -2,7 +2,7 @@
 //!
 //! The samples are stored in 64-bit words so that the ring reader can fill the buffer with atomic
 //! word loads (the ring's payload is shared memory); the samples are a view of those words.
-//! Allocated once per buffer; reading a frame into it allocates nothing.
+//! Allocated once per buffer; reading a frame into it allocates nothing (tests/no_allocation.rs).
 
 use crate::layout::Geometry;
 use freehand_clock::HostTime;

@@ -8,7 +8,8 @@
 //! (length over the bound, bad checksum) the decoder rescans from the byte after that false
 //! preamble, so a valid frame that starts inside garbage or inside a damaged frame is never lost.
 //!
-//! Real-time: the decoder's buffer is allocated once; decoding allocates nothing.
+//! Real-time: the decoder's buffer is allocated once; decoding allocates nothing
+//! (tests/no_allocation.rs).
 
 use serde::Serialize;
 
