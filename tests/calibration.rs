@@ -174,8 +174,15 @@ fn refusals_no_line_and_too_little_motion() {
     let lines = cal::session_lines(&dir).unwrap();
     match cal::spatial_calibration(&lines, &session_sensor(&dir).unwrap(), -0.011) {
         Ok(c) => {
+            // The missing rock is named; the turn is named too, or (the motion ranges are
+            // measured about the B-scan axes of a solution the motion does not determine) the
+            // calibration says it is poorly conditioned.
             let w = c.warnings.join("; ");
-            assert!(w.contains("tilt (rock") && w.contains("yaw (turn"), "{w}");
+            assert!(
+                w.contains("tilt (rock")
+                    && (w.contains("yaw (turn") || w.contains("poorly conditioned")),
+                "{w}"
+            );
         }
         Err(e) => {
             let e = e.to_string();

@@ -412,3 +412,32 @@ fn sensorless_calibrate_and_evaluate_a_simulated_sweep() {
     }
     assert!(std::fs::read_to_string(&plot).unwrap().starts_with("<svg"));
 }
+
+#[test]
+fn sim_beam_prints_the_probes_beam_from_its_physical_parameters() {
+    let out = run_ok(freehand().args(["sim", "beam", "--json"]));
+    let rows: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(rows.len(), 8);
+    let get = |depth: f64, key: &str| {
+        rows.iter()
+            .find(|r| r["depth_mm"].as_f64() == Some(depth))
+            .and_then(|r| r[key].as_f64())
+            .unwrap()
+    };
+    // The weak lens's waist is nearer than its 20 mm focus; speckle decorrelates fastest near
+    // the probe (docs/simulator.md).
+    assert!(get(15.0, "elevational_fwhm_mm") < get(20.0, "elevational_fwhm_mm"));
+    assert!(get(5.0, "half_correlation_mm") < 0.6 * get(20.0, "half_correlation_mm"));
+    // A scenario's [probe] changes it: a taller element focuses more tightly at depth.
+    let dir = tempfile::tempdir().unwrap();
+    let scenario = dir.path().join("tall.toml");
+    std::fs::write(
+        &scenario,
+        "name = \"tall\"\nseed = 1\n[probe]\nelement_height_mm = 6.0\n[phantom]\n[trajectory]\nkind = \"sweep\"\nlegs_mm = [1]\nspeed_mm_s = 5\n",
+    )
+    .unwrap();
+    let out = run_ok(freehand().args(["sim", "beam", "--json"]).arg(&scenario));
+    let tall: Vec<serde_json::Value> = serde_json::from_slice(&out.stdout).unwrap();
+    let tall_20 = tall[3]["elevational_fwhm_mm"].as_f64().unwrap();
+    assert!(tall_20 < get(20.0, "elevational_fwhm_mm"), "{tall_20}");
+}

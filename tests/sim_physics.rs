@@ -1,6 +1,6 @@
 //! Validation of the simulator's physics on reduced geometries (docs/simulator.md): speckle
-//! statistics, the elevational decorrelation curve implied by the beam profile, and the position
-//! and angle of the water-bath plane echo.
+//! statistics, the beam and the speckle decorrelation against an independent reference field
+//! (config/beam/pymust-reference.json), and the position and angle of the water-bath plane echo.
 
 use freehand::digitiser::RfFrame;
 use freehand::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeFrame};
@@ -83,39 +83,127 @@ fn speckle_envelope_is_rayleigh() {
     );
 }
 
+/// The reference beam (config/beam/pymust-reference.json, made by bench/beam/reference.py):
+/// per depth the two-way FWHMs and the phase-aware speckle decorrelation ρ_I(d).
+struct Reference {
+    shifts_mm: Vec<f64>,
+    depths: Vec<(f64, f64, f64, Vec<f64>)>,
+}
+
+fn reference() -> Reference {
+    let path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/beam/pymust-reference.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let floats = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    Reference {
+        shifts_mm: floats(&v["shifts_mm"]),
+        depths: v["depths"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|d| {
+                (
+                    d["depth_mm"].as_f64().unwrap(),
+                    d["elevational_fwhm_mm"].as_f64().unwrap(),
+                    d["lateral_fwhm_mm"].as_f64().unwrap(),
+                    floats(&d["rho_i"]),
+                )
+            })
+            .collect(),
+    }
+}
+
 #[test]
-fn elevational_decorrelation_follows_the_beam_profile() {
-    let p = probe(24);
+fn beam_widths_and_decorrelation_formula_match_the_reference_field() {
+    let beam = ProbeModel::default().beam();
+    let r = reference();
+    for (depth, el, lat, rho) in &r.depths {
+        let (got_el, got_lat) = (
+            beam.elevational_fwhm_mm(*depth),
+            beam.lateral_fwhm_mm(*depth),
+        );
+        assert!(
+            (got_el / el - 1.0).abs() <= 0.15,
+            "{depth} mm: elevational FWHM {got_el:.3} mm, reference {el:.3}"
+        );
+        assert!(
+            (got_lat / lat - 1.0).abs() <= 0.15,
+            "{depth} mm: lateral FWHM {got_lat:.3} mm, reference {lat:.3}"
+        );
+        for (d, want) in r.shifts_mm.iter().zip(rho) {
+            let got = beam.intensity_correlation(*d, *depth);
+            assert!(
+                (got - want).abs() <= 0.05,
+                "{depth} mm, d {d} mm: rho_I {got:.3}, reference {want:.3}"
+            );
+        }
+    }
+}
+
+/// The speckle the renderer makes decorrelates as its beam says (and so, by the test above, as
+/// the reference field): envelope-intensity correlation of frame pairs d apart in elevation,
+/// measured in 2 mm bands around each depth, averaged over twelve phantom positions; within 0.05
+/// plus two standard errors of that mean.
+#[test]
+fn rendered_speckle_decorrelates_as_the_reference_field() {
+    let p = probe(48);
     let mut r = Renderer::new(p.clone(), PhantomSpec::speckle(150.0), 5);
     r.add_noise = false;
-    let steps: Vec<f64> = (0..=8).map(|k| k as f64 * 0.2).collect();
-    let bands = [(8.0, 12.0), (18.0, 22.0), (30.0, 34.0)];
-    let origins = [0.0, 20.0, 40.0];
-    let mut measured = vec![vec![0.0; steps.len()]; bands.len()];
+    let reference = reference();
+    let steps: Vec<usize> = (0..=24).step_by(2).collect(); // 0 to 1.2 mm by 0.1
+    let origins: Vec<f64> = (0..12).map(|k| 15.0 * k as f64).collect();
+    // Per depth and shift, one correlation per phantom position.
+    let mut measured = vec![vec![Vec::new(); steps.len()]; reference.depths.len()];
     for (o, &z0) in origins.iter().enumerate() {
-        let reference = envelope_of(&mut r, &at(0.0, 0.0, z0), o as u64, 8);
-        for (s, &d) in steps.iter().enumerate() {
-            let moved = envelope_of(&mut r, &at(0.0, 0.0, z0 + d), o as u64, 8);
-            for (b, &band) in bands.iter().enumerate() {
-                let intensity = |e: &EnvelopeFrame| {
-                    patch(e, 2..22, band)
-                        .iter()
-                        .map(|x| x * x)
-                        .collect::<Vec<_>>()
-                };
-                measured[b][s] +=
-                    correlation(&intensity(&reference), &intensity(&moved)) / origins.len() as f64;
+        let frames: Vec<EnvelopeFrame> = steps
+            .iter()
+            .map(|&s| {
+                envelope_of(
+                    &mut r,
+                    &at(0.0, 0.0, z0 + reference.shifts_mm[s]),
+                    o as u64,
+                    8,
+                )
+            })
+            .collect();
+        for (b, (depth, ..)) in reference.depths.iter().enumerate() {
+            let band = (depth - 1.0, depth + 1.0);
+            let intensities: Vec<Vec<f64>> = frames
+                .iter()
+                .map(|e| patch(e, 2..46, band).iter().map(|x| x * x).collect())
+                .collect();
+            for (k, f) in intensities.iter().enumerate() {
+                measured[b][k].push(correlation(&intensities[0], f));
             }
         }
     }
-    for (b, band) in bands.iter().enumerate() {
-        let depth = (band.0 + band.1) / 2.0;
-        for (s, &d) in steps.iter().enumerate() {
-            let theory = p.intensity_correlation(d, depth);
-            let got = measured[b][s];
+    // The pooled correlation of a band is the mean of the correlations at its depths (TGC makes
+    // the speckle power the same at every depth): the model's over the band, which the formula
+    // test above holds to the reference at the band's centre.
+    let beam = p.beam();
+    for (b, (depth, _, _, rho)) in reference.depths.iter().enumerate() {
+        for (k, &s) in steps.iter().enumerate() {
+            let d = reference.shifts_mm[s];
+            let model = (0..=20)
+                .map(|i| beam.intensity_correlation(d, depth - 1.0 + 0.1 * i as f64))
+                .sum::<f64>()
+                / 21.0;
+            let v = &measured[b][k];
+            let n = v.len() as f64;
+            let got = v.iter().sum::<f64>() / n;
+            // The standard error of the mean over the positions: speckle estimates scatter.
+            let se = (v.iter().map(|x| (x - got).powi(2)).sum::<f64>() / (n - 1.0) / n).sqrt();
             assert!(
-                (got - theory).abs() < 0.12,
-                "depth {depth} mm, d {d} mm: measured {got:.3}, model {theory:.3}"
+                (got - model).abs() <= 0.05 + 2.0 * se,
+                "{depth} mm, d {d} mm: measured {got:.3} ± {se:.3}, model over the band {model:.3}, reference at {depth} mm {:.3}",
+                rho[s]
             );
         }
     }

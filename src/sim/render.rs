@@ -3,13 +3,14 @@
 //! the 2 mm cubes near the current frame are kept).
 //!
 //! The pulse is separable into its carrier and its envelope: a scatterer at depth y adds
-//! Re{e^{ikr} · a e^{−iky} · env(r − y)}. So each scatterer deposits one complex amplitude
-//! a·e^{−iky} (exact phase) at its sub-sample depth (linear weights onto two samples) in a
+//! Re{e^{ikr} · a h e^{−iky} · env(r − y)}, h the complex two-way beam response at its lateral
+//! and elevational offsets (`beam`). So each scatterer deposits one complex amplitude
+//! a·h·e^{−iky} (exact phase) at its sub-sample depth (linear weights onto two samples) in a
 //! per-vector baseband line; once per frame each line is convolved with the envelope and
 //! remodulated. That is four times fewer operations than splatting the whole pulse per
 //! scatterer, for the same echo (the two-sample deposit widens the 5-sample envelope by 0.3%).
 
-use super::beam::ProbeModel;
+use super::beam::{Beam, ProbeModel};
 use super::phantom::{PhantomSpec, Scatterer, BLOCK_MM};
 use freehand_digitiser::{Geometry, RfFrame};
 use nalgebra::{Isometry3, Point3, Vector3};
@@ -18,21 +19,17 @@ use rand_distr::{Distribution, StandardNormal};
 use realfft::num_complex::Complex32;
 use std::collections::HashMap;
 
-/// Beam responses are cut at this many σ.
+/// The axial envelope is cut at this many σ.
 const CUT_SIGMAS: f64 = 3.0;
-/// exp(−u) tabulated for u in [0, U_MAX) (the beam weights; u = d²/2σ² ≤ CUT_SIGMAS²/2).
-const U_MAX: f64 = 4.6;
-const U_STEPS: usize = 4096;
 /// e^{−iφ} tabulated over a turn (phase resolution 2π/8192: λ/16000 in depth).
 const PHASE_STEPS: usize = 8192;
 
-/// The beam at one depth: cut-offs and Gaussian exponents, precomputed per sample.
+/// The beam at one depth sample: its row of the beam tables and their cut-offs.
 #[derive(Clone, Copy, Debug)]
 struct BeamAt {
+    row: usize,
     cut_z: f64,
-    inv_z: f64,
     cut_x: f64,
-    inv_x: f64,
 }
 
 /// floor() by casts (see `splat`): exact for |x| < 2^52.
@@ -66,7 +63,8 @@ pub struct Renderer {
     k_turns: f64,
     per_sample: f64,
     per_vector: f64,
-    beam: Vec<BeamAt>,
+    beam: std::sync::Arc<Beam>,
+    beam_at: Vec<BeamAt>,
     phasor: Vec<Complex32>,
     /// Per sample: TGC gain and noise σ (counts).
     gain: Vec<f32>,
@@ -79,7 +77,6 @@ pub struct Renderer {
     /// Scratch: one line with `taps` of zero padding at each end, and its convolution.
     line: Vec<Complex32>,
     conv: Vec<Complex32>,
-    gauss: Vec<f32>,
     pub add_noise: bool,
 }
 
@@ -87,14 +84,16 @@ impl Renderer {
     pub fn new(probe: ProbeModel, phantom: PhantomSpec, seed: u64) -> Renderer {
         let geometry = probe.geometry();
         let dy = geometry.axial_spacing_mm;
-        let taps = (CUT_SIGMAS * probe.axial_sigma_mm / dy).ceil() as usize;
+        let axial_sigma = probe.axial_sigma_mm();
+        let taps = (CUT_SIGMAS * axial_sigma / dy).ceil() as usize;
         let k = 4.0 * std::f64::consts::PI / probe.wavelength_mm();
         let envelope = (0..=2 * taps)
             .map(|t| {
                 let d = (t as f64 - taps as f64) * dy;
-                (-d * d / (2.0 * probe.axial_sigma_mm.powi(2))).exp() as f32
+                (-d * d / (2.0 * axial_sigma.powi(2))).exp() as f32
             })
             .collect();
+        let beam = probe.beam();
         let carrier = (0..geometry.samples as usize)
             .map(|i| {
                 let phase = k * i as f64 * dy;
@@ -106,17 +105,24 @@ impl Renderer {
         let reference = phantom.reference_density();
         let gain = (0..n)
             .map(|i| {
-                (probe.speckle_rms_counts / probe.speckle_power(depth(i), reference).sqrt()) as f32
+                let power = beam.speckle_power(depth(i), reference, axial_sigma);
+                (probe.speckle_rms_counts / power.sqrt()) as f32
             })
             .collect();
         let noise = (0..n)
             .map(|i| (probe.speckle_rms_counts * 10f64.powf(-probe.snr_db(depth(i)) / 20.0)) as f32)
             .collect();
-        let sigma_el: Vec<f64> = (0..n)
-            .map(|i| probe.elevational_sigma_mm(depth(i)))
+        let beam_at: Vec<BeamAt> = (0..n)
+            .map(|i| {
+                let row = beam.row_index(depth(i));
+                BeamAt {
+                    row,
+                    cut_z: beam.elevation_cut_mm(row),
+                    cut_x: beam.lateral_cut_mm(row),
+                }
+            })
             .collect();
-        let sigma_lat: Vec<f64> = (0..n).map(|i| probe.lateral_sigma_mm(depth(i))).collect();
-        let reach = CUT_SIGMAS * sigma_el.iter().copied().fold(0.0, f64::max);
+        let reach = beam.elevation_cut_between(0.0, depth(n - 1));
         Renderer {
             acc: vec![Complex32::default(); geometry.len()],
             line: vec![Complex32::default(); geometry.samples as usize + 2 * taps],
@@ -131,16 +137,8 @@ impl Renderer {
             k_turns: k / std::f64::consts::TAU,
             per_sample: 1.0 / dy,
             per_vector: 1.0 / geometry.vector_pitch_mm,
-            beam: sigma_el
-                .iter()
-                .zip(&sigma_lat)
-                .map(|(&se, &sl): (&f64, &f64)| BeamAt {
-                    cut_z: CUT_SIGMAS * se,
-                    inv_z: 1.0 / (2.0 * se * se),
-                    cut_x: CUT_SIGMAS * sl,
-                    inv_x: 1.0 / (2.0 * sl * sl),
-                })
-                .collect(),
+            beam,
+            beam_at,
             phasor: (0..PHASE_STEPS)
                 .map(|j| {
                     let phase = -std::f64::consts::TAU * j as f64 / PHASE_STEPS as f64;
@@ -152,9 +150,6 @@ impl Renderer {
             reach,
             blocks: HashMap::new(),
             sheet: Vec::new(),
-            gauss: (0..=U_STEPS)
-                .map(|i| (-(i as f64) * U_MAX / U_STEPS as f64).exp() as f32)
-                .collect(),
             add_noise: true,
         }
     }
@@ -230,11 +225,7 @@ impl Renderer {
             if q.y < -radius - margin || q.y > depth + radius + margin {
                 continue;
             }
-            let reach = CUT_SIGMAS
-                * self
-                    .probe
-                    .elevational_sigma_mm(q.y - radius)
-                    .max(self.probe.elevational_sigma_mm(q.y + radius));
+            let reach = self.beam.elevation_cut_between(q.y - radius, q.y + radius);
             if q.z.abs() - radius > reach {
                 continue;
             }
@@ -264,14 +255,6 @@ impl Renderer {
         self.finish(frame_seed, out);
     }
 
-    /// exp(−u) from the table (u ≥ 0; beyond the table: 0).
-    fn gauss(&self, u: f64) -> f32 {
-        self.gauss
-            .get((u * (U_STEPS as f64 / U_MAX)) as usize)
-            .copied()
-            .unwrap_or(0.0)
-    }
-
     /// Adds one scatterer's response.
     fn splat(&mut self, q: Point3<f64>, amplitude: f64) {
         let n = self.geometry.samples as usize;
@@ -285,13 +268,15 @@ impl Renderer {
         let i0 = shifted as isize - self.taps as isize;
         let f = (shifted - shifted as isize as f64) as f32;
         let at = ((r + 0.5).max(0.0) as usize).min(n - 1);
-        let beam = &self.beam[at];
-        if q.z.abs() > beam.cut_z {
+        let at = self.beam_at[at];
+        if q.z.abs() >= at.cut_z {
             return;
         }
-        let we = amplitude as f32 * self.gauss(q.z * q.z * beam.inv_z);
-        let a_lo = (q.x - beam.cut_x) * self.per_vector;
-        let a_hi = (q.x + beam.cut_x) * self.per_vector;
+        let Some(h_el) = self.beam.elevation_at(at.row, q.z) else {
+            return;
+        };
+        let a_lo = (q.x - at.cut_x) * self.per_vector;
+        let a_hi = (q.x + at.cut_x) * self.per_vector;
         if a_hi < 0.0 {
             return;
         }
@@ -307,7 +292,9 @@ impl Renderer {
         // The exact phase of the scatterer's echo, deposited on its two neighbouring samples.
         let turns = self.k_turns * q.y;
         let frac_turns = turns - turns.floor_fast();
-        let c = self.phasor[((frac_turns * PHASE_STEPS as f64) as usize).min(PHASE_STEPS - 1)];
+        let c = self.phasor[((frac_turns * PHASE_STEPS as f64) as usize).min(PHASE_STEPS - 1)]
+            * h_el
+            * amplitude as f32;
         let (lo, hi) = (c * (1.0 - f), c * f);
         let pitch = self.geometry.vector_pitch_mm;
         let (lo_ok, hi_ok) = (
@@ -316,7 +303,9 @@ impl Renderer {
         );
         for v in v0..=v1 {
             let dx = q.x - v as f64 * pitch;
-            let a = we * self.gauss(dx * dx * beam.inv_x);
+            let Some(a) = self.beam.lateral_at(at.row, dx) else {
+                continue;
+            };
             let line = &mut self.acc[v * n..(v + 1) * n];
             if lo_ok {
                 line[i0 as usize] += lo * a;

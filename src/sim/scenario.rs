@@ -144,9 +144,8 @@ impl Scenario {
             .map_err(|r| invalid("trajectory".into(), r))?;
         scenario
             .probe
-            .geometry()
             .check()
-            .map_err(|r| invalid("probe".into(), r.into()))?;
+            .map_err(|r| invalid("probe".into(), r))?;
         if !(super::trajectory::positive(scenario.fps) && scenario.fps <= 1000.0) {
             return Err(invalid(
                 "fps".into(),
