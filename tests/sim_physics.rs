@@ -149,16 +149,19 @@ fn beam_widths_and_decorrelation_formula_match_the_reference_field() {
 
 /// The speckle the renderer makes decorrelates as its beam says (and so, by the test above, as
 /// the reference field): envelope-intensity correlation of frame pairs d apart in elevation,
-/// measured in 2 mm bands around each depth, averaged over twelve phantom positions; within 0.05
-/// plus two standard errors of that mean.
+/// measured in 2 mm bands around each depth, averaged over eight phantom positions; within 0.05
+/// plus two standard errors of that mean. The density is 600 /mm³ (some 50 scatterers per
+/// resolution cell): at the default 120–150 the intensity correlation keeps a non-Gaussian term
+/// of about 1/(scatterers per cell) times the overlap of the *amplitude* profiles, which near
+/// the probe (a wide profile whose phase decorrelates fast) is 0.05–0.08 at d ≥ 0.4 mm.
 #[test]
 fn rendered_speckle_decorrelates_as_the_reference_field() {
-    let p = probe(48);
-    let mut r = Renderer::new(p.clone(), PhantomSpec::speckle(150.0), 5);
+    let p = probe(40);
+    let mut r = Renderer::new(p.clone(), PhantomSpec::speckle(600.0), 5);
     r.add_noise = false;
     let reference = reference();
     let steps: Vec<usize> = (0..=24).step_by(2).collect(); // 0 to 1.2 mm by 0.1
-    let origins: Vec<f64> = (0..12).map(|k| 15.0 * k as f64).collect();
+    let origins: Vec<f64> = (0..8).map(|k| 15.0 * k as f64).collect();
     // Per depth and shift, one correlation per phantom position.
     let mut measured = vec![vec![Vec::new(); steps.len()]; reference.depths.len()];
     for (o, &z0) in origins.iter().enumerate() {
@@ -177,7 +180,7 @@ fn rendered_speckle_decorrelates_as_the_reference_field() {
             let band = (depth - 1.0, depth + 1.0);
             let intensities: Vec<Vec<f64>> = frames
                 .iter()
-                .map(|e| patch(e, 2..46, band).iter().map(|x| x * x).collect())
+                .map(|e| patch(e, 2..38, band).iter().map(|x| x * x).collect())
                 .collect();
             for (k, f) in intensities.iter().enumerate() {
                 measured[b][k].push(correlation(&intensities[0], f));

@@ -193,11 +193,12 @@ const OFFSET_STEP_MM: f64 = 0.005;
 /// The elevational integral is evaluated every this many table samples and interpolated
 /// between (its phase changes by less than 0.06 rad over 0.01 mm).
 const ELEVATION_EVERY: usize = 2;
-/// The tables reach this far off-axis; the response is cut where it stays below CUT of its
-/// peak at that depth (−40 dB two-way).
+/// The tables reach this far off-axis; each is then cut where it holds this fraction of its
+/// energy (the elevational one more, for the decorrelation's tails).
 const ELEVATION_MAX_MM: f64 = 5.0;
 const LATERAL_MAX_MM: f64 = 4.0;
-const CUT: f64 = 1e-2;
+const ELEVATION_ENERGY: f64 = 0.995;
+const LATERAL_ENERGY: f64 = 0.98;
 
 /// One depth of the beam: the two-way responses over |offset| from 0 to their cut.
 #[derive(Clone, Debug)]
@@ -274,6 +275,16 @@ impl Beam {
     pub fn lateral_at(&self, row: usize, x_mm: f64) -> Option<Complex32> {
         let i = (x_mm.abs() * (1.0 / OFFSET_STEP_MM) + 0.5) as usize;
         self.rows[row].lateral.get(i).copied()
+    }
+
+    /// The lateral table of a row: the response at |x| = i × [`Beam::offset_step_mm`].
+    pub fn lateral_row(&self, row: usize) -> &[Complex32] {
+        &self.rows[row].lateral
+    }
+
+    /// The tables' offset step, mm.
+    pub fn offset_step_mm(&self) -> f64 {
+        OFFSET_STEP_MM
     }
 
     /// How far off the plane the elevational response reaches at a row, mm.
@@ -354,13 +365,19 @@ fn fwhm_of(profile: &[f64], step: f64) -> f64 {
     2.0 * (i as f64 + (a - 0.5) / (a - b)) * step
 }
 
-/// Cuts a one-sided table after the last sample above CUT of its peak.
-fn cut(mut table: Vec<Complex32>) -> Vec<Complex32> {
-    let peak = table.iter().map(|c| c.norm()).fold(0.0f32, f32::max);
-    let keep = table
-        .iter()
-        .rposition(|c| c.norm() >= CUT as f32 * peak)
-        .map_or(1, |i| i + 1);
+/// Cuts a one-sided table where it holds `fraction` of its energy: the far side lobes cost a
+/// scatterer's deposit as much as the main lobe and carry almost nothing.
+fn cut(mut table: Vec<Complex32>, fraction: f64) -> Vec<Complex32> {
+    let total = energy(&table);
+    let mut acc = 0.0;
+    let mut keep = table.len();
+    for (i, c) in table.iter().enumerate() {
+        acc += c.norm_sqr() as f64 * if i == 0 { 1.0 } else { 2.0 } * OFFSET_STEP_MM;
+        if acc >= fraction * total {
+            keep = i + 1;
+            break;
+        }
+    }
     table.truncate(keep);
     table
 }
@@ -471,7 +488,10 @@ impl BeamRow {
             &lateral.iter().map(|c| c.norm() as f64).collect::<Vec<_>>(),
             OFFSET_STEP_MM,
         );
-        let (elevation, lateral) = (cut(elevation), cut(lateral));
+        let (elevation, lateral) = (
+            cut(elevation, ELEVATION_ENERGY),
+            cut(lateral, LATERAL_ENERGY),
+        );
         BeamRow {
             elevation_fwhm_mm,
             lateral_fwhm_mm,
