@@ -14,6 +14,7 @@
 //! fit's covariance, and the range of motion about each B-scan axis, with a warning naming the
 //! motion that is missing.
 
+use crate::optimize::LeastSquares;
 use crate::orientation::{mean_rotation, tilt_yaw_roll};
 use nalgebra::{DMatrix, DVector, UnitQuaternion, Vector3};
 use rand::SeedableRng;
@@ -131,11 +132,34 @@ fn wrap_half_turn(a: f64) -> f64 {
     }
 }
 
-/// Residuals in units of their standard deviations.
+/// The calibration as a least-squares problem: residuals in units of their standard deviations.
+struct Problem<'a>(&'a [LineObservation]);
+
+impl LeastSquares for Problem<'_> {
+    type Point = Estimate;
+
+    fn dimension(&self) -> usize {
+        5
+    }
+
+    fn residuals(&self, e: &Estimate) -> DVector<f64> {
+        residuals(e, self.0)
+    }
+
+    fn moved(&self, e: &Estimate, step: &[f64]) -> Estimate {
+        e.moved(step)
+    }
+
+    fn jacobian(&self, e: &Estimate) -> DMatrix<f64> {
+        jacobian(e, self.0)
+    }
+}
+
 fn residuals(e: &Estimate, obs: &[LineObservation]) -> DVector<f64> {
     DVector::from_iterator(obs.len(), obs.iter().map(|o| residual(e, o) / o.angle_sd))
 }
 
+/// Central differences of the wrapped angle residuals.
 fn jacobian(e: &Estimate, obs: &[LineObservation]) -> DMatrix<f64> {
     const H: f64 = 1e-6;
     let mut j = DMatrix::zeros(obs.len(), 5);
@@ -153,49 +177,12 @@ fn jacobian(e: &Estimate, obs: &[LineObservation]) -> DMatrix<f64> {
     j
 }
 
-/// Levenberg–Marquardt from `start`; returns the estimate and its sum of squares.
 fn levenberg_marquardt(
     start: Estimate,
     obs: &[LineObservation],
     iterations: usize,
 ) -> (Estimate, f64) {
-    let mut e = start;
-    let mut r = residuals(&e, obs);
-    let mut cost = r.norm_squared();
-    let mut lambda = 1e-3;
-    for _ in 0..iterations {
-        let j = jacobian(&e, obs);
-        let jtj = j.transpose() * &j;
-        let g = j.transpose() * &r;
-        let mut improved = false;
-        for _ in 0..10 {
-            let mut a = jtj.clone();
-            for k in 0..5 {
-                a[(k, k)] += lambda * (jtj[(k, k)] + 1e-12);
-            }
-            let Some(step) = a.lu().solve(&(-&g)) else {
-                lambda *= 10.0;
-                continue;
-            };
-            let candidate = e.moved(step.as_slice());
-            let rc = residuals(&candidate, obs);
-            let c = rc.norm_squared();
-            if c < cost {
-                let converged = cost - c < 1e-14 * (1.0 + cost);
-                e = candidate;
-                r = rc;
-                cost = c;
-                lambda = (lambda * 0.3).max(1e-9);
-                improved = !converged;
-                break;
-            }
-            lambda *= 10.0;
-        }
-        if !improved {
-            break;
-        }
-    }
-    (e, cost)
+    crate::optimize::levenberg_marquardt(&Problem(obs), start, iterations)
 }
 
 /// Calibrates from `observations`; `no_line` images (rejected before) are counted in the report.

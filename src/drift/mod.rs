@@ -1,0 +1,19 @@
+//! Drift correction, the paper's core (DESIGN.md): the orientation sensor removes the angular
+//! drift of the sensorless reconstruction and filters its biased distance estimates; a 6-DOF
+//! tracker removes the drift in all six degrees of freedom. Plain, deterministic, I/O-free
+//! components that the daemon, the evaluation and the tests share.
+//!
+//! - [`ransac`]: the RANSAC filter of a frame pair's distance estimates, the measured relative
+//!   orientation fixing the plane's slopes;
+//! - [`correction`]: batch correction of a finished sweep — orientation-only (MT9-B) and 6-DOF
+//!   (tracker), cubic correction curves fitted by Levenberg–Marquardt.
+//!
+//! Not yet here (issue 13): the aligned inputs from recordings, the tracker fed with the filter,
+//! the incremental correction, magnetic-disturbance handling and the evaluation on the paper's
+//! data sets.
+
+pub mod correction;
+pub mod ransac;
+
+pub use correction::{correct_orientation, correct_six_dof, CorrectedSweep, CorrectionError};
+pub use ransac::{filter, DistanceEstimate, FilteredPlane};
