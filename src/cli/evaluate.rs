@@ -24,6 +24,9 @@ pub enum EvaluateCommand {
     /// The mechanism experiment: errors of the rotations between all pairs of held
     /// orientations, with each calibration (Table 2).
     OrientationAccuracy(AccuracyArgs),
+    /// Drift correction with the MT9-B against the truth: sensorless and orientation-corrected
+    /// length and tilt per part of the sweep (Tables 3 and 4).
+    Drift(DriftArgs),
 }
 
 pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
@@ -31,7 +34,83 @@ pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
         EvaluateCommand::Sensorless(a) => sensorless(a),
         EvaluateCommand::CalibrationPrecision(a) => precision(a),
         EvaluateCommand::OrientationAccuracy(a) => accuracy(a),
+        EvaluateCommand::Drift(a) => drift(a),
     }
+}
+
+#[derive(Args)]
+pub struct DriftArgs {
+    /// A simulator session directory with an MT9-B (sensor.cap).
+    session: PathBuf,
+    /// Decorrelation curves (from `freehand sensorless calibrate`).
+    #[arg(long)]
+    curves: PathBuf,
+    /// The calibration file: R_SB and the sensor offset (from `freehand calibrate`).
+    #[arg(long, required_unless_present = "true_calibration")]
+    calibration: Option<PathBuf>,
+    /// Use the simulator's true R_SB and sensor offset instead (ablations only).
+    #[arg(long, conflicts_with = "calibration")]
+    true_calibration: bool,
+    #[arg(long)]
+    json: bool,
+    /// Leave out patches that are not fully developed speckle.
+    #[arg(long)]
+    speckle_selection: bool,
+    /// Compensate the correlation lost to electronic noise.
+    #[arg(long)]
+    noise_compensation: bool,
+}
+
+fn drift(a: DriftArgs) -> anyhow::Result<()> {
+    let dir = SessionDir::new(&a.session);
+    let curves = DecorrelationCurves::load(&a.curves)?;
+    let frames = sensorless::load_session(&dir)?;
+    let track = inputs::session_sensor(&dir)?;
+    let (r_sb, offset_s) = match &a.calibration {
+        Some(file) => {
+            let c = CalibrationFile::load(file)?;
+            let r_sb = c
+                .r_sb()
+                .ok_or_else(|| anyhow!("{}: no [spatial] section (R_SB)", file.display()))?;
+            let offset = c.sensor_offset_s().ok_or_else(|| {
+                anyhow!(
+                    "{}: no [temporal] section (the sensor offset)",
+                    file.display()
+                )
+            })?;
+            (r_sb, offset)
+        }
+        None => {
+            let truth = dir.read_metadata()?.truth;
+            let [w, x, y, z] = truth.r_sb;
+            let r_sb =
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+            (
+                r_sb,
+                -(truth.sensor_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
+            )
+        }
+    };
+    let reduction = BiasReduction {
+        rotation: false,
+        speckle_selection: a.speckle_selection,
+        noise: a.noise_compensation,
+    };
+    let e = freehand::evaluate::drift::evaluate_drift(
+        &frames,
+        &track,
+        &curves,
+        &PatchGrid::default(),
+        reduction,
+        r_sb,
+        offset_s,
+    )?;
+    if a.json {
+        println!("{}", serde_json::to_string(&e)?);
+    } else {
+        print!("{}", e.table());
+    }
+    Ok(())
 }
 
 #[derive(Args)]

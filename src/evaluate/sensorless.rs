@@ -11,7 +11,7 @@ use crate::session_dir::{SessionDir, SessionDirError};
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
 use crate::sim::Scenario;
 use freehand_digitiser::RfFrame;
-use nalgebra::{Isometry3, Point3};
+use nalgebra::{Isometry3, Point3, Vector3};
 use serde::Serialize;
 use std::path::PathBuf;
 
@@ -127,13 +127,13 @@ pub struct BiasReduction {
     pub noise: bool,
 }
 
-/// Tracks the session's frames and compares with the truth.
-pub fn evaluate(
+/// The tracker with the bias reductions `reduction` turns on.
+pub fn tracker(
     session: &SessionFrames,
     curves: &DecorrelationCurves,
     grid: &PatchGrid,
     reduction: BiasReduction,
-) -> Evaluation {
+) -> SensorlessTracker {
     let mut tracker = SensorlessTracker::new(curves.clone(), grid.clone(), vec![1, 2, 3, 4]);
     if reduction.rotation {
         tracker = tracker.with_rotation_compensation(session.scenario.probe.wavelength_mm());
@@ -144,59 +144,91 @@ pub fn evaluate(
     if reduction.noise {
         tracker = tracker.with_noise_compensation();
     }
+    tracker
+}
+
+/// Elevational offset (mm) of the frame centre `c` and tilt (degrees) of every pose relative to
+/// the first.
+pub fn elevation_and_tilt(poses: &[Isometry3<f64>], c: Vector3<f64>) -> (Vec<f64>, Vec<f64>) {
+    let first_inv = poses[0].inverse();
+    poses
+        .iter()
+        .map(|p| {
+            let rel = first_inv * p;
+            (
+                (rel * Point3::from(c)).z - c.z,
+                rel.rotation.euler_angles().0.to_degrees(),
+            )
+        })
+        .unzip()
+}
+
+/// The parts of a sweep: split where the true elevational motion turns back, at the furthest
+/// point from the start, when the sweep comes back from it by more than 0.5 mm (tremor is not a
+/// direction change).
+pub fn sweep_parts(true_elevation: &[f64]) -> Vec<(&'static str, usize, usize)> {
+    let n = true_elevation.len();
+    let far = (0..n)
+        .max_by(|&a, &b| true_elevation[a].abs().total_cmp(&true_elevation[b].abs()))
+        .unwrap_or(0);
+    let back = (true_elevation[far] - true_elevation[n - 1]).abs();
+    match (back > 0.5).then_some(far) {
+        Some(t) => vec![("forward", 0, t), ("reverse", t, n - 1)],
+        None => vec![("forward", 0, n - 1)],
+    }
+}
+
+/// Length and tilt of frames `a..=b` of a reconstruction against the truth.
+pub fn part_error(
+    (part, a, b): (&'static str, usize, usize),
+    truth: (&[f64], &[f64]),
+    reconstruction: (&[f64], &[f64]),
+) -> PartError {
+    let (true_elevation, true_tilt) = truth;
+    let (elevation, tilt) = reconstruction;
+    let true_length = (true_elevation[b] - true_elevation[a]).abs();
+    let length = (elevation[b] - elevation[a]).abs();
+    let tt = true_tilt[b] - true_tilt[a];
+    let tr = tilt[b] - tilt[a];
+    PartError {
+        part,
+        frames: [a, b],
+        true_length_mm: true_length,
+        length_mm: length,
+        length_error_mm: length - true_length,
+        length_error_percent: if true_length > 0.0 {
+            (length - true_length) / true_length * 100.0
+        } else {
+            0.0
+        },
+        true_tilt_deg: tt,
+        tilt_deg: tr,
+        tilt_error_deg: tr - tt,
+    }
+}
+
+/// Tracks the session's frames and compares with the truth.
+pub fn evaluate(
+    session: &SessionFrames,
+    curves: &DecorrelationCurves,
+    grid: &PatchGrid,
+    reduction: BiasReduction,
+) -> Evaluation {
+    let mut tracker = tracker(session, curves, grid, reduction);
     let (mut elevation, mut tilt) = (Vec::new(), Vec::new());
     for e in &session.envelopes {
         let t = tracker.push(e);
         elevation.push(t.elevation_mm);
         tilt.push(t.tilt.to_degrees());
     }
-    let c = session.scenario.centre();
-    let first_inv = session.truth[0].inverse();
-    let (mut true_elevation, mut true_tilt) = (Vec::new(), Vec::new());
-    for p in &session.truth {
-        let rel = first_inv * p;
-        true_elevation.push((rel * Point3::from(c)).z - c.z);
-        true_tilt.push(rel.rotation.euler_angles().0.to_degrees());
-    }
-    // Split where the true elevational motion turns back: at the furthest point from the start,
-    // when the sweep comes back from it by more than 0.5 mm (tremor is not a direction change).
-    let far = (0..true_elevation.len())
-        .max_by(|&a, &b| true_elevation[a].abs().total_cmp(&true_elevation[b].abs()))
-        .unwrap_or(0);
-    let back = (true_elevation[far] - true_elevation[true_elevation.len() - 1]).abs();
-    let turn = (back > 0.5).then_some(far);
-    let n = elevation.len();
-    let spans: Vec<(&'static str, usize, usize)> = match turn {
-        Some(t) => vec![("forward", 0, t), ("reverse", t, n - 1)],
-        None => vec![("forward", 0, n - 1)],
-    };
-    let parts = spans
+    let (true_elevation, true_tilt) = elevation_and_tilt(&session.truth, session.scenario.centre());
+    let parts = sweep_parts(&true_elevation)
         .into_iter()
-        .map(|(part, a, b)| {
-            let true_length = (true_elevation[b] - true_elevation[a]).abs();
-            let length = (elevation[b] - elevation[a]).abs();
-            let tt = true_tilt[b] - true_tilt[a];
-            let tr = tilt[b] - tilt[a];
-            PartError {
-                part,
-                frames: [a, b],
-                true_length_mm: true_length,
-                length_mm: length,
-                length_error_mm: length - true_length,
-                length_error_percent: if true_length > 0.0 {
-                    (length - true_length) / true_length * 100.0
-                } else {
-                    0.0
-                },
-                true_tilt_deg: tt,
-                tilt_deg: tr,
-                tilt_error_deg: tr - tt,
-            }
-        })
+        .map(|span| part_error(span, (&true_elevation, &true_tilt), (&elevation, &tilt)))
         .collect();
     Evaluation {
         session: session.scenario.name.clone(),
-        frames: n,
+        frames: elevation.len(),
         parts,
         true_elevation_mm: true_elevation,
         elevation_mm: elevation,

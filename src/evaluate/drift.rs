@@ -1,0 +1,174 @@
+//! Drift correction against a simulated session's truth, in the form of the paper's Tables 3 and
+//! 4: the sweep tracked from its images, then corrected with the MT9-B (orientation-only, batch),
+//! each method's accumulated elevational length and tilt per part of the sweep.
+//!
+//! Inputs as the daemon will have them: the frames' commit times on the host clock, the MT9-B's
+//! samples replayed from the serial capture on the same clock, shifted by the calibration file's
+//! temporal offset and interpolated at each frame's time (a local linear fit over ± one frame),
+//! turned into the B-scan's orientation M_f = R_GS(f) · R_SB with the calibration's R_SB.
+
+use super::sensorless::{
+    elevation_and_tilt, part_error, sweep_parts, tracker, BiasReduction, PartError, SessionFrames,
+};
+use crate::calibrate::streams::{seconds, OrientationTrack};
+use crate::drift::{correct_orientation, CorrectionError};
+use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
+use nalgebra::{Isometry3, UnitQuaternion};
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// Why a drift evaluation could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum DriftEvaluationError {
+    #[error("no MT9-B orientation at frame {frame} (t = {time_s:.3} s): the sensor's stream has a gap there or does not cover it")]
+    NoOrientation { frame: usize, time_s: f64 },
+    #[error(transparent)]
+    Correction(#[from] CorrectionError),
+}
+
+/// One method's result on a part.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MethodResult {
+    pub length_mm: f64,
+    pub length_error_mm: f64,
+    pub length_error_percent: f64,
+    pub tilt_deg: f64,
+    pub tilt_error_deg: f64,
+}
+
+impl From<&PartError> for MethodResult {
+    fn from(p: &PartError) -> MethodResult {
+        MethodResult {
+            length_mm: p.length_mm,
+            length_error_mm: p.length_error_mm,
+            length_error_percent: p.length_error_percent,
+            tilt_deg: p.tilt_deg,
+            tilt_error_deg: p.tilt_error_deg,
+        }
+    }
+}
+
+/// A part of the sweep with every method's result.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DriftPart {
+    pub part: &'static str,
+    pub frames: [usize; 2],
+    pub true_length_mm: f64,
+    pub true_tilt_deg: f64,
+    pub methods: BTreeMap<&'static str, MethodResult>,
+}
+
+/// The evaluation of a session.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DriftEvaluation {
+    pub session: String,
+    pub parts: Vec<DriftPart>,
+}
+
+/// The MT9-B's B-scan orientation M_f at every frame: the track at the frame's commit time minus
+/// the sensor offset (the offset is added to the sensor's timestamps), times R_SB.
+pub fn measured_orientations(
+    session: &SessionFrames,
+    sensor: &OrientationTrack,
+    r_sb: UnitQuaternion<f64>,
+    sensor_offset_s: f64,
+) -> Result<Vec<UnitQuaternion<f64>>, DriftEvaluationError> {
+    let times: Vec<f64> = session
+        .envelopes
+        .iter()
+        .map(|e| seconds(e.committed.as_nanos()))
+        .collect();
+    let interval = times
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(f64::INFINITY, f64::min)
+        .min(0.1);
+    times
+        .iter()
+        .enumerate()
+        .map(|(frame, &t)| {
+            sensor
+                .at(t - sensor_offset_s, interval)
+                .map(|q_gs| q_gs * r_sb)
+                .ok_or(DriftEvaluationError::NoOrientation { frame, time_s: t })
+        })
+        .collect()
+}
+
+/// Tracks the session, corrects it with the MT9-B (R_SB and the sensor offset from a
+/// calibration) and compares both with the truth.
+pub fn evaluate_drift(
+    session: &SessionFrames,
+    sensor: &OrientationTrack,
+    curves: &DecorrelationCurves,
+    grid: &PatchGrid,
+    reduction: BiasReduction,
+    r_sb: UnitQuaternion<f64>,
+    sensor_offset_s: f64,
+) -> Result<DriftEvaluation, DriftEvaluationError> {
+    let centre = session.scenario.centre();
+    let mut tracker = tracker(session, curves, grid, reduction);
+    let sensorless: Vec<Isometry3<f64>> = session
+        .envelopes
+        .iter()
+        .map(|e| SensorlessTracker::pose(&tracker.push(e), centre))
+        .collect();
+    let measured = measured_orientations(session, sensor, r_sb, sensor_offset_s)?;
+    let corrected = correct_orientation(&sensorless, &measured, centre)?;
+    let truth = elevation_and_tilt(&session.truth, centre);
+    let methods = [
+        ("sensorless", elevation_and_tilt(&sensorless, centre)),
+        ("orientation", elevation_and_tilt(&corrected.poses, centre)),
+    ];
+    let parts = sweep_parts(&truth.0)
+        .into_iter()
+        .map(|span| {
+            let reference = part_error(span, (&truth.0, &truth.1), (&truth.0, &truth.1));
+            DriftPart {
+                part: span.0,
+                frames: reference.frames,
+                true_length_mm: reference.true_length_mm,
+                true_tilt_deg: reference.true_tilt_deg,
+                methods: methods
+                    .iter()
+                    .map(|(name, (e, t))| {
+                        (
+                            *name,
+                            MethodResult::from(&part_error(span, (&truth.0, &truth.1), (e, t))),
+                        )
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    Ok(DriftEvaluation {
+        session: session.scenario.name.clone(),
+        parts,
+    })
+}
+
+impl DriftEvaluation {
+    /// The paper's table form: one row per part and method.
+    pub fn table(&self) -> String {
+        let mut s = format!("{}\n", self.session);
+        s += "part      frames     method        length (mm)  true (mm)  error (%)   tilt (°)  true (°)  tilt error (°)\n";
+        for p in &self.parts {
+            for (name, m) in &p.methods {
+                s += &format!(
+                    "{:<9} {:>4}–{:<4}  {:<12} {:>11.2}  {:>9.2}  {:>9.1}  {:>9.2}  {:>8.2}  {:>14.2}\n",
+                    p.part,
+                    p.frames[0],
+                    p.frames[1],
+                    name,
+                    m.length_mm,
+                    p.true_length_mm,
+                    m.length_error_percent,
+                    m.tilt_deg,
+                    p.true_tilt_deg,
+                    m.tilt_error_deg
+                );
+            }
+        }
+        s
+    }
+}

@@ -1,0 +1,76 @@
+//! Drift correction end to end on a shipped small session (issue 13, in progress): the speckle
+//! sweep with deliberate rotation is tracked from its images and corrected with the MT9-B through
+//! a calibration file, and the corrected tilt is compared with the truth.
+
+mod common;
+use common::{freehand, run_ok};
+use freehand::calibrate::file::{CalibrationFile, SpatialSection, TemporalSection};
+use freehand::session_dir::SessionDir;
+use freehand::sim::{session, Scenario};
+use std::path::Path;
+
+#[test]
+fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
+    let dir = tempfile::tempdir().unwrap();
+    for name in ["decorrelation-steps", "speckle-rotation"] {
+        let s = Scenario::load(&root.join(format!("{name}.toml"))).unwrap();
+        session::run(&s, &dir.path().join(name)).unwrap();
+    }
+    let curves = dir.path().join("curves.json");
+    run_ok(
+        freehand()
+            .args(["sensorless", "calibrate"])
+            .arg(dir.path().join("decorrelation-steps"))
+            .arg("--out")
+            .arg(&curves),
+    );
+    // A calibration file with the session's R_SB and sensor offset (the calibration commands
+    // that make one are tested in tests/calibration_cli.rs).
+    let sweep = SessionDir::new(dir.path().join("speckle-rotation"));
+    let truth = sweep.read_metadata().unwrap().truth;
+    let cal = dir.path().join("cal.toml");
+    CalibrationFile {
+        spatial: Some(SpatialSection {
+            r_sb: truth.r_sb,
+            tilt_yaw_roll_deg: [0.0; 3],
+            sd_tilt_yaw_roll_deg: [0.0; 3],
+            residual_rms_deg: 0.0,
+            condition: 1.0,
+            images_used: 0,
+            images_rejected: 0,
+        }),
+        temporal: Some(TemporalSection {
+            sensor_offset_s: -(truth.sensor_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
+            quality: 1.0,
+        }),
+        ..CalibrationFile::default()
+    }
+    .save(&cal)
+    .unwrap();
+    let out = run_ok(
+        freehand()
+            .args(["evaluate", "drift"])
+            .arg(sweep.root())
+            .arg("--curves")
+            .arg(&curves)
+            .arg("--calibration")
+            .arg(&cal)
+            .arg("--json"),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let part = &v["parts"][0];
+    assert_eq!(part["part"], "forward");
+    let error = |method: &str| part["methods"][method]["tilt_error_deg"].as_f64().unwrap();
+    let (sensorless, corrected) = (error("sensorless"), error("orientation"));
+    // The sensorless tilt drifts by degrees (docs/sensorless.md); the MT9-B's orientation fixes
+    // it to within its noise.
+    assert!(
+        sensorless.abs() > 1.0,
+        "sensorless tilt error {sensorless}°"
+    );
+    assert!(corrected.abs() < 0.3, "corrected tilt error {corrected}°");
+    // Orientation-only correction does not change the length (the filter's job, not its).
+    let length = |method: &str| part["methods"][method]["length_mm"].as_f64().unwrap();
+    assert!((length("orientation") - length("sensorless")).abs() < 0.1);
+}
