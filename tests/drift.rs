@@ -1,6 +1,6 @@
 //! Drift correction end to end on a shipped small session (issue 13, in progress): the speckle
-//! sweep with deliberate rotation is tracked from its images and corrected with the MT9-B through
-//! a calibration file, and the corrected tilt is compared with the truth.
+//! sweep with deliberate rotation is tracked from its images and corrected with the MT9-B and
+//! with the tracker through a calibration file, and compared with the truth.
 
 mod common;
 use common::{freehand, run_ok};
@@ -43,6 +43,9 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         temporal: Some(TemporalSection {
             sensor_offset_s: -(truth.sensor_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
             quality: 1.0,
+            tracker_offset_s: Some(
+                -(truth.tracker_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
+            ),
         }),
         ..CalibrationFile::default()
     }
@@ -73,4 +76,21 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
     // Orientation-only correction does not change the length (the filter's job, not its).
     let length = |method: &str| part["methods"][method]["length_mm"].as_f64().unwrap();
     assert!((length("orientation") - length("sensorless")).abs() < 0.1);
+    // The 6-DOF tracker (its offset from the calibration file) removes the stretch too.
+    let percent = |method: &str| {
+        part["methods"][method]["length_error_percent"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        percent("six_dof").abs() < 3.0 && percent("six_dof").abs() < percent("sensorless").abs(),
+        "six_dof {}%, sensorless {}%",
+        percent("six_dof"),
+        percent("sensorless")
+    );
+    assert!(
+        error("six_dof").abs() < 0.3,
+        "six_dof tilt error {}°",
+        error("six_dof")
+    );
 }

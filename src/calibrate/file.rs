@@ -41,6 +41,9 @@ pub struct TemporalSection {
     /// the sensor's lag), seconds.
     pub sensor_offset_s: f64,
     pub quality: f64,
+    /// The same for a 6-DOF tracker's timestamps, when one was calibrated with the sensor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tracker_offset_s: Option<f64>,
 }
 
 impl Default for CalibrationFile {
@@ -82,11 +85,17 @@ impl CalibrationFile {
             }
         }
         if let Some(t) = &c.temporal {
-            if t.sensor_offset_s.is_nan() || t.sensor_offset_s.abs() >= 10.0 {
-                return Err(bad(
-                    "temporal.sensor_offset_s",
-                    format!("expected a few milliseconds, found {} s", t.sensor_offset_s),
-                ));
+            let offsets = [
+                ("temporal.sensor_offset_s", Some(t.sensor_offset_s)),
+                ("temporal.tracker_offset_s", t.tracker_offset_s),
+            ];
+            for (key, offset) in offsets {
+                if let Some(o) = offset.filter(|o| o.is_nan() || o.abs() >= 10.0) {
+                    return Err(bad(
+                        key,
+                        format!("expected a few milliseconds, found {o} s"),
+                    ));
+                }
             }
         }
         Ok(c)
@@ -127,6 +136,10 @@ impl CalibrationFile {
     pub fn sensor_offset_s(&self) -> Option<f64> {
         self.temporal.as_ref().map(|t| t.sensor_offset_s)
     }
+
+    pub fn tracker_offset_s(&self) -> Option<f64> {
+        self.temporal.as_ref().and_then(|t| t.tracker_offset_s)
+    }
 }
 
 impl From<&super::spatial::SpatialCalibration> for SpatialSection {
@@ -166,6 +179,7 @@ mod tests {
             temporal: Some(TemporalSection {
                 sensor_offset_s: -0.0112,
                 quality: 0.995,
+                tracker_offset_s: Some(-0.019),
             }),
             ..CalibrationFile::default()
         };
@@ -177,6 +191,13 @@ mod tests {
         std::fs::write(&path, text.replace("r_sb = [", "r_sb = [2.0, ")).unwrap();
         let e = CalibrationFile::load(&path).unwrap_err().to_string();
         assert!(e.contains("cal.toml") && e.contains("spatial.r_sb"), "{e}");
+        std::fs::write(
+            &path,
+            text.replace("tracker_offset_s = -0.019", "tracker_offset_s = 12.0"),
+        )
+        .unwrap();
+        let e = CalibrationFile::load(&path).unwrap_err().to_string();
+        assert!(e.contains("temporal.tracker_offset_s"), "{e}");
         std::fs::write(&path, "format = \"x\"\nversion = 1\n").unwrap();
         let e = CalibrationFile::load(&path).unwrap_err().to_string();
         assert!(e.contains("key `format`"), "{e}");

@@ -200,6 +200,7 @@ fn temporal_session(
         file.temporal = Some(TemporalSection {
             sensor_offset_s: -s.lag_s,
             quality: s.quality,
+            tracker_offset_s: tracker.as_ref().map(|t| -t.lag_s),
         });
         file.save(path)?;
     }

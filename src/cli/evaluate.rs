@@ -66,7 +66,7 @@ fn drift(a: DriftArgs) -> anyhow::Result<()> {
     let curves = DecorrelationCurves::load(&a.curves)?;
     let frames = sensorless::load_session(&dir)?;
     let track = inputs::session_sensor(&dir)?;
-    let (r_sb, offset_s) = match &a.calibration {
+    let (r_sb, offset_s, tracker_offset_s) = match &a.calibration {
         Some(file) => {
             let c = CalibrationFile::load(file)?;
             let r_sb = c
@@ -78,32 +78,51 @@ fn drift(a: DriftArgs) -> anyhow::Result<()> {
                     file.display()
                 )
             })?;
-            (r_sb, offset)
+            (r_sb, offset, c.tracker_offset_s())
         }
         None => {
             let truth = dir.read_metadata()?.truth;
             let [w, x, y, z] = truth.r_sb;
             let r_sb =
                 nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+            let lag = |ms: f64| -(ms - truth.frame_commit_delay_ms) * 1e-3;
             (
                 r_sb,
-                -(truth.sensor_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
+                lag(truth.sensor_latency_ms),
+                Some(lag(truth.tracker_latency_ms)),
             )
         }
     };
+    // The 6-DOF method when the session has a tracker and its offset is known.
+    let has_tracker = dir.tracker_capture().exists();
+    let samples = match tracker_offset_s {
+        Some(_) if has_tracker => {
+            Some(freehand::capture::tracker::read_all(&dir.tracker_capture())?.0)
+        }
+        _ => None,
+    };
+    if samples.is_none() && has_tracker {
+        tracing::warn!(
+            "the calibration has no temporal.tracker_offset_s: the six_dof method is left out"
+        );
+    }
     let reduction = BiasReduction {
         rotation: false,
         speckle_selection: a.speckle_selection,
         noise: a.noise_compensation,
     };
+    let inputs = freehand::evaluate::drift::DriftInputs {
+        sensor: &track,
+        r_sb,
+        sensor_offset_s: offset_s,
+        tracker: samples.as_deref().zip(tracker_offset_s),
+    };
     let e = freehand::evaluate::drift::evaluate_drift(
         &frames,
-        &track,
+        &inputs,
         &curves,
         &PatchGrid::default(),
         reduction,
-        r_sb,
-        offset_s,
     )?;
     if a.json {
         println!("{}", serde_json::to_string(&e)?);

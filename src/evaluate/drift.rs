@@ -1,6 +1,7 @@
 //! Drift correction against a simulated session's truth, in the form of the paper's Tables 3 and
-//! 4: the sweep tracked from its images, then corrected with the MT9-B (orientation-only, batch),
-//! each method's accumulated elevational length and tilt per part of the sweep.
+//! 4: the sweep tracked from its images, then corrected with the MT9-B (orientation-only, batch)
+//! and, when the session has one, with the 6-DOF tracker (batch); each method's accumulated
+//! elevational length and tilt per part of the sweep.
 //!
 //! Inputs as the daemon will have them: the frames' commit times on the host clock, the MT9-B's
 //! samples replayed from the serial capture on the same clock, shifted by the calibration file's
@@ -11,7 +12,8 @@ use super::sensorless::{
     elevation_and_tilt, part_error, sweep_parts, tracker, BiasReduction, PartError, SessionFrames,
 };
 use crate::calibrate::streams::{seconds, OrientationTrack};
-use crate::drift::{correct_orientation, CorrectionError};
+use crate::capture::tracker::TrackerSample;
+use crate::drift::{correct_orientation, correct_six_dof, CorrectionError};
 use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
 use nalgebra::{Isometry3, UnitQuaternion};
 use serde::Serialize;
@@ -22,6 +24,8 @@ use std::collections::BTreeMap;
 pub enum DriftEvaluationError {
     #[error("no MT9-B orientation at frame {frame} (t = {time_s:.3} s): the sensor's stream has a gap there or does not cover it")]
     NoOrientation { frame: usize, time_s: f64 },
+    #[error("no tracker pose at frame {frame} (t = {time_s:.3} s): the tracker's stream does not cover it")]
+    NoTrackerPose { frame: usize, time_s: f64 },
     #[error(transparent)]
     Correction(#[from] CorrectionError),
 }
@@ -73,11 +77,7 @@ pub fn measured_orientations(
     r_sb: UnitQuaternion<f64>,
     sensor_offset_s: f64,
 ) -> Result<Vec<UnitQuaternion<f64>>, DriftEvaluationError> {
-    let times: Vec<f64> = session
-        .envelopes
-        .iter()
-        .map(|e| seconds(e.committed.as_nanos()))
-        .collect();
+    let times = frame_times(session);
     let interval = times
         .windows(2)
         .map(|w| w[1] - w[0])
@@ -95,16 +95,78 @@ pub fn measured_orientations(
         .collect()
 }
 
-/// Tracks the session, corrects it with the MT9-B (R_SB and the sensor offset from a
-/// calibration) and compares both with the truth.
+/// The frames' times on the host clock (their commit times), seconds.
+fn frame_times(session: &SessionFrames) -> Vec<f64> {
+    session
+        .envelopes
+        .iter()
+        .map(|e| seconds(e.committed.as_nanos()))
+        .collect()
+}
+
+/// The tracker's pose at every frame: its samples (sorted by time) at the frame's time minus the
+/// tracker offset, interpolated between the two neighbours (translation linearly, rotation by
+/// SLERP); within one sample interval before the first or after the last sample, that sample.
+pub fn tracker_poses(
+    session: &SessionFrames,
+    samples: &[TrackerSample],
+    tracker_offset_s: f64,
+) -> Result<Vec<Isometry3<f64>>, DriftEvaluationError> {
+    let time = |s: &TrackerSample| seconds(s.at.as_nanos());
+    let interval = samples
+        .windows(2)
+        .map(|w| time(&w[1]) - time(&w[0]))
+        .fold(f64::INFINITY, f64::min);
+    frame_times(session)
+        .into_iter()
+        .enumerate()
+        .map(|(frame, t)| {
+            let at = t - tracker_offset_s;
+            let i = samples.partition_point(|s| time(s) < at);
+            let missing = DriftEvaluationError::NoTrackerPose { frame, time_s: t };
+            let (a, b) = match (
+                i.checked_sub(1).and_then(|k| samples.get(k)),
+                samples.get(i),
+            ) {
+                (Some(a), Some(b)) => (a, b),
+                (None, Some(b)) if time(b) - at <= interval => (b, b),
+                (Some(a), None) if at - time(a) <= interval => (a, a),
+                _ => return Err(missing),
+            };
+            let span = time(b) - time(a);
+            let u = if span > 0.0 {
+                (at - time(a)) / span
+            } else {
+                0.0
+            };
+            let translation = a
+                .pose
+                .translation
+                .vector
+                .lerp(&b.pose.translation.vector, u);
+            let rotation = a.pose.rotation.slerp(&b.pose.rotation, u);
+            Ok(Isometry3::from_parts(translation.into(), rotation))
+        })
+        .collect()
+}
+
+/// What the correction uses besides the images: the MT9-B's stream with its calibration, and the
+/// tracker's samples with their offset when the session has a tracker.
+pub struct DriftInputs<'a> {
+    pub sensor: &'a OrientationTrack,
+    pub r_sb: UnitQuaternion<f64>,
+    pub sensor_offset_s: f64,
+    pub tracker: Option<(&'a [TrackerSample], f64)>,
+}
+
+/// Tracks the session, corrects it with the MT9-B (and the tracker, when given) and compares
+/// every method with the truth.
 pub fn evaluate_drift(
     session: &SessionFrames,
-    sensor: &OrientationTrack,
+    inputs: &DriftInputs<'_>,
     curves: &DecorrelationCurves,
     grid: &PatchGrid,
     reduction: BiasReduction,
-    r_sb: UnitQuaternion<f64>,
-    sensor_offset_s: f64,
 ) -> Result<DriftEvaluation, DriftEvaluationError> {
     let centre = session.scenario.centre();
     let mut tracker = tracker(session, curves, grid, reduction);
@@ -113,13 +175,19 @@ pub fn evaluate_drift(
         .iter()
         .map(|e| SensorlessTracker::pose(&tracker.push(e), centre))
         .collect();
-    let measured = measured_orientations(session, sensor, r_sb, sensor_offset_s)?;
+    let measured =
+        measured_orientations(session, inputs.sensor, inputs.r_sb, inputs.sensor_offset_s)?;
     let corrected = correct_orientation(&sensorless, &measured, centre)?;
     let truth = elevation_and_tilt(&session.truth, centre);
-    let methods = [
+    let mut methods = vec![
         ("sensorless", elevation_and_tilt(&sensorless, centre)),
         ("orientation", elevation_and_tilt(&corrected.poses, centre)),
     ];
+    if let Some((samples, offset)) = inputs.tracker {
+        let p = tracker_poses(session, samples, offset)?;
+        let six_dof = correct_six_dof(&sensorless, &p, 2.0 * centre.x, 2.0 * centre.y)?;
+        methods.push(("six_dof", elevation_and_tilt(&six_dof.poses, centre)));
+    }
     let parts = sweep_parts(&truth.0)
         .into_iter()
         .map(|span| {
