@@ -76,6 +76,20 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
     // Orientation-only correction does not change the length (the filter's job, not its).
     let length = |method: &str| part["methods"][method]["length_mm"].as_f64().unwrap();
     assert!((length("orientation") - length("sensorless")).abs() < 0.1);
+    // Tracked with the measured orientation, the RANSAC filter leaves out the distance
+    // estimates inconsistent with it: less stretch, the tilt still the sensor's.
+    let percent_of = |method: &str| {
+        part["methods"][method]["length_error_percent"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        percent_of("orientation_filtered").abs() < percent_of("orientation").abs(),
+        "filtered {}%, unfiltered {}%",
+        percent_of("orientation_filtered"),
+        percent_of("orientation")
+    );
+    assert!(error("orientation_filtered").abs() < 0.3);
     // The 6-DOF tracker (its offset from the calibration file) removes the stretch too.
     let percent = |method: &str| {
         part["methods"][method]["length_error_percent"]

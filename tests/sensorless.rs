@@ -129,6 +129,20 @@ fn tracking_a_frame_allocates_nothing_after_the_first() {
     }
     assert_eq!(tracker.references().len(), 4);
     assert!(tracker.references()[0].patches.len() >= 20);
+    // With a measured orientation (the RANSAC filter in the loop) too.
+    let tilt = |k: usize| {
+        nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::x_axis(), 0.001 * k as f64)
+    };
+    for (k, f) in frames.iter().enumerate().skip(7) {
+        tracker.push_oriented(f, tilt(k));
+    }
+    for (k, f) in frames.iter().enumerate().take(7) {
+        let info = allocation_counter::measure(|| {
+            tracker.push_oriented(f, tilt(k));
+        });
+        assert_eq!(info.count_total, 0, "an oriented push allocated");
+    }
+    assert_eq!(tracker.references().len(), 4);
 }
 
 #[test]

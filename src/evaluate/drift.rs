@@ -9,7 +9,8 @@
 //! turned into the B-scan's orientation M_f = R_GS(f) · R_SB with the calibration's R_SB.
 
 use super::sensorless::{
-    elevation_and_tilt, part_error, sweep_parts, tracker, BiasReduction, PartError, SessionFrames,
+    elevation_and_tilt, part_error, sweep_parts, tracker as tracker_for, BiasReduction, PartError,
+    SessionFrames,
 };
 use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
@@ -169,7 +170,7 @@ pub fn evaluate_drift(
     reduction: BiasReduction,
 ) -> Result<DriftEvaluation, DriftEvaluationError> {
     let centre = session.scenario.centre();
-    let mut tracker = tracker(session, curves, grid, reduction);
+    let mut tracker = tracker_for(session, curves, grid, reduction);
     let sensorless: Vec<Isometry3<f64>> = session
         .envelopes
         .iter()
@@ -178,10 +179,24 @@ pub fn evaluate_drift(
     let measured =
         measured_orientations(session, inputs.sensor, inputs.r_sb, inputs.sensor_offset_s)?;
     let corrected = correct_orientation(&sensorless, &measured, centre)?;
+    // The same sweep tracked with the measured orientation: tilt and yaw from the sensor, the
+    // distance estimates through the RANSAC filter; then corrected.
+    let mut oriented = tracker_for(session, curves, grid, reduction);
+    let filtered: Vec<Isometry3<f64>> = session
+        .envelopes
+        .iter()
+        .zip(&measured)
+        .map(|(e, m)| SensorlessTracker::pose(&oriented.push_oriented(e, *m), centre))
+        .collect();
+    let filtered = correct_orientation(&filtered, &measured, centre)?;
     let truth = elevation_and_tilt(&session.truth, centre);
     let mut methods = vec![
         ("sensorless", elevation_and_tilt(&sensorless, centre)),
         ("orientation", elevation_and_tilt(&corrected.poses, centre)),
+        (
+            "orientation_filtered",
+            elevation_and_tilt(&filtered.poses, centre),
+        ),
     ];
     if let Some((samples, offset)) = inputs.tracker {
         let p = tracker_poses(session, samples, offset)?;
@@ -219,11 +234,11 @@ impl DriftEvaluation {
     /// The paper's table form: one row per part and method.
     pub fn table(&self) -> String {
         let mut s = format!("{}\n", self.session);
-        s += "part      frames     method        length (mm)  true (mm)  error (%)   tilt (°)  true (°)  tilt error (°)\n";
+        s += "part      frames     method                length (mm)  true (mm)  error (%)   tilt (°)  true (°)  tilt error (°)\n";
         for p in &self.parts {
             for (name, m) in &p.methods {
                 s += &format!(
-                    "{:<9} {:>4}–{:<4}  {:<12} {:>11.2}  {:>9.2}  {:>9.1}  {:>9.2}  {:>8.2}  {:>14.2}\n",
+                    "{:<9} {:>4}–{:<4}  {:<20} {:>11.2}  {:>9.2}  {:>9.1}  {:>9.2}  {:>8.2}  {:>14.2}\n",
                     p.part,
                     p.frames[0],
                     p.frames[1],

@@ -9,6 +9,10 @@
 //! 3. the weighted least-squares plane d = a + b·x + c·y (x, y from the frame centre) gives the
 //!    elevational offset a, yaw −atan(b) and tilt atan(c) of f relative to r.
 //!
+//! With an orientation sensor ([`SensorlessTracker::push_oriented`]) the measured relative tilt
+//! and yaw replace the plane's slopes and the distance estimates go through the RANSAC filter of
+//! `crate::drift::ransac` before the offset is fitted.
+//!
 //! Bias reductions, each off by default: rotational-decorrelation compensation, speckle selection
 //! (patches that are not fully developed speckle left out) and noise compensation (per-patch
 //! S / (S + N) from the envelope's noise estimate); see their `with_…` constructors.
@@ -23,6 +27,8 @@
 //! tables, and the last frame's diagnostics in reused buffers (tested with a counting allocator).
 
 use super::curves::DecorrelationCurves;
+use crate::drift::ransac::{filter, DistanceEstimate};
+use crate::orientation::tilt_yaw_roll;
 use crate::signal::EnvelopeFrame;
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -82,6 +88,8 @@ pub struct ReferenceFit {
     /// Standard deviations of the plane's slopes (≈ of yaw and tilt, rad).
     pub yaw_sigma: f64,
     pub tilt_sigma: f64,
+    /// Distance estimates the RANSAC filter left out (with a measured orientation only).
+    pub outliers: usize,
     pub patches: Vec<PatchEstimate>,
 }
 
@@ -111,6 +119,8 @@ struct Slot {
     sums: PrefixSums,
     /// Summed-area tables of the frame's noise estimate (noise compensation only).
     noise: PrefixSums,
+    /// The B-scan's orientation the sensor measured at this frame, when there is one.
+    measured: Option<UnitQuaternion<f64>>,
     state: TrackedFrame,
 }
 
@@ -120,6 +130,9 @@ const MAX_SEARCH_VECTORS: usize = 3;
 /// smallest correlation factor divided out.
 const MAX_COMPENSATED_TILT: f64 = 0.75 * std::f64::consts::PI / 180.0;
 const MIN_ROTATION_LOSS: f64 = 0.5;
+/// The standard deviation given to a relative tilt or yaw an orientation sensor measured (rad):
+/// the MT9-B's 0.3° noise per sample, over a pair.
+const MEASURED_ANGLE_SIGMA: f64 = 0.0074;
 const MAX_SEARCH_SAMPLES: usize = 4;
 const SEARCH_CELLS: usize = (2 * MAX_SEARCH_VECTORS + 1) * (2 * MAX_SEARCH_SAMPLES + 1);
 
@@ -142,6 +155,9 @@ pub struct SensorlessTracker {
     used: usize,
     matches: Vec<PatchMatch>,
     scratch: (Vec<f64>, Vec<f64>),
+    /// The RANSAC filter's inputs and inlier flags (reused: no allocation per frame).
+    estimates: Vec<DistanceEstimate>,
+    inliers: Vec<bool>,
     /// Wavelength for the rotational-decorrelation compensation (off when `None`).
     rotation_wavelength_mm: Option<f64>,
     /// Speckle selection: patches of a higher intensity contrast are left out (off: `None`).
@@ -213,6 +229,7 @@ impl SensorlessTracker {
                 tilt: 0.0,
                 yaw_sigma: 0.0,
                 tilt_sigma: 0.0,
+                outliers: 0,
                 patches: Vec::new(),
             })
             .collect();
@@ -232,6 +249,8 @@ impl SensorlessTracker {
             used: 0,
             matches: Vec::new(),
             scratch: (Vec::new(), Vec::new()),
+            estimates: Vec::new(),
+            inliers: Vec::new(),
             rotation_wavelength_mm: None,
             max_contrast: None,
             noise_compensation: false,
@@ -257,6 +276,28 @@ impl SensorlessTracker {
 
     /// Pushes a frame; returns its tracked state.
     pub fn push(&mut self, frame: &EnvelopeFrame) -> TrackedFrame {
+        self.push_measured(frame, None)
+    }
+
+    /// Pushes a frame with the B-scan orientation an orientation sensor measured at its time
+    /// (M_f = R_GS · R_SB). Against every reference that has one too, the measured relative
+    /// orientation fixes the tilt and yaw, and the distance estimates go through the RANSAC
+    /// filter ([`crate::drift::ransac`]): the patches inconsistent with the measured plane
+    /// (correlation lost to structure, noise or rotation, read as extra distance) are left out,
+    /// and the offset is refitted on the rest.
+    pub fn push_oriented(
+        &mut self,
+        frame: &EnvelopeFrame,
+        measured: UnitQuaternion<f64>,
+    ) -> TrackedFrame {
+        self.push_measured(frame, Some(measured))
+    }
+
+    fn push_measured(
+        &mut self,
+        frame: &EnvelopeFrame,
+        measured: Option<UnitQuaternion<f64>>,
+    ) -> TrackedFrame {
         let g = frame.geometry;
         let (nv, ns) = (g.vectors as usize, g.samples as usize);
         let depth = self.references.iter().copied().max().unwrap_or(1) + 1;
@@ -270,6 +311,7 @@ impl SensorlessTracker {
                     intensity: vec![0.0; nv * ns],
                     sums: PrefixSums::zeroed(nv, ns),
                     noise: PrefixSums::zeroed(nv, ns),
+                    measured: None,
                     state: TrackedFrame::default(),
                 })
                 .collect();
@@ -279,6 +321,8 @@ impl SensorlessTracker {
                 f.patches = Vec::with_capacity(patches);
             }
             self.scratch = (Vec::with_capacity(patches), Vec::with_capacity(patches));
+            self.estimates = Vec::with_capacity(patches);
+            self.inliers = Vec::with_capacity(patches);
         }
         self.pitch_mm = g.vector_pitch_mm;
         self.spacing_mm = g.axial_spacing_mm;
@@ -294,6 +338,7 @@ impl SensorlessTracker {
                 s.noise.fill(&frame.noise, nv, ns);
             }
             s.index = index;
+            s.measured = measured;
         }
         self.used = 0;
         for r in 0..self.references.len() {
@@ -508,6 +553,40 @@ impl SensorlessTracker {
             tilt = sol[2].atan();
             solution = Some((inv, sol));
         }
+        let measured = match (self.slots[cur].measured, self.slots[reference].measured) {
+            (Some(c), Some(r)) => Some(r.inverse() * c),
+            _ => None,
+        };
+        if let Some(relative) = measured {
+            // The sensor's relative tilt and yaw fix the slopes; distances are magnitudes, so
+            // the slopes take the current direction of motion's sign (see `combine`).
+            let [tilt, yaw, _] = tilt_yaw_roll(&relative);
+            let s = self.direction;
+            let (b, c) = crate::drift::ransac::slopes(s * tilt, s * yaw);
+            self.estimates.clear();
+            self.estimates.extend(
+                fit.patches
+                    .iter()
+                    .filter(|p| p.sigma_mm < EXCLUDED_SIGMA_MM)
+                    .map(|p| DistanceEstimate {
+                        x_mm: p.x_mm,
+                        y_mm: p.y_mm,
+                        distance_mm: p.distance_mm,
+                        sd_mm: p.sigma_mm,
+                    }),
+            );
+            let Some(plane) = filter(&self.estimates, b, c, &mut self.inliers) else {
+                return false;
+            };
+            fit.offset_mm = plane.a;
+            fit.offset_sigma_mm = plane.a_sd;
+            fit.tilt = s * tilt;
+            fit.yaw = s * yaw;
+            fit.tilt_sigma = MEASURED_ANGLE_SIGMA;
+            fit.yaw_sigma = MEASURED_ANGLE_SIGMA;
+            fit.outliers = plane.outliers;
+            return true;
+        }
         let Some((inv, sol)) = solution else {
             return false;
         };
@@ -517,6 +596,7 @@ impl SensorlessTracker {
         fit.tilt_sigma = inv[(2, 2)].max(0.0).sqrt();
         fit.yaw = -sol[1].atan();
         fit.tilt = sol[2].atan();
+        fit.outliers = 0;
         true
     }
 }
