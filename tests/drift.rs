@@ -107,4 +107,35 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         "six_dof tilt error {}°",
         error("six_dof")
     );
+
+    // Two of the paper's data sets, simulated by drift-table itself, with the same calibration.
+    let paper = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios/paper");
+    let out = run_ok(
+        freehand()
+            .args(["evaluate", "drift-table"])
+            .arg(paper.join("linear-5.toml"))
+            .arg(paper.join("direction-change-5.toml"))
+            .arg("--work")
+            .arg(dir.path().join("paper"))
+            .arg("--curves")
+            .arg(&curves)
+            .arg("--calibration")
+            .arg(&cal)
+            .arg("--json"),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["sessions"].as_array().unwrap().len(), 2);
+    let summary = v["summary"].as_array().unwrap();
+    let method = |name: &str| summary.iter().find(|m| m["method"] == name).unwrap();
+    for name in [
+        "sensorless",
+        "orientation",
+        "orientation_filtered",
+        "six_dof",
+    ] {
+        // One linear part, a forward and a reverse part.
+        assert_eq!(method(name)["parts"], 3, "{name}");
+    }
+    let tilt = |name: &str| method(name)["median_tilt_error_deg"].as_f64().unwrap();
+    assert!(tilt("orientation") < tilt("sensorless"), "{v}");
 }

@@ -27,6 +27,9 @@ pub enum EvaluateCommand {
     /// Drift correction with the MT9-B against the truth: sensorless and orientation-corrected
     /// length and tilt per part of the sweep (Tables 3 and 4).
     Drift(DriftArgs),
+    /// Drift correction over many sessions (or scenarios): every part, then the median and worst
+    /// error of every method.
+    DriftTable(DriftTableArgs),
 }
 
 pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
@@ -35,20 +38,21 @@ pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
         EvaluateCommand::CalibrationPrecision(a) => precision(a),
         EvaluateCommand::OrientationAccuracy(a) => accuracy(a),
         EvaluateCommand::Drift(a) => drift(a),
+        EvaluateCommand::DriftTable(a) => drift_table(a),
     }
 }
 
+/// What a drift evaluation is run with: curves, calibration, bias reductions.
 #[derive(Args)]
-pub struct DriftArgs {
-    /// A simulator session directory with an MT9-B (sensor.cap).
-    session: PathBuf,
+pub struct DriftOptions {
     /// Decorrelation curves (from `freehand sensorless calibrate`).
     #[arg(long)]
     curves: PathBuf,
-    /// The calibration file: R_SB and the sensor offset (from `freehand calibrate`).
+    /// The calibration file: R_SB and the sensor offset (from `freehand calibrate`); the
+    /// tracker's offset too, for the 6-DOF method.
     #[arg(long, required_unless_present = "true_calibration")]
     calibration: Option<PathBuf>,
-    /// Use the simulator's true R_SB and sensor offset instead (ablations only).
+    /// Use the simulator's true R_SB and offsets instead (ablations only).
     #[arg(long, conflicts_with = "calibration")]
     true_calibration: bool,
     #[arg(long)]
@@ -61,12 +65,37 @@ pub struct DriftArgs {
     noise_compensation: bool,
 }
 
-fn drift(a: DriftArgs) -> anyhow::Result<()> {
-    let dir = SessionDir::new(&a.session);
-    let curves = DecorrelationCurves::load(&a.curves)?;
-    let frames = sensorless::load_session(&dir)?;
-    let track = inputs::session_sensor(&dir)?;
-    let (r_sb, offset_s, tracker_offset_s) = match &a.calibration {
+#[derive(Args)]
+pub struct DriftArgs {
+    /// A simulator session directory with an MT9-B (sensor.cap).
+    session: PathBuf,
+    #[command(flatten)]
+    options: DriftOptions,
+}
+
+#[derive(Args)]
+pub struct DriftTableArgs {
+    /// Session directories, or scenarios (.toml, e.g. config/scenarios/paper/*.toml) simulated
+    /// into --work.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Where simulated sessions go (kept, and reused when already there; default: a
+    /// temporary directory).
+    #[arg(long)]
+    work: Option<PathBuf>,
+    #[command(flatten)]
+    options: DriftOptions,
+}
+
+/// One session's drift evaluation.
+fn drift_of(
+    dir: &SessionDir,
+    o: &DriftOptions,
+) -> anyhow::Result<freehand::evaluate::drift::DriftEvaluation> {
+    let curves = DecorrelationCurves::load(&o.curves)?;
+    let frames = sensorless::load_session(dir)?;
+    let track = inputs::session_sensor(dir)?;
+    let (r_sb, offset_s, tracker_offset_s) = match &o.calibration {
         Some(file) => {
             let c = CalibrationFile::load(file)?;
             let r_sb = c
@@ -108,8 +137,8 @@ fn drift(a: DriftArgs) -> anyhow::Result<()> {
     }
     let reduction = BiasReduction {
         rotation: false,
-        speckle_selection: a.speckle_selection,
-        noise: a.noise_compensation,
+        speckle_selection: o.speckle_selection,
+        noise: o.noise_compensation,
     };
     let inputs = freehand::evaluate::drift::DriftInputs {
         sensor: &track,
@@ -117,17 +146,41 @@ fn drift(a: DriftArgs) -> anyhow::Result<()> {
         sensor_offset_s: offset_s,
         tracker: samples.as_deref().zip(tracker_offset_s),
     };
-    let e = freehand::evaluate::drift::evaluate_drift(
+    freehand::evaluate::drift::evaluate_drift(
         &frames,
         &inputs,
         &curves,
         &PatchGrid::default(),
         reduction,
-    )?;
-    if a.json {
+    )
+    .with_context(|| dir.root().display().to_string())
+}
+
+fn drift(a: DriftArgs) -> anyhow::Result<()> {
+    let e = drift_of(&SessionDir::new(&a.session), &a.options)?;
+    if a.options.json {
         println!("{}", serde_json::to_string(&e)?);
     } else {
         print!("{}", e.table());
+    }
+    Ok(())
+}
+
+fn drift_table(a: DriftTableArgs) -> anyhow::Result<()> {
+    let (work, _keep) = work_dir(a.work)?;
+    let evaluations = sessions(&a.inputs, 1, &work)?
+        .iter()
+        .map(|dir| drift_of(dir, &a.options))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let summary = freehand::evaluate::drift::summary(&evaluations);
+    if a.options.json {
+        let v = serde_json::json!({ "sessions": evaluations, "summary": summary });
+        println!("{v}");
+    } else {
+        for e in &evaluations {
+            print!("{}", e.table());
+        }
+        print!("{}", freehand::evaluate::drift::summary_table(&summary));
     }
     Ok(())
 }

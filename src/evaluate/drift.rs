@@ -255,3 +255,122 @@ impl DriftEvaluation {
         s
     }
 }
+
+/// One method's errors over many parts: medians and worst cases of |length error| and
+/// |tilt error|.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MethodSummary {
+    pub method: &'static str,
+    pub parts: usize,
+    pub median_length_error_percent: f64,
+    pub worst_length_error_percent: f64,
+    pub median_tilt_error_deg: f64,
+    pub worst_tilt_error_deg: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => f64::NAN,
+        _ if n % 2 == 1 => v[n / 2],
+        _ => 0.5 * (v[n / 2 - 1] + v[n / 2]),
+    }
+}
+
+/// Every method's medians and worst cases over the parts of `evaluations`.
+pub fn summary(evaluations: &[DriftEvaluation]) -> Vec<MethodSummary> {
+    let mut by: BTreeMap<&'static str, Vec<&MethodResult>> = BTreeMap::new();
+    for e in evaluations {
+        for p in &e.parts {
+            for (name, m) in &p.methods {
+                by.entry(name).or_default().push(m);
+            }
+        }
+    }
+    by.into_iter()
+        .map(|(method, results)| {
+            let length: Vec<f64> = results
+                .iter()
+                .map(|m| m.length_error_percent.abs())
+                .collect();
+            let tilt: Vec<f64> = results.iter().map(|m| m.tilt_error_deg.abs()).collect();
+            MethodSummary {
+                method,
+                parts: results.len(),
+                worst_length_error_percent: length.iter().copied().fold(0.0, f64::max),
+                worst_tilt_error_deg: tilt.iter().copied().fold(0.0, f64::max),
+                median_length_error_percent: median(length),
+                median_tilt_error_deg: median(tilt),
+            }
+        })
+        .collect()
+}
+
+/// The summary as a table.
+pub fn summary_table(summary: &[MethodSummary]) -> String {
+    let mut s = String::from(
+        "method                parts  |length error| median (%)  worst (%)  |tilt error| median (°)  worst (°)\n",
+    );
+    for m in summary {
+        s += &format!(
+            "{:<20}  {:>5}  {:>25.1}  {:>9.1}  {:>23.3}  {:>9.3}\n",
+            m.method,
+            m.parts,
+            m.median_length_error_percent,
+            m.worst_length_error_percent,
+            m.median_tilt_error_deg,
+            m.worst_tilt_error_deg
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn part(errors: &[(&'static str, f64, f64)]) -> DriftPart {
+        DriftPart {
+            part: "forward",
+            frames: [0, 10],
+            true_length_mm: 4.0,
+            true_tilt_deg: 0.0,
+            methods: errors
+                .iter()
+                .map(|&(name, length, tilt)| {
+                    (
+                        name,
+                        MethodResult {
+                            length_mm: 4.0 * (1.0 + length / 100.0),
+                            length_error_mm: 0.04 * length,
+                            length_error_percent: length,
+                            tilt_deg: tilt,
+                            tilt_error_deg: tilt,
+                        },
+                    )
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn the_summary_takes_medians_and_worst_cases_of_the_magnitudes() {
+        let e = DriftEvaluation {
+            session: "s".into(),
+            parts: vec![
+                part(&[("a", -10.0, 0.5), ("b", 1.0, -0.1)]),
+                part(&[("a", 2.0, -0.2), ("b", -3.0, 0.05)]),
+                part(&[("a", 4.0, 0.1), ("b", 0.5, 0.0)]),
+            ],
+        };
+        let s = summary(&[e]);
+        assert_eq!(s.len(), 2);
+        assert_eq!((s[0].method, s[0].parts), ("a", 3));
+        assert_eq!(s[0].median_length_error_percent, 4.0);
+        assert_eq!(s[0].worst_length_error_percent, 10.0);
+        assert_eq!(s[0].median_tilt_error_deg, 0.2);
+        assert_eq!(s[1].worst_tilt_error_deg, 0.1);
+        assert!(summary_table(&s).lines().count() == 3);
+    }
+}
