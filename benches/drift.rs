@@ -16,13 +16,16 @@ use std::hint::black_box;
 const FRAMES: usize = 300;
 const CENTRE: Vector3<f64> = Vector3::new(18.9, 22.0, 0.0);
 
-/// A 15 mm sweep with a slow tilt and yaw, its sensorless reconstruction stretched by 12 % and
-/// turned by a biased tilt, the measured orientations and the tracker's poses.
-fn sweep() -> (
+/// Sensorless poses, measured orientations, tracker poses.
+type Sweep = (
     Vec<Isometry3<f64>>,
     Vec<UnitQuaternion<f64>>,
     Vec<Isometry3<f64>>,
-) {
+);
+
+/// A 15 mm sweep with a slow tilt and yaw, its sensorless reconstruction stretched by 12 % and
+/// turned by a biased tilt, the measured orientations and the tracker's poses.
+fn sweep() -> Sweep {
     let truth: Vec<Isometry3<f64>> = (0..FRAMES)
         .map(|f| {
             let t = f as f64 / (FRAMES - 1) as f64;
