@@ -91,16 +91,12 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
     );
     assert!(error("orientation_filtered").abs() < 0.3);
     // The 6-DOF tracker (its offset from the calibration file) removes the stretch too.
-    let percent = |method: &str| {
-        part["methods"][method]["length_error_percent"]
-            .as_f64()
-            .unwrap()
-    };
     assert!(
-        percent("six_dof").abs() < 3.0 && percent("six_dof").abs() < percent("sensorless").abs(),
+        percent_of("six_dof").abs() < 3.0
+            && percent_of("six_dof").abs() < percent_of("sensorless").abs(),
         "six_dof {}%, sensorless {}%",
-        percent("six_dof"),
-        percent("sensorless")
+        percent_of("six_dof"),
+        percent_of("sensorless")
     );
     assert!(
         error("six_dof").abs() < 0.3,

@@ -30,6 +30,11 @@ pub enum CorrectionError {
     Mismatch { poses: usize, measurements: usize },
 }
 
+/// The curves' parameters live in a flat space: a step is added.
+fn added(p: &[f64], step: &[f64]) -> Vec<f64> {
+    p.iter().zip(step).map(|(a, b)| a + b).collect()
+}
+
 /// Coefficients of a cubic a t³ + b t² + c t + d.
 fn cubic(p: &[f64], t: f64) -> f64 {
     ((p[0] * t + p[1]) * t + p[2]) * t + p[3]
@@ -121,7 +126,7 @@ impl LeastSquares for OrientationProblem<'_> {
     }
 
     fn moved(&self, p: &Vec<f64>, step: &[f64]) -> Vec<f64> {
-        p.iter().zip(step).map(|(a, b)| a + b).collect()
+        added(p, step)
     }
 }
 
@@ -201,7 +206,7 @@ impl LeastSquares for SixDofProblem<'_> {
     }
 
     fn moved(&self, p: &Vec<f64>, step: &[f64]) -> Vec<f64> {
-        p.iter().zip(step).map(|(a, b)| a + b).collect()
+        added(p, step)
     }
 }
 
