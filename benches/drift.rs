@@ -1,14 +1,14 @@
 //! Drift-correction cost on one core: the RANSAC filter of one frame pair's distance estimates
 //! (the full geometry's ~100 patches), and the batch corrections of a 300-frame sweep
-//! (orientation-only, 15 parameters; 6-DOF, 30 parameters). The per-frame budget (RANSAC filter
-//! plus incremental correction ≤ 0.5 ms) applies to the incremental correction, not built yet;
-//! the batch figures are its baseline.
+//! (orientation-only, 15 parameters; 6-DOF, 30 parameters), and the incremental orientation
+//! correction of the same sweep (every frame pushed, then the final revision) against the batch
+//! as baseline. The per-frame budget: RANSAC filter plus incremental correction ≤ 0.5 ms.
 //!
 //! Run: `taskset -c 1 cargo bench --bench drift`. Results: BENCHMARKS.md.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use freehand::drift::ransac::{filter, slopes, DistanceEstimate};
-use freehand::drift::{correct_orientation, correct_six_dof};
+use freehand::drift::{correct_orientation, correct_six_dof, IncrementalOrientation};
 use freehand::orientation::rotation;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::hint::black_box;
@@ -72,6 +72,17 @@ fn bench(c: &mut Criterion) {
     });
     g.bench_function("six-dof", |bench| {
         bench.iter(|| black_box(correct_six_dof(&sensorless, &tracker, 37.8, 44.0).unwrap()))
+    });
+    // The incremental correction of the same sweep: every frame pushed (a corrected pose at
+    // once), then the final revision.
+    g.bench_function("orientation-incremental", |bench| {
+        bench.iter(|| {
+            let mut inc = IncrementalOrientation::new(CENTRE);
+            for (s, m) in sensorless.iter().zip(&measured) {
+                black_box(inc.push(*s, *m));
+            }
+            black_box(inc.finish().unwrap())
+        })
     });
     g.finish();
 }

@@ -41,7 +41,7 @@ fn cubic(p: &[f64], t: f64) -> f64 {
 }
 
 /// The relative motions R_f = S_{f−1}⁻¹ S_f (R_0 = identity).
-fn relative_motions(sensorless: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
+pub(super) fn relative_motions(sensorless: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
     std::iter::once(Isometry3::identity())
         .chain(sensorless.windows(2).map(|w| w[0].inverse() * w[1]))
         .collect()
@@ -81,15 +81,15 @@ pub struct CorrectedSweep {
     pub residual_rms: f64,
 }
 
-struct OrientationProblem<'a> {
-    relative: &'a [Isometry3<f64>],
-    measured: &'a [UnitQuaternion<f64>],
-    centre: Vector3<f64>,
+pub(super) struct OrientationProblem<'a> {
+    pub(super) relative: &'a [Isometry3<f64>],
+    pub(super) measured: &'a [UnitQuaternion<f64>],
+    pub(super) centre: Vector3<f64>,
 }
 
 impl OrientationProblem<'_> {
     /// Parameters: 12 cubic coefficients (tilt, yaw, roll), then O as a rotation vector.
-    fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
+    pub(super) fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
         let n = self.relative.len();
         let about_centre = |f: usize| {
             let t = t_of(f, n);
@@ -130,6 +130,14 @@ impl LeastSquares for OrientationProblem<'_> {
     }
 }
 
+/// The orientation fit's start: no correction, O from the first frame (O = M_0 · S_0⁻¹).
+pub(super) fn orientation_start(s0: &Isometry3<f64>, m0: &UnitQuaternion<f64>) -> Vec<f64> {
+    let mut start = vec![0.0; 15];
+    let o = m0 * s0.rotation.inverse();
+    start[12..15].copy_from_slice(o.scaled_axis().as_slice());
+    start
+}
+
 /// Orientation-only correction: `sensorless` poses (`recon_from_bscan`, S_0 = I) and the measured
 /// B-scan orientations M_f = R_GS(f) · R_SB at the frames' times; `centre` the frame centre
 /// (B-scan mm). The corrected poses are `global_from_bscan`.
@@ -145,10 +153,7 @@ pub fn correct_orientation(
         measured,
         centre,
     };
-    // Start: no correction, O from the first frame (S_0 = I, so O = M_0).
-    let mut start = vec![0.0; 15];
-    let o = measured[0] * sensorless[0].rotation.inverse();
-    start[12..15].copy_from_slice(o.scaled_axis().as_slice());
+    let start = orientation_start(&sensorless[0], &measured[0]);
     let (p, cost) = levenberg_marquardt(&problem, start, 100);
     Ok(CorrectedSweep {
         poses: problem.poses(&p),

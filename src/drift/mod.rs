@@ -6,14 +6,18 @@
 //! - [`ransac`]: the RANSAC filter of a frame pair's distance estimates, the measured relative
 //!   orientation fixing the plane's slopes;
 //! - [`correction`]: batch correction of a finished sweep — orientation-only (MT9-B) and 6-DOF
-//!   (tracker), cubic correction curves fitted by Levenberg–Marquardt.
+//!   (tracker), cubic correction curves fitted by Levenberg–Marquardt;
+//! - [`incremental`]: the orientation-only correction during the sweep, with revisions, whose
+//!   final revision is the batch result.
 //!
-//! Not yet here (issue 13): the aligned inputs from recordings, the tracker fed with the filter,
-//! the incremental correction, magnetic-disturbance handling and the evaluation on the paper's
-//! data sets.
+//! The tracker feeds the filter itself (`SensorlessTracker::push_oriented`); the evaluation is
+//! `crate::evaluate::drift`. Not yet here (issue 13): the incremental 6-DOF correction, sweep
+//! boundaries and magnetic-disturbance handling.
 
 pub mod correction;
+pub mod incremental;
 pub mod ransac;
 
 pub use correction::{correct_orientation, correct_six_dof, CorrectedSweep, CorrectionError};
+pub use incremental::IncrementalOrientation;
 pub use ransac::{filter, DistanceEstimate, FilteredPlane};

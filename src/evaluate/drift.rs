@@ -14,7 +14,7 @@ use super::sensorless::{
 };
 use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
-use crate::drift::{correct_orientation, correct_six_dof, CorrectionError};
+use crate::drift::{correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation};
 use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
 use nalgebra::{Isometry3, UnitQuaternion};
 use serde::Serialize;
@@ -188,6 +188,14 @@ pub fn evaluate_drift(
         .zip(&measured)
         .map(|(e, m)| SensorlessTracker::pose(&oriented.push_oriented(e, *m), centre))
         .collect();
+    // The filtered sweep corrected incrementally, each frame's pose as first published (what
+    // a subscriber saw live).
+    let mut incremental = IncrementalOrientation::new(centre);
+    let published: Vec<Isometry3<f64>> = filtered
+        .iter()
+        .zip(&measured)
+        .map(|(s, m)| incremental.push(*s, *m))
+        .collect();
     let filtered = correct_orientation(&filtered, &measured, centre)?;
     let truth = elevation_and_tilt(&session.truth, centre);
     let mut methods = vec![
@@ -196,6 +204,10 @@ pub fn evaluate_drift(
         (
             "orientation_filtered",
             elevation_and_tilt(&filtered.poses, centre),
+        ),
+        (
+            "orientation_incremental",
+            elevation_and_tilt(&published, centre),
         ),
     ];
     if let Some((samples, offset)) = inputs.tracker {
@@ -234,11 +246,11 @@ impl DriftEvaluation {
     /// The paper's table form: one row per part and method.
     pub fn table(&self) -> String {
         let mut s = format!("{}\n", self.session);
-        s += "part      frames     method                length (mm)  true (mm)  error (%)   tilt (°)  true (°)  tilt error (°)\n";
+        s += "part      frames     method                    length (mm)  true (mm)  error (%)   tilt (°)  true (°)  tilt error (°)\n";
         for p in &self.parts {
             for (name, m) in &p.methods {
                 s += &format!(
-                    "{:<9} {:>4}–{:<4}  {:<20} {:>11.2}  {:>9.2}  {:>9.1}  {:>9.2}  {:>8.2}  {:>14.2}\n",
+                    "{:<9} {:>4}–{:<4}  {:<24} {:>11.2}  {:>9.2}  {:>9.1}  {:>9.2}  {:>8.2}  {:>14.2}\n",
                     p.part,
                     p.frames[0],
                     p.frames[1],
@@ -310,11 +322,11 @@ pub fn summary(evaluations: &[DriftEvaluation]) -> Vec<MethodSummary> {
 /// The summary as a table.
 pub fn summary_table(summary: &[MethodSummary]) -> String {
     let mut s = String::from(
-        "method                parts  |length error| median (%)  worst (%)  |tilt error| median (°)  worst (°)\n",
+        "method                    parts  |length error| median (%)  worst (%)  |tilt error| median (°)  worst (°)\n",
     );
     for m in summary {
         s += &format!(
-            "{:<20}  {:>5}  {:>25.1}  {:>9.1}  {:>23.3}  {:>9.3}\n",
+            "{:<24}  {:>5}  {:>25.1}  {:>9.1}  {:>23.3}  {:>9.3}\n",
             m.method,
             m.parts,
             m.median_length_error_percent,

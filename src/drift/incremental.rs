@@ -1,0 +1,206 @@
+//! Orientation-only correction during the sweep: every new frame gets a corrected pose at once,
+//! and the earlier frames get revisions as the fit moves them. At the sweep's end
+//! ([`IncrementalOrientation::finish`]) the fit is run to convergence over the whole sweep: the
+//! final revision is the batch result ([`super::correct_orientation`]).
+//!
+//! Each push re-normalises the cubics to the grown sweep (t = f / (F − 1): a coefficient of tᵏ
+//! scales by ((F' − 1) / (F − 1))ᵏ, so the curves keep their shape in frames) and warm-starts a
+//! few Levenberg–Marquardt steps from the previous solution.
+
+use super::correction::{
+    orientation_start, relative_motions, CorrectedSweep, CorrectionError, OrientationProblem,
+};
+use crate::optimize::levenberg_marquardt;
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+
+/// Fewer frames than this: no fit yet (the poses are the sensorless ones in G).
+const MIN_FRAMES: usize = 4;
+/// Levenberg–Marquardt steps per pushed frame (warm start).
+const STEPS_PER_FRAME: usize = 3;
+
+/// The incremental corrector of one sweep. See the module documentation.
+pub struct IncrementalOrientation {
+    centre: Vector3<f64>,
+    sensorless: Vec<Isometry3<f64>>,
+    relative: Vec<Isometry3<f64>>,
+    measured: Vec<UnitQuaternion<f64>>,
+    parameters: Vec<f64>,
+}
+
+impl IncrementalOrientation {
+    /// A new sweep of frames whose centre is `centre` (B-scan mm).
+    pub fn new(centre: Vector3<f64>) -> IncrementalOrientation {
+        IncrementalOrientation {
+            centre,
+            sensorless: Vec::new(),
+            relative: Vec::new(),
+            measured: Vec::new(),
+            parameters: Vec::new(),
+        }
+    }
+
+    /// Frames so far.
+    pub fn len(&self) -> usize {
+        self.sensorless.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sensorless.is_empty()
+    }
+
+    /// Adds frame f (its sensorless pose S_f and measured orientation M_f); returns its corrected
+    /// pose as first published (`global_from_bscan`).
+    pub fn push(
+        &mut self,
+        sensorless: Isometry3<f64>,
+        measured: UnitQuaternion<f64>,
+    ) -> Isometry3<f64> {
+        let n = self.sensorless.len();
+        self.relative.push(match self.sensorless.last() {
+            Some(previous) => previous.inverse() * sensorless,
+            None => Isometry3::identity(),
+        });
+        self.sensorless.push(sensorless);
+        self.measured.push(measured);
+        if self.parameters.is_empty() {
+            self.parameters = orientation_start(&self.sensorless[0], &self.measured[0]);
+        }
+        if n + 1 >= MIN_FRAMES {
+            if n >= MIN_FRAMES {
+                // The sweep grew from n to n + 1 frames: keep the curves' shape in frames.
+                let scale = n as f64 / (n - 1) as f64;
+                for curve in self.parameters[..12].chunks_mut(4) {
+                    curve[0] *= scale.powi(3);
+                    curve[1] *= scale.powi(2);
+                    curve[2] *= scale;
+                }
+            }
+            let problem = self.problem();
+            let (p, _) = levenberg_marquardt(&problem, self.parameters.clone(), STEPS_PER_FRAME);
+            self.parameters = p;
+        }
+        *self.poses().last().expect("a frame")
+    }
+
+    fn problem(&self) -> OrientationProblem<'_> {
+        OrientationProblem {
+            relative: &self.relative,
+            measured: &self.measured,
+            centre: self.centre,
+        }
+    }
+
+    /// The current revision of every frame's corrected pose.
+    pub fn poses(&self) -> Vec<Isometry3<f64>> {
+        self.problem().poses(&self.parameters)
+    }
+
+    /// Ends the sweep: the fit to convergence over all of it (the batch result).
+    pub fn finish(&mut self) -> Result<CorrectedSweep, CorrectionError> {
+        if self.len() < MIN_FRAMES {
+            return Err(CorrectionError::TooFewFrames {
+                frames: self.len(),
+                needed: MIN_FRAMES,
+            });
+        }
+        debug_assert_eq!(self.relative, relative_motions(&self.sensorless));
+        let problem = self.problem();
+        let (p, cost) = levenberg_marquardt(&problem, self.parameters.clone(), 100);
+        self.parameters = p;
+        Ok(CorrectedSweep {
+            poses: self.poses(),
+            residual_rms: (cost / (3 * self.len()) as f64).sqrt(),
+            parameters: self.parameters.clone(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::drift::correct_orientation;
+    use crate::orientation::rotation;
+    use nalgebra::Translation3;
+
+    /// The sensor's noise per axis, rad.
+    const NOISE: f64 = 0.003;
+
+    #[test]
+    fn each_frame_is_corrected_at_once_and_the_final_revision_is_the_batch_result() {
+        let centre = Vector3::new(19.0, 22.0, 0.0);
+        let o = rotation(-90f64.to_radians(), 0.0, 0.3);
+        let (mut truth, mut sensorless) = (Vec::new(), vec![Isometry3::identity()]);
+        for f in 0..90 {
+            let t = f as f64 / 89.0;
+            let r = rotation((3.0 * t).to_radians(), (-1.5 * t).to_radians(), 0.0);
+            truth.push(
+                Isometry3::translation(0.0, 0.0, 10.0 * t)
+                    * Isometry3::from_parts(Translation3::from(centre), r)
+                    * Isometry3::translation(-centre.x, -centre.y, 0.0),
+            );
+        }
+        for (f, w) in truth.windows(2).enumerate() {
+            let bias = rotation(0.04f64.to_radians(), 0.02f64.to_radians(), 0.0);
+            let r = w[0].inverse() * w[1];
+            sensorless
+                .push(sensorless[f] * Isometry3::from_parts(r.translation, r.rotation * bias));
+        }
+        let measured: Vec<UnitQuaternion<f64>> = truth
+            .iter()
+            .enumerate()
+            .map(|(f, p)| {
+                o * p.rotation
+                    * rotation(
+                        0.003 * (f as f64 * 1.7).sin(),
+                        0.003 * (f as f64).cos(),
+                        0.0,
+                    )
+            })
+            .collect();
+        let mut inc = IncrementalOrientation::new(centre);
+        let mut published = Vec::new();
+        for (s, m) in sensorless.iter().zip(&measured) {
+            published.push(inc.push(*s, *m));
+        }
+        let error = |poses: &[Isometry3<f64>]| {
+            poses
+                .iter()
+                .zip(&truth)
+                .map(|(q, t)| q.rotation.angle_to(&(o * t.rotation)).to_degrees())
+                .fold(0.0, f64::max)
+        };
+        let sensorless_error = sensorless
+            .iter()
+            .zip(&truth)
+            .map(|(s, t)| s.rotation.angle_to(&t.rotation).to_degrees())
+            .fold(0.0, f64::max);
+        let batch = correct_orientation(&sensorless, &measured, centre).unwrap();
+        let final_revision = inc.finish().unwrap();
+        // As first published: early frames have only the measurements so far, so they carry the
+        // sensor's noise (0.17° per axis here); once the sweep has grown, within 1.5× the
+        // batch's error (or 0.1°).
+        let (first, batch_error) = (error(&published), error(&batch.poses));
+        let later = published[45..]
+            .iter()
+            .zip(&truth[45..])
+            .map(|(q, t)| q.rotation.angle_to(&(o * t.rotation)).to_degrees())
+            .fold(0.0, f64::max);
+        assert!(sensorless_error > 3.0, "{sensorless_error}");
+        assert!(
+            first < 2.0 * NOISE.to_degrees() * 3f64.sqrt(),
+            "first published {first}°"
+        );
+        assert!(
+            later < (1.5 * batch_error).max(0.1),
+            "first published, second half {later}°, batch {batch_error}°"
+        );
+        // The final revision equals the batch result.
+        let worst = final_revision
+            .poses
+            .iter()
+            .zip(&batch.poses)
+            .map(|(a, b)| a.rotation.angle_to(&b.rotation).to_degrees())
+            .fold(0.0, f64::max);
+        assert!(worst < 0.01, "final revision {worst}° from the batch");
+    }
+}
