@@ -8,15 +8,17 @@
 //! - [`correction`]: batch correction of a finished sweep — orientation-only (MT9-B) and 6-DOF
 //!   (tracker), cubic correction curves fitted by Levenberg–Marquardt;
 //! - [`incremental`]: the orientation-only correction during the sweep, with revisions, whose
-//!   final revision is the batch result.
+//!   final revision is the batch result;
+//! - [`sweep`]: sweep boundaries — motion starts a sweep, stillness ends it, requests override.
 //!
 //! The tracker feeds the filter itself (`SensorlessTracker::push_oriented`); the evaluation is
-//! `crate::evaluate::drift`. Not yet here (issue 13): the incremental 6-DOF correction, sweep
-//! boundaries and magnetic-disturbance handling.
+//! `crate::evaluate::drift`. Not yet here (issue 13): the incremental 6-DOF correction and
+//! magnetic-disturbance handling.
 
 pub mod correction;
 pub mod incremental;
 pub mod ransac;
+pub mod sweep;
 
 pub use correction::{correct_orientation, correct_six_dof, CorrectedSweep, CorrectionError};
 pub use incremental::IncrementalOrientation;
