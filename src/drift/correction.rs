@@ -41,7 +41,7 @@ fn cubic(p: &[f64], t: f64) -> f64 {
 }
 
 /// The relative motions R_f = S_{f−1}⁻¹ S_f (R_0 = identity).
-pub(super) fn relative_motions(sensorless: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
+fn relative_motions(sensorless: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
     std::iter::once(Isometry3::identity())
         .chain(sensorless.windows(2).map(|w| w[0].inverse() * w[1]))
         .collect()

@@ -7,9 +7,7 @@
 //! scales by ((F' − 1) / (F − 1))ᵏ, so the curves keep their shape in frames) and warm-starts a
 //! few Levenberg–Marquardt steps from the previous solution.
 
-use super::correction::{
-    orientation_start, relative_motions, CorrectedSweep, CorrectionError, OrientationProblem,
-};
+use super::correction::{orientation_start, CorrectedSweep, CorrectionError, OrientationProblem};
 use crate::optimize::levenberg_marquardt;
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
@@ -21,7 +19,9 @@ const STEPS_PER_FRAME: usize = 3;
 /// The incremental corrector of one sweep. See the module documentation.
 pub struct IncrementalOrientation {
     centre: Vector3<f64>,
-    sensorless: Vec<Isometry3<f64>>,
+    /// The last sensorless pose pushed (the next relative motion starts from it).
+    last: Option<Isometry3<f64>>,
+    /// R_f = S_{f−1}⁻¹ S_f of every frame (R_0 = identity).
     relative: Vec<Isometry3<f64>>,
     measured: Vec<UnitQuaternion<f64>>,
     parameters: Vec<f64>,
@@ -32,7 +32,7 @@ impl IncrementalOrientation {
     pub fn new(centre: Vector3<f64>) -> IncrementalOrientation {
         IncrementalOrientation {
             centre,
-            sensorless: Vec::new(),
+            last: None,
             relative: Vec::new(),
             measured: Vec::new(),
             parameters: Vec::new(),
@@ -41,11 +41,11 @@ impl IncrementalOrientation {
 
     /// Frames so far.
     pub fn len(&self) -> usize {
-        self.sensorless.len()
+        self.relative.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.sensorless.is_empty()
+        self.relative.is_empty()
     }
 
     /// Adds frame f (its sensorless pose S_f and measured orientation M_f); returns its corrected
@@ -55,15 +55,15 @@ impl IncrementalOrientation {
         sensorless: Isometry3<f64>,
         measured: UnitQuaternion<f64>,
     ) -> Isometry3<f64> {
-        let n = self.sensorless.len();
-        self.relative.push(match self.sensorless.last() {
+        let n = self.relative.len();
+        self.relative.push(match self.last {
             Some(previous) => previous.inverse() * sensorless,
             None => Isometry3::identity(),
         });
-        self.sensorless.push(sensorless);
+        self.last = Some(sensorless);
         self.measured.push(measured);
-        if self.parameters.is_empty() {
-            self.parameters = orientation_start(&self.sensorless[0], &self.measured[0]);
+        if n == 0 {
+            self.parameters = orientation_start(&sensorless, &measured);
         }
         if n + 1 >= MIN_FRAMES {
             if n >= MIN_FRAMES {
@@ -103,7 +103,6 @@ impl IncrementalOrientation {
                 needed: MIN_FRAMES,
             });
         }
-        debug_assert_eq!(self.relative, relative_motions(&self.sensorless));
         let problem = self.problem();
         let (p, cost) = levenberg_marquardt(&problem, self.parameters.clone(), 100);
         self.parameters = p;

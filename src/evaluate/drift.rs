@@ -218,6 +218,7 @@ pub fn evaluate_drift(
     let parts = sweep_parts(&truth.0)
         .into_iter()
         .map(|span| {
+            // The part's true length and tilt (the truth measured against itself).
             let reference = part_error(span, (&truth.0, &truth.1), (&truth.0, &truth.1));
             DriftPart {
                 part: span.0,

@@ -218,8 +218,6 @@ struct BeamRow {
 #[derive(Clone, Debug)]
 pub struct Beam {
     rows: Vec<BeamRow>,
-    /// The largest elevational cut over all depths, mm.
-    reach_mm: f64,
 }
 
 fn sinc(x: f64) -> f64 {
@@ -246,11 +244,7 @@ impl Beam {
             let y = (r as f64 * DEPTH_STEP_MM).max(DEPTH_STEP_MM / 2.0);
             rows.push(BeamRow::compute(p, k0, y));
         }
-        let reach_mm = rows
-            .iter()
-            .map(|r| r.elevation.len() as f64 * OFFSET_STEP_MM)
-            .fold(0.0, f64::max);
-        Beam { rows, reach_mm }
+        Beam { rows }
     }
 
     fn row(&self, depth_mm: f64) -> &BeamRow {
@@ -277,16 +271,6 @@ impl Beam {
         self.rows[row].lateral.get(i).copied()
     }
 
-    /// The lateral table of a row: the response at |x| = i × [`Beam::offset_step_mm`].
-    pub fn lateral_row(&self, row: usize) -> &[Complex32] {
-        &self.rows[row].lateral
-    }
-
-    /// The tables' offset step, mm.
-    pub fn offset_step_mm(&self) -> f64 {
-        OFFSET_STEP_MM
-    }
-
     /// How far off the plane the elevational response reaches at a row, mm.
     pub fn elevation_cut_mm(&self, row: usize) -> f64 {
         self.rows[row].elevation.len() as f64 * OFFSET_STEP_MM
@@ -303,11 +287,6 @@ impl Beam {
         (a.min(b)..=a.max(b))
             .map(|r| self.elevation_cut_mm(r))
             .fold(0.0, f64::max)
-    }
-
-    /// The largest elevational reach at any depth, mm.
-    pub fn reach_mm(&self) -> f64 {
-        self.reach_mm
     }
 
     /// Two-way FWHM of the broadband elevational profile at a depth, mm.
