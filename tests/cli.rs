@@ -441,3 +441,44 @@ fn sim_beam_prints_the_probes_beam_from_its_physical_parameters() {
     let tall_20 = tall[3]["elevational_fwhm_mm"].as_f64().unwrap();
     assert!(tall_20 < get(20.0, "elevational_fwhm_mm"), "{tall_20}");
 }
+
+#[test]
+fn the_daemon_stops_cleanly_on_sigterm() {
+    // No sensor and no ring: the daemon retries both and must still stop on the signal.
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("cart.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[sensor]\nport = \"{}\"\n[digitiser]\nring = \"{}\"\n",
+            dir.path().join("no-port").display(),
+            dir.path().join("no-ring").display()
+        ),
+    )
+    .unwrap();
+    let mut child = freehand()
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(800));
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let start = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            start.elapsed() < std::time::Duration::from_secs(10),
+            "still running 10 s after SIGTERM"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    assert!(status.success(), "{status:?}");
+}
