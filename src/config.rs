@@ -4,6 +4,7 @@
 //! a test keeps the two equal) and its validation. Every error names the file and the key: an
 //! unknown key, a value of the wrong type, a value out of range.
 
+use crate::drift::sweep::SweepConfig;
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
 use crate::toml_file::{parse_toml, read_text, TomlFileError};
 use freehand_digitiser::Geometry;
@@ -21,6 +22,95 @@ pub struct Config {
     pub sensor: SensorConfig,
     pub digitiser: DigitiserConfig,
     pub envelope: EnvelopeConfig,
+    pub tracking: TrackingConfig,
+    pub align: AlignSection,
+    pub publish: PublishConfig,
+}
+
+/// Sensorless tracking and sweeps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrackingConfig {
+    /// The probe's decorrelation curves (`freehand sensorless calibrate`); without them the
+    /// images are not tracked and poses carry the orientation only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub curves: Option<PathBuf>,
+    /// References, frames back.
+    pub references: Vec<usize>,
+    /// Elevational speed above which the probe moves (mm/s), over a window (s); stillness
+    /// longer than still_for_s ends a sweep.
+    pub moving_mm_s: f64,
+    pub window_s: f64,
+    pub still_for_s: f64,
+    /// A sweep longer than this many frames is ended.
+    pub max_sweep_frames: usize,
+}
+
+impl Default for TrackingConfig {
+    fn default() -> Self {
+        let sweep = SweepConfig::default();
+        TrackingConfig {
+            curves: None,
+            references: vec![1, 2, 3, 4],
+            moving_mm_s: sweep.moving_mm_s,
+            window_s: sweep.window_s,
+            still_for_s: sweep.still_for_s,
+            max_sweep_frames: 1800,
+        }
+    }
+}
+
+impl TrackingConfig {
+    pub fn sweep(&self) -> SweepConfig {
+        SweepConfig {
+            moving_mm_s: self.moving_mm_s,
+            still_for_s: self.still_for_s,
+            window_s: self.window_s,
+        }
+    }
+}
+
+/// The alignment of the MT9-B's samples with the frames.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AlignSection {
+    /// How long after a frame's time the sample after it is waited for (one sample period plus
+    /// the USB-serial latency), ms; then the orientation is extrapolated.
+    pub max_wait_ms: f64,
+    /// A sensor silent for longer than this is missing (sensorless-only poses), ms.
+    pub missing_after_ms: f64,
+    /// Half-width of the window of samples fitted around a frame's time, ms (0: interpolate
+    /// between the two samples around it).
+    pub smoothing_ms: f64,
+}
+
+impl Default for AlignSection {
+    fn default() -> Self {
+        AlignSection {
+            max_wait_ms: 30.0,
+            missing_after_ms: 250.0,
+            smoothing_ms: 33.0,
+        }
+    }
+}
+
+/// The iceoryx2 services.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PublishConfig {
+    /// Services are `<prefix>/pose`, `<prefix>/envelope`, `<prefix>/status`, `<prefix>/control`.
+    pub prefix: String,
+    /// Publish the envelope frames too.
+    pub envelopes: bool,
+}
+
+impl Default for PublishConfig {
+    fn default() -> Self {
+        PublishConfig {
+            prefix: "freehand".into(),
+            envelopes: true,
+        }
+    }
 }
 
 /// The digitiser's ring.
@@ -220,6 +310,56 @@ impl Config {
             return Err(invalid(
                 "sensor.clock_window",
                 format!("expected at least 2 samples, found {}", s.clock_window),
+            ));
+        }
+        let t = &self.tracking;
+        if t.references.is_empty()
+            || t.references.contains(&0)
+            || t.references.iter().any(|&r| r > 16)
+        {
+            return Err(invalid(
+                "tracking.references",
+                format!(
+                    "expected 1 to 16 frames back each, found {:?}",
+                    t.references
+                ),
+            ));
+        }
+        for (key, value) in [
+            ("tracking.moving_mm_s", t.moving_mm_s),
+            ("tracking.window_s", t.window_s),
+            ("tracking.still_for_s", t.still_for_s),
+            ("align.max_wait_ms", self.align.max_wait_ms),
+            ("align.missing_after_ms", self.align.missing_after_ms),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(invalid(
+                    key,
+                    format!("expected a positive number, found {value}"),
+                ));
+            }
+        }
+        if !(self.align.smoothing_ms.is_finite()
+            && (0.0..=500.0).contains(&self.align.smoothing_ms))
+        {
+            return Err(invalid(
+                "align.smoothing_ms",
+                format!("expected 0 to 500 ms, found {}", self.align.smoothing_ms),
+            ));
+        }
+        if t.max_sweep_frames < 8 {
+            return Err(invalid(
+                "tracking.max_sweep_frames",
+                format!("expected at least 8, found {}", t.max_sweep_frames),
+            ));
+        }
+        if crate::publish::ServiceNames::check_prefix(&self.publish.prefix).is_err() {
+            return Err(invalid(
+                "publish.prefix",
+                format!(
+                    "\"{}\" is not an iceoryx2 service name",
+                    self.publish.prefix
+                ),
             ));
         }
         if self.envelope.decimation == 0 {

@@ -19,15 +19,18 @@
 //! orientation sensor: protocol, session, connection policy, serial transport, emulator),
 //! `freehand-digitiser` (the RF ring) and `freehand-clock` (host time and device-clock models).
 
+pub mod align;
 pub mod calibrate;
 pub mod capture;
 pub mod config;
 pub mod daemon;
 pub mod drift;
 pub mod evaluate;
+pub mod hybrid;
 pub mod logging;
 pub mod optimize;
 pub mod orientation;
+pub mod publish;
 pub mod sensorless;
 pub mod session_dir;
 pub mod shutdown;

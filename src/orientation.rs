@@ -3,6 +3,7 @@
 //! rotations. Radians inside; callers convert at the edges.
 
 use nalgebra::{UnitQuaternion, Vector3};
+use std::borrow::Borrow;
 
 /// Rotation from (tilt, yaw, roll) in radians about the B-scan x, y, z axes:
 /// Rz(roll)·Ry(yaw)·Rx(tilt), the order of the design's correction C_f.
@@ -31,19 +32,53 @@ pub fn about_average_axes(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> [
 
 /// The mean of rotations that are close together: the normalised sum of their quaternions, each
 /// taken on the hemisphere of the first (q and −q are the same rotation). `None` for none.
-pub fn mean_rotation<'a>(
-    qs: impl IntoIterator<Item = &'a UnitQuaternion<f64>>,
+pub fn mean_rotation<B: Borrow<UnitQuaternion<f64>>>(
+    qs: impl IntoIterator<Item = B>,
 ) -> Option<UnitQuaternion<f64>> {
     let mut qs = qs.into_iter();
-    let first = *qs.next()?;
+    let first = *qs.next()?.borrow();
     let mut sum = first.into_inner().coords;
     for q in qs {
-        let c = q.into_inner().coords;
+        let c = q.borrow().into_inner().coords;
         sum += if c.dot(&first.coords) < 0.0 { -c } else { c };
     }
     Some(UnitQuaternion::from_quaternion(nalgebra::Quaternion::from(
         sum,
     )))
+}
+
+/// A local linear fit of rotations, evaluated at `t`: the samples `(time s, rotation)` as rotation
+/// vectors about their mean, a straight line in time through them. It averages the white noise
+/// of the samples (a SLERP between two would keep it). `None` for fewer than two samples.
+pub fn local_linear_fit<I>(samples: I, t: f64) -> Option<UnitQuaternion<f64>>
+where
+    I: Iterator<Item = (f64, UnitQuaternion<f64>)> + Clone,
+{
+    let centre = mean_rotation(samples.clone().map(|(_, q)| q))?;
+    let (mut n, mut st) = (0.0, 0.0);
+    for (ts, _) in samples.clone() {
+        n += 1.0;
+        st += ts;
+    }
+    if n < 2.0 {
+        return None;
+    }
+    let mean_t = st / n;
+    let (mut sv, mut stv, mut stt) = (Vector3::zeros(), Vector3::zeros(), 0.0);
+    for (ts, q) in samples {
+        let v = (centre.inverse() * q).scaled_axis();
+        let dt = ts - mean_t;
+        sv += v;
+        stv += v * dt;
+        stt += dt * dt;
+    }
+    let slope = if stt > 0.0 {
+        stv / stt
+    } else {
+        Vector3::zeros()
+    };
+    let v = sv / n + slope * (t - mean_t);
+    Some(centre * UnitQuaternion::from_scaled_axis(v))
 }
 
 #[cfg(test)]
@@ -62,7 +97,7 @@ mod tests {
         let b = base * rotation(0.01, 0.0, 0.0);
         let [dt, dy, dr] = about_average_axes(&a, &b);
         assert!((dt - 0.02).abs() < 1e-9 && dy.abs() < 1e-9 && dr.abs() < 1e-9);
-        let m = mean_rotation(&[a, a, a]).unwrap();
+        let m = mean_rotation([a, a, a]).unwrap();
         assert!(m.angle_to(&a) < 1e-12);
         let flipped = UnitQuaternion::new_unchecked(-b.into_inner());
         let m = mean_rotation([&a, &flipped]).unwrap();

@@ -3,8 +3,7 @@
 //! with the tracker through a calibration file, and compared with the truth.
 
 mod common;
-use common::{freehand, run_ok};
-use freehand::calibrate::file::{CalibrationFile, SpatialSection, TemporalSection};
+use common::{freehand, run_ok, truth_calibration};
 use freehand::session_dir::SessionDir;
 use freehand::sim::{session, Scenario};
 use std::path::Path;
@@ -28,29 +27,8 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
     // A calibration file with the session's R_SB and sensor offset (the calibration commands
     // that make one are tested in tests/calibration_cli.rs).
     let sweep = SessionDir::new(dir.path().join("speckle-rotation"));
-    let truth = sweep.read_metadata().unwrap().truth;
     let cal = dir.path().join("cal.toml");
-    CalibrationFile {
-        spatial: Some(SpatialSection {
-            r_sb: truth.r_sb,
-            tilt_yaw_roll_deg: [0.0; 3],
-            sd_tilt_yaw_roll_deg: [0.0; 3],
-            residual_rms_deg: 0.0,
-            condition: 1.0,
-            images_used: 0,
-            images_rejected: 0,
-        }),
-        temporal: Some(TemporalSection {
-            sensor_offset_s: -(truth.sensor_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
-            quality: 1.0,
-            tracker_offset_s: Some(
-                -(truth.tracker_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
-            ),
-        }),
-        ..CalibrationFile::default()
-    }
-    .save(&cal)
-    .unwrap();
+    truth_calibration(&sweep, &cal, true);
     let out = run_ok(
         freehand()
             .args(["evaluate", "drift"])

@@ -5,7 +5,7 @@
 use super::line::{ImageView, LineDetector, LineResult};
 use crate::capture::rf::{RfReader, RfRecord};
 use crate::capture::{serial, tracker, CaptureError};
-use crate::orientation::mean_rotation;
+use crate::orientation::local_linear_fit;
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
 use freehand_digitiser::RfFrame;
 use freehand_xbus::Event;
@@ -138,24 +138,13 @@ impl OrientationTrack {
         if hi < lo + 2 || t < self.times_s[0] || t > *self.times_s.last()? {
             return None;
         }
-        let centre = mean_rotation(&self.q[lo..hi])?;
-        let n = (hi - lo) as f64;
-        let mean_t = self.times_s[lo..hi].iter().sum::<f64>() / n;
-        let (mut sv, mut stv, mut stt) = (Vector3::zeros(), Vector3::zeros(), 0.0);
-        for k in lo..hi {
-            let v = (centre.inverse() * self.q[k]).scaled_axis();
-            let dt = self.times_s[k] - mean_t;
-            sv += v;
-            stv += v * dt;
-            stt += dt * dt;
-        }
-        let slope = if stt > 0.0 {
-            stv / stt
-        } else {
-            Vector3::zeros()
-        };
-        let v = sv / n + slope * (t - mean_t);
-        Some(centre * UnitQuaternion::from_scaled_axis(v))
+        local_linear_fit(
+            self.times_s[lo..hi]
+                .iter()
+                .copied()
+                .zip(self.q[lo..hi].iter().copied()),
+            t,
+        )
     }
 }
 

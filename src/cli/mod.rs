@@ -10,6 +10,7 @@ pub mod export;
 pub mod sensor;
 pub mod sensorless;
 pub mod sim;
+pub mod subscribe;
 pub mod xbus;
 
 use clap::{Parser, Subcommand};
@@ -57,6 +58,10 @@ pub enum Command {
     Calibrate(calibrate::CalibrateCommand),
     /// Export a session (images and poses) as sequence files for 3D Slicer / PLUS.
     Export(export::ExportArgs),
+    /// Print what the daemon publishes (iceoryx2) as NDJSON.
+    Subscribe(subscribe::SubscribeArgs),
+    /// Send the daemon a request: start or end a sweep, or reset.
+    Control(subscribe::ControlArgs),
     /// Evaluations against ground truth.
     #[command(subcommand)]
     Evaluate(evaluate::EvaluateCommand),
@@ -84,6 +89,8 @@ impl Command {
             Command::Calibrate(c) => calibrate::run(c),
             Command::Export(args) => export::run(args),
             Command::Evaluate(c) => evaluate::run(c),
+            Command::Subscribe(args) => subscribe::run(config, args),
+            Command::Control(args) => subscribe::control(config, args),
         }
     }
 }

@@ -164,12 +164,7 @@ fn emulate(a: EmulateArgs) -> anyhow::Result<()> {
     options.fault_seed = a.seed;
     options.usb_latency = secs(a.usb_latency_ms / 1000.0);
     if let Some(dir) = &a.source {
-        let scenario = freehand::sim::Scenario::of_session(&SessionDir::new(dir))?;
-        let sensor = scenario.sensor.clone();
-        options.spec.clock_drift_ppm = sensor.clock_drift_ppm;
-        options.spec.errors = sensor.errors(scenario.seed);
-        let latency = sensor.latency_ms * 1e-3;
-        options.script = Box::new(move |t: f64| scenario.true_q_gs(t - latency));
+        follow_session(&mut options, &SessionDir::new(dir))?;
     }
     options.stall_every = a.stall_every.map(secs);
     options.stall_for = secs(a.stall_for);
@@ -185,6 +180,21 @@ fn emulate(a: EmulateArgs) -> anyhow::Result<()> {
     );
     shutdown.wait();
     drop(emulator);
+    Ok(())
+}
+
+/// The emulated device follows a simulator session's trajectory, with its calibration, latency,
+/// clock drift and sensor errors.
+pub(super) fn follow_session(
+    options: &mut EmulatorOptions,
+    dir: &SessionDir,
+) -> anyhow::Result<()> {
+    let scenario = freehand::sim::Scenario::of_session(dir)?;
+    let sensor = scenario.sensor.clone();
+    options.spec.clock_drift_ppm = sensor.clock_drift_ppm;
+    options.spec.errors = sensor.errors(scenario.seed);
+    let latency = sensor.latency_ms * 1e-3;
+    options.script = Box::new(move |t: f64| scenario.true_q_gs(t - latency));
     Ok(())
 }
 

@@ -1,19 +1,26 @@
 //! The daemon: the composition of the MT9-B driver and the RF stage that `freehand run` runs on
 //! the cart, and that the demo and the tests build the same way.
 //!
-//! - [`rf_stage`]: the RF stage (ring → envelope) and the thread it runs on;
+//! - [`rf_stage`]: the RF stage (ring → envelope, frame clock);
+//! - [`pipeline`]: the stages on their threads, joined by lock-free queues, publishing over
+//!   iceoryx2;
 //! - [`SensorDriver`]: the MT9-B driver started on the tokio runtime, with its event stream and
 //!   counters;
 //! - [`run`]: the daemon itself, until its [`Shutdown`] is triggered.
 
+pub mod pipeline;
 pub mod rf_stage;
 
+use crate::align::AlignConfig;
 use crate::calibrate::file::CalibrationFile;
 use crate::config::Config;
+use crate::publish::{state, ServiceNames};
+use crate::sensorless::DecorrelationCurves;
 use crate::shutdown::Shutdown;
 use crate::toml_file::TomlFileError;
 use freehand_xbus::{Driver, DriverStats, Event, LinkObserver, Session};
-use rf_stage::{RfStageError, RfStageThread};
+use pipeline::{OrientationSample, Pipeline, PipelineConfig, StageError};
+use std::path::PathBuf;
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
 
@@ -26,8 +33,10 @@ pub enum DaemonError {
     Start(#[from] std::io::Error),
     #[error("the MT9-B driver task failed: {0}")]
     Driver(#[from] tokio::task::JoinError),
+    #[error("{file}: decorrelation curves: {reason}")]
+    Curves { file: PathBuf, reason: String },
     #[error(transparent)]
-    RfStage(#[from] RfStageError),
+    Stage(#[from] StageError),
 }
 
 /// Loads the calibration file that `[sensor] calibration` names, if any; errors name the file
@@ -83,46 +92,107 @@ impl SensorDriver {
     }
 }
 
-/// Runs the daemon until `shutdown` is triggered: the MT9-B driver and the RF stage, with their
-/// counters logged every 10 s.
-pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
-    match load_sensor_calibration(config)? {
+/// The pipeline's settings from the configuration, with the calibration file and the curves it
+/// names loaded.
+pub fn pipeline_config(config: &Config) -> Result<PipelineConfig, DaemonError> {
+    let calibration = load_sensor_calibration(config)?;
+    match &calibration {
         Some(c) => {
             let spatial = c.spatial.as_ref().map(|s| s.tilt_yaw_roll_deg);
             tracing::info!(file = %config.sensor.calibration.as_ref().expect("named").display(), tilt_yaw_roll_deg = ?spatial, sensor_offset_s = ?c.sensor_offset_s(), "sensor calibration loaded");
         }
-        None => tracing::warn!("no sensor calibration configured ([sensor] calibration): B-scan orientations are not available"),
+        None => tracing::warn!("no sensor calibration configured ([sensor] calibration): poses are not drift-corrected"),
     }
+    let curves = match &config.tracking.curves {
+        Some(file) => Some(
+            DecorrelationCurves::load(file).map_err(|e| DaemonError::Curves {
+                file: file.clone(),
+                reason: e.to_string(),
+            })?,
+        ),
+        None => {
+            tracing::warn!("no decorrelation curves configured ([tracking] curves): the images are not tracked");
+            None
+        }
+    };
+    let sensor_offset_s = calibration
+        .as_ref()
+        .and_then(|c| c.sensor_offset_s())
+        .unwrap_or(0.0);
+    let mut align = AlignConfig::new(
+        sensor_offset_s,
+        Duration::from_secs_f64(config.align.max_wait_ms * 1e-3),
+        Duration::from_secs_f64(config.align.missing_after_ms * 1e-3),
+    );
+    align.smoothing = Duration::from_secs_f64(config.align.smoothing_ms * 1e-3);
+    Ok(PipelineConfig {
+        ring: config.digitiser.ring.clone(),
+        envelope: config.envelope.clone(),
+        curves,
+        r_sb: calibration.as_ref().and_then(|c| c.r_sb()),
+        sensor_offset_s,
+        align,
+        tracking: config.tracking.clone(),
+        names: ServiceNames::new(&config.publish.prefix),
+        publish_envelopes: config.publish.envelopes,
+    })
+}
+
+/// Runs the daemon until `shutdown` is triggered or a stage fails: the MT9-B driver feeding the
+/// pipeline, counters logged every 10 s.
+pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
+    let pipeline_config = pipeline_config(config)?;
     let rt = runtime()?;
     rt.block_on(async {
-        tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), "freehand daemon starting");
-        let rf_stage = RfStageThread::spawn(&config.digitiser.ring, &config.envelope)?;
+        tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), services = %config.publish.prefix, "freehand daemon starting");
         let mut sensor = SensorDriver::start(config, None, shutdown);
+        let (pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), shutdown)?;
         let mut report = tokio::time::interval(Duration::from_secs(10));
+        let mut health = tokio::time::interval(Duration::from_millis(100));
+        let mut stopping = shutdown.receiver();
         loop {
             tokio::select! {
                 e = sensor.events.recv() => match e {
-                    Some(Event::Sample(_)) => {}
+                    Some(Event::Sample(s)) => sink.push(OrientationSample { acquired: s.time.acquired, q_gs: s.q_gs }),
                     Some(Event::Identified(d)) => tracing::info!(device = format_args!("{:08X}", d.device_id), product = %d.product_code, "sensor identified"),
+                    Some(Event::Measuring(c)) => {
+                        sink.set_state(state::RUNNING);
+                        tracing::info!(period = c.period, "sensor measuring");
+                    }
+                    Some(Event::Failed(f)) => {
+                        sink.set_state(state::LOST);
+                        tracing::warn!(%f, "sensor connection lost");
+                    }
                     Some(other) => tracing::info!(event = ?other, "sensor"),
                     None => break,
                 },
+                _ = stopping.changed() => {}
+                // A stage that ends has triggered the shutdown itself; its error comes from
+                // `finish`. This only makes sure the loop notices.
+                _ = health.tick() => {
+                    if let Some(stage) = pipeline.stage_ended() {
+                        tracing::debug!(stage, "stage ended");
+                    }
+                },
                 _ = report.tick() => {
                     let s = *sensor.stats.borrow();
-                    let rf = rf_stage.latest();
+                    let c = &pipeline.counters;
+                    let n = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
                     tracing::info!(samples = s.session.samples, dropped = s.session.dropped_samples,
                         checksum_errors = s.session.decoder.checksum_errors, gaps = s.session.gaps,
-                        link_losses = s.link_losses, dropped_events = s.dropped_events,
-                        rf_frames = rf.frames, rf_lost = rf.lost, rf_torn = rf.torn, envelope_ms = rf.envelope_ms,
-                        rf_latency_us = rf.latency_us, "status");
+                        link_losses = s.link_losses, rf_frames = n(&c.rf_frames), rf_lost = n(&c.rf_lost),
+                        rf_dropped = n(&c.rf_dropped), tracked = n(&c.tracked),
+                        orientation_missing = n(&c.orientation_missing),
+                        poses = n(&c.poses_published), "status");
                 }
+            }
+            if shutdown.is_triggered() && sensor.task.is_finished() {
+                break;
             }
         }
         sensor.task.await?;
-        if let Err(e) = rf_stage.finish() {
-            tracing::error!(%e, "RF stage stopped");
-        }
+        let result = pipeline.finish();
         tracing::info!("freehand daemon stopped");
-        Ok(())
+        Ok(result?)
     })
 }

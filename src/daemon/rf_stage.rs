@@ -1,17 +1,16 @@
 //! The RF acquisition stage: frames from the digitiser's ring, their envelopes, and counters.
 //!
-//! Owns the loop that the daemon and the demo run on a thread of its own ([`RfStageThread`]): attach to the ring
+//! Owns the loop that the daemon runs on a thread of its own: attach to the ring
 //! (waiting for the producer), read every frame into a preallocated buffer, make its envelope,
 //! hand it on, and count what went wrong (lost and torn frames, producer restarts). Buffers are
 //! remade only when a restarted producer changes the geometry.
 
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
-use freehand_clock::HostTime;
+use freehand_clock::{ClockModel, HostTime};
 use freehand_digitiser::{ReadEvent, RfFrame, RingError, RingReader};
 use serde::Serialize;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 /// Why the stage stopped.
@@ -39,20 +38,27 @@ pub struct RfStageStats {
     pub envelope_ms: f64,
 }
 
-/// Runs until `stop` is set; `on_frame` gets each envelope frame with the counters.
+/// Digitiser-tick pairs the frame clock is fitted over (10 s at 30 frames/s).
+const FRAME_CLOCK_WINDOW: usize = 300;
+
+/// Runs until `stop` is set; `on_frame` gets each envelope frame (it may swap the buffer out for
+/// one of the same geometry), its acquisition time on the host clock — the digitiser's ticks
+/// through a clock model fitted to the commit times — and the counters.
 pub fn run_rf_stage(
     ring: &Path,
     config: &EnvelopeConfig,
     stop: &AtomicBool,
-    mut on_frame: impl FnMut(&EnvelopeFrame, &RfStageStats),
+    mut on_frame: impl FnMut(&mut EnvelopeFrame, HostTime, &RfStageStats),
 ) -> Result<RfStageStats, RfStageError> {
     let mut stats = RfStageStats::default();
     let mut reader = loop {
         match RingReader::open(ring) {
             Ok(r) => break r,
-            Err(RingError::Io { .. }) | Err(RingError::NotReady { .. })
-                if !stop.load(Ordering::Relaxed) =>
-            {
+            // No producer yet: wait for one (stopping while waiting is not an error).
+            Err(RingError::Io { .. }) | Err(RingError::NotReady { .. }) => {
+                if stop.load(Ordering::Relaxed) {
+                    return Ok(stats);
+                }
                 std::thread::sleep(Duration::from_millis(20))
             }
             Err(e) => return Err(e.into()),
@@ -70,6 +76,10 @@ pub fn run_rf_stage(
             Ok((detector, RfFrame::new(*reader.geometry()), envelope))
         };
     let (mut detector, mut rf, mut envelope) = make(&reader)?;
+    let frame_clock = |reader: &RingReader| {
+        ClockModel::new(1e9 / reader.geometry().sample_rate_hz, FRAME_CLOCK_WINDOW)
+    };
+    let mut clock = frame_clock(&reader);
     let mut envelope_time = Duration::ZERO;
     while !stop.load(Ordering::Relaxed) {
         match reader.read(&mut rf, Duration::from_millis(100))? {
@@ -87,12 +97,23 @@ pub fn run_rf_stage(
                 stats.latency_us = HostTime::now().signed_nanos_since(rf.committed) as f64 / 1e3;
                 stats.latency_max_us = stats.latency_max_us.max(stats.latency_us);
                 stats.envelope_ms = envelope_time.as_secs_f64() * 1e3 / stats.frames as f64;
-                on_frame(&envelope, &stats);
+                let acquired = clock.push(rf.digitiser_ticks, rf.committed);
+                tracing::debug!(
+                    frame = rf.frame_number,
+                    ticks = rf.digitiser_ticks,
+                    acquired_behind_commit_ms =
+                        rf.committed.signed_nanos_since(acquired) as f64 * 1e-6,
+                    read_behind_commit_ms =
+                        HostTime::now().signed_nanos_since(rf.committed) as f64 * 1e-6,
+                    "frame read"
+                );
+                on_frame(&mut envelope, acquired, &stats);
             }
             ReadEvent::TimedOut => {}
             ReadEvent::Reattached { epoch } => {
                 stats.reattached += 1;
                 tracing::info!(epoch, "RF producer restarted");
+                clock = frame_clock(&reader);
                 if detector.rf_geometry() != reader.geometry() {
                     (detector, rf, envelope) = make(&reader)?;
                 }
@@ -100,50 +121,4 @@ pub fn run_rf_stage(
         }
     }
     Ok(stats)
-}
-
-/// The RF stage on a thread of its own, its latest counters shared.
-pub struct RfStageThread {
-    stop: Arc<AtomicBool>,
-    stats: Arc<Mutex<RfStageStats>>,
-    handle: std::thread::JoinHandle<Result<RfStageStats, RfStageError>>,
-}
-
-impl RfStageThread {
-    /// Starts reading `ring`; it runs until [`RfStageThread::finish`].
-    pub fn spawn(ring: &Path, envelope: &EnvelopeConfig) -> std::io::Result<RfStageThread> {
-        let stop = Arc::new(AtomicBool::new(false));
-        let stats = Arc::new(Mutex::new(RfStageStats::default()));
-        let (ring, envelope, flag, shared) = (
-            ring.to_path_buf(),
-            envelope.clone(),
-            stop.clone(),
-            stats.clone(),
-        );
-        let handle = std::thread::Builder::new()
-            .name("rf-stage".into())
-            .spawn(move || {
-                run_rf_stage(&ring, &envelope, &flag, |_, s| {
-                    if let Ok(mut latest) = shared.lock() {
-                        *latest = *s;
-                    }
-                })
-            })?;
-        Ok(RfStageThread {
-            stop,
-            stats,
-            handle,
-        })
-    }
-
-    /// The counters after the latest frame.
-    pub fn latest(&self) -> RfStageStats {
-        self.stats.lock().map(|s| *s).unwrap_or_default()
-    }
-
-    /// Stops the stage and returns its final counters.
-    pub fn finish(self) -> Result<RfStageStats, RfStageError> {
-        self.stop.store(true, Ordering::SeqCst);
-        self.handle.join().map_err(|_| RfStageError::Panicked)?
-    }
 }

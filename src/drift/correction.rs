@@ -83,7 +83,8 @@ pub struct CorrectedSweep {
 
 pub(super) struct OrientationProblem<'a> {
     pub(super) relative: &'a [Isometry3<f64>],
-    pub(super) measured: &'a [UnitQuaternion<f64>],
+    /// M_f, or `None` where the sensor measured nothing (the frame adds no residual).
+    pub(super) measured: &'a [Option<UnitQuaternion<f64>>],
     pub(super) centre: Vector3<f64>,
 }
 
@@ -117,6 +118,7 @@ impl LeastSquares for OrientationProblem<'_> {
         let poses = self.poses(p);
         let mut r = DVector::zeros(3 * poses.len());
         for (f, (q, m)) in poses.iter().zip(self.measured).enumerate() {
+            let Some(m) = m else { continue };
             let [t, y, roll] = tilt_yaw_roll(&(m.inverse() * q.rotation));
             r[3 * f] = t;
             r[3 * f + 1] = y;
@@ -130,10 +132,15 @@ impl LeastSquares for OrientationProblem<'_> {
     }
 }
 
-/// The orientation fit's start: no correction, O from the first frame (O = M_0 · S_0⁻¹).
-pub(super) fn orientation_start(s0: &Isometry3<f64>, m0: &UnitQuaternion<f64>) -> Vec<f64> {
+/// The orientation fit's start: no correction, O from the first measured frame k
+/// (O = M_k · rot(S_0⁻¹ S_k)⁻¹, S_0 the sweep's first sensorless pose).
+pub(super) fn orientation_start(
+    s0: &Isometry3<f64>,
+    sk: &Isometry3<f64>,
+    mk: &UnitQuaternion<f64>,
+) -> Vec<f64> {
     let mut start = vec![0.0; 15];
-    let o = m0 * s0.rotation.inverse();
+    let o = mk * (s0.inverse() * sk).rotation.inverse();
     start[12..15].copy_from_slice(o.scaled_axis().as_slice());
     start
 }
@@ -148,12 +155,17 @@ pub fn correct_orientation(
 ) -> Result<CorrectedSweep, CorrectionError> {
     check(sensorless.len(), measured.len(), 4)?;
     let relative = relative_motions(sensorless);
+    let measured: Vec<Option<UnitQuaternion<f64>>> = measured.iter().copied().map(Some).collect();
     let problem = OrientationProblem {
         relative: &relative,
-        measured,
+        measured: &measured,
         centre,
     };
-    let start = orientation_start(&sensorless[0], &measured[0]);
+    let start = orientation_start(
+        &sensorless[0],
+        &sensorless[0],
+        &measured[0].expect("measured"),
+    );
     let (p, cost) = levenberg_marquardt(&problem, start, 100);
     Ok(CorrectedSweep {
         poses: problem.poses(&p),

@@ -23,7 +23,9 @@ pub struct IncrementalOrientation {
     last: Option<Isometry3<f64>>,
     /// R_f = S_{f−1}⁻¹ S_f of every frame (R_0 = identity).
     relative: Vec<Isometry3<f64>>,
-    measured: Vec<UnitQuaternion<f64>>,
+    measured: Vec<Option<UnitQuaternion<f64>>>,
+    /// The sweep's first sensorless pose.
+    first: Option<Isometry3<f64>>,
     parameters: Vec<f64>,
 }
 
@@ -35,6 +37,7 @@ impl IncrementalOrientation {
             last: None,
             relative: Vec::new(),
             measured: Vec::new(),
+            first: None,
             parameters: Vec::new(),
         }
     }
@@ -55,6 +58,17 @@ impl IncrementalOrientation {
         sensorless: Isometry3<f64>,
         measured: UnitQuaternion<f64>,
     ) -> Isometry3<f64> {
+        self.push_frame(sensorless, Some(measured))
+    }
+
+    /// As [`IncrementalOrientation::push`], with or without a measurement: a frame the sensor did
+    /// not measure follows its neighbours' correction and the images' motion. Until the first
+    /// measurement the poses are the sensorless ones.
+    pub fn push_frame(
+        &mut self,
+        sensorless: Isometry3<f64>,
+        measured: Option<UnitQuaternion<f64>>,
+    ) -> Isometry3<f64> {
         let n = self.relative.len();
         self.relative.push(match self.last {
             Some(previous) => previous.inverse() * sensorless,
@@ -62,8 +76,14 @@ impl IncrementalOrientation {
         });
         self.last = Some(sensorless);
         self.measured.push(measured);
+        let first = *self.first.get_or_insert(sensorless);
         if n == 0 {
-            self.parameters = orientation_start(&sensorless, &measured);
+            self.parameters = orientation_start(&first, &first, &UnitQuaternion::identity());
+        }
+        if let Some(m) = measured {
+            if self.measured[..n].iter().all(Option::is_none) {
+                self.parameters = orientation_start(&first, &sensorless, &m);
+            }
         }
         if n + 1 >= MIN_FRAMES {
             if n >= MIN_FRAMES {

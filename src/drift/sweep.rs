@@ -69,6 +69,11 @@ impl SweepBoundaries {
         }
     }
 
+    /// Frames pushed so far (the next frame's number in [`SweepEvent::Ended`]).
+    pub fn frames(&self) -> u64 {
+        self.frame
+    }
+
     /// True while a sweep is on.
     pub fn in_sweep(&self) -> bool {
         self.state != State::Idle

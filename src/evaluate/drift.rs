@@ -16,7 +16,7 @@ use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
 use crate::drift::{correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation};
 use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
-use nalgebra::{Isometry3, UnitQuaternion};
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use std::collections::BTreeMap;
 
@@ -197,24 +197,48 @@ pub fn evaluate_drift(
         .map(|(s, m)| incremental.push(*s, *m))
         .collect();
     let filtered = correct_orientation(&filtered, &measured, centre)?;
-    let truth = elevation_and_tilt(&session.truth, centre);
+    let six_dof = match inputs.tracker {
+        Some((samples, offset)) => {
+            let p = tracker_poses(session, samples, offset)?;
+            Some(correct_six_dof(
+                &sensorless,
+                &p,
+                2.0 * centre.x,
+                2.0 * centre.y,
+            )?)
+        }
+        None => None,
+    };
     let mut methods = vec![
-        ("sensorless", elevation_and_tilt(&sensorless, centre)),
-        ("orientation", elevation_and_tilt(&corrected.poses, centre)),
-        (
-            "orientation_filtered",
-            elevation_and_tilt(&filtered.poses, centre),
-        ),
-        (
-            "orientation_incremental",
-            elevation_and_tilt(&published, centre),
-        ),
+        ("sensorless", sensorless),
+        ("orientation", corrected.poses),
+        ("orientation_filtered", filtered.poses),
+        ("orientation_incremental", published),
     ];
-    if let Some((samples, offset)) = inputs.tracker {
-        let p = tracker_poses(session, samples, offset)?;
-        let six_dof = correct_six_dof(&sensorless, &p, 2.0 * centre.x, 2.0 * centre.y)?;
-        methods.push(("six_dof", elevation_and_tilt(&six_dof.poses, centre)));
+    if let Some(six_dof) = six_dof {
+        methods.push(("six_dof", six_dof.poses));
     }
+    Ok(compare(
+        &session.scenario.name,
+        &session.truth,
+        centre,
+        &methods,
+    ))
+}
+
+/// Every method's poses (one per frame, any reference frame) against the true poses, per part
+/// of the sweep (forward, and reverse when the sweep turns back).
+pub fn compare(
+    session: &str,
+    truth: &[Isometry3<f64>],
+    centre: Vector3<f64>,
+    methods: &[(&'static str, Vec<Isometry3<f64>>)],
+) -> DriftEvaluation {
+    let truth = elevation_and_tilt(truth, centre);
+    let methods: Vec<_> = methods
+        .iter()
+        .map(|(name, poses)| (*name, elevation_and_tilt(poses, centre)))
+        .collect();
     let parts = sweep_parts(&truth.0)
         .into_iter()
         .map(|span| {
@@ -237,10 +261,10 @@ pub fn evaluate_drift(
             }
         })
         .collect();
-    Ok(DriftEvaluation {
-        session: session.scenario.name.clone(),
+    DriftEvaluation {
+        session: session.to_string(),
         parts,
-    })
+    }
 }
 
 impl DriftEvaluation {

@@ -34,3 +34,69 @@ pub fn json_lines(stdout: &[u8]) -> Vec<serde_json::Value> {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect()
 }
+
+/// The Python of the virtual environment that `.ci/run` makes (`.venv`, with
+/// python/requirements.txt), made here the same way when it is missing.
+pub fn python() -> std::path::PathBuf {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let venv = root.join(".venv");
+    let python = venv.join("bin/python");
+    static MADE: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = MADE.lock().unwrap();
+    let ready = |p: &std::path::Path| {
+        Command::new(p)
+            .args(["-c", "import iceoryx2"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if !ready(&python) {
+        let ok = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&venv)
+            .status()
+            .is_ok_and(|s| s.success())
+            && Command::new(&python)
+                .args(["-m", "pip", "install", "-q", "-r"])
+                .arg(root.join("python/requirements.txt"))
+                .status()
+                .is_ok_and(|s| s.success());
+        assert!(
+            ok && ready(&python),
+            "could not make the Python environment {} (python3 -m venv .venv && .venv/bin/pip install -r python/requirements.txt)",
+            venv.display()
+        );
+    }
+    python
+}
+
+/// A calibration file with a simulated session's true R_SB and sensor offset (and the tracker's,
+/// when `tracker`): for tests of what comes after calibration (the calibration commands are tested
+/// in tests/calibration_cli.rs; the demo runs them).
+pub fn truth_calibration(
+    session: &freehand::session_dir::SessionDir,
+    out: &std::path::Path,
+    tracker: bool,
+) {
+    use freehand::calibrate::file::{CalibrationFile, SpatialSection, TemporalSection};
+    let truth = session.read_metadata().unwrap().truth;
+    CalibrationFile {
+        spatial: Some(SpatialSection {
+            r_sb: truth.r_sb,
+            tilt_yaw_roll_deg: [0.0; 3],
+            sd_tilt_yaw_roll_deg: [0.0; 3],
+            residual_rms_deg: 0.0,
+            condition: 1.0,
+            images_used: 0,
+            images_rejected: 0,
+        }),
+        temporal: Some(TemporalSection {
+            sensor_offset_s: -(truth.sensor_latency_ms - truth.frame_commit_delay_ms) * 1e-3,
+            quality: 1.0,
+            tracker_offset_s: tracker
+                .then(|| -(truth.tracker_latency_ms - truth.frame_commit_delay_ms) * 1e-3),
+        }),
+        ..CalibrationFile::default()
+    }
+    .save(out)
+    .unwrap();
+}

@@ -7,7 +7,7 @@
 use crate::{Geometry, RfFrame, RingWriter};
 use freehand_clock::HostTime;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Where emulated frames come from.
 pub trait FrameSource {
@@ -113,9 +113,21 @@ pub fn run(
     limit: Option<u64>,
     stop: &AtomicBool,
 ) -> EmulationStats {
+    run_from(writer, source, fps, limit, stop, HostTime::now())
+}
+
+/// As [`run`], the first frame due at `start` (a time shared with another emulator, so that
+/// both play one session on one timeline).
+pub fn run_from(
+    writer: &mut RingWriter,
+    source: &mut dyn FrameSource,
+    fps: Option<f64>,
+    limit: Option<u64>,
+    stop: &AtomicBool,
+    start: HostTime,
+) -> EmulationStats {
     let mut frame = RfFrame::new(source.geometry());
     let mut stats = EmulationStats::default();
-    let start = Instant::now();
     let mut first_recorded: Option<HostTime> = None;
     let period = fps.map(|f| Duration::from_secs_f64(1.0 / f.max(1e-3)));
     while !stop.load(Ordering::Relaxed) && limit.is_none_or(|l| stats.frames < l) {
@@ -130,10 +142,12 @@ pub fn run(
             }
             None => Duration::ZERO,
         };
-        let now = start.elapsed();
-        if let Some(wait) = due.checked_sub(now) {
-            std::thread::sleep(wait);
-        } else if period.is_some_and(|p| now - due > p) {
+        // Sleep to the frame's due time on the host clock (`start` may still be ahead).
+        let now = HostTime::now();
+        let at = start + due;
+        if at > now {
+            std::thread::sleep(at.saturating_duration_since(now));
+        } else if period.is_some_and(|p| now.saturating_duration_since(at) > p) {
             stats.late += 1;
         }
         writer.commit_words(frame.frame_number, frame.digitiser_ticks, frame.words());
@@ -146,6 +160,7 @@ pub fn run(
 mod tests {
     use super::*;
     use crate::{ReadEvent, RingReader};
+    use std::time::Instant;
 
     #[test]
     fn test_pattern_is_paced_into_the_ring() {

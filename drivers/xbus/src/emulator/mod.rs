@@ -89,6 +89,9 @@ pub struct EmulatorOptions {
     pub unplug_for: Duration,
     /// Called for every sample the device sends (ground truth).
     pub on_sample: Option<SampleObserver>,
+    /// Host time of the orientation script's time 0 (default: when the emulator starts), shared
+    /// with another emulator to play one session on one timeline.
+    pub origin: Option<HostTime>,
 }
 
 impl EmulatorOptions {
@@ -107,6 +110,7 @@ impl EmulatorOptions {
             unplug_every: None,
             unplug_for: Duration::from_secs(1),
             on_sample: None,
+            origin: None,
         }
     }
 }
@@ -229,7 +233,7 @@ pub fn spawn(mut options: EmulatorOptions) -> Result<EmulatorHandle, EmulatorErr
     let ctl = control.clone();
     let spec = std::mem::take(&mut options.spec);
     let script = std::mem::replace(&mut options.script, Box::new(ProbeWobble::default()));
-    let mut device = VirtualMt9b::new(spec, script, HostTime::now());
+    let mut device = VirtualMt9b::new(spec, script, options.origin.unwrap_or_else(HostTime::now));
     if let Some(f) = options.on_sample.take() {
         device.on_sample(f);
     }

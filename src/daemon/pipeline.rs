@@ -1,0 +1,644 @@
+//! The per-frame pipeline: stages on their own threads joined by bounded lock-free queues.
+//!
+//! ```text
+//! ring ──rf thread: read, envelope, frame clock──► frames (pool of slots) ──► track thread
+//! MT9-B driver (tokio) ──samples──────────────────────────────────────────►   aligner,
+//!                                                                             hybrid tracker
+//! publish thread ◄──poses───────────────────────────────────────────────────┘
+//!   pose + status publishers, control listener ──requests──► track thread
+//! ```
+//!
+//! Queues are `rtrb` single-producer single-consumer rings (wait-free push and pop). Envelope
+//! frames travel in boxed slots that go round a pool: the RF stage swaps its freshly made envelope
+//! into a free slot (no copy) and the tracking stage sends the slot back when done. Nothing waits
+//! on a consumer: a full queue drops the newest sample or pose and counts it; a tracking stage that
+//! falls behind skips to the newest frames, returning the oldest to the pool, counted. Threads
+//! sleep by parking and are woken by their producers. A stage that fails or panics triggers the
+//! shutdown, and the daemon ends with its error.
+
+use super::rf_stage::{run_rf_stage, RfStageError};
+use crate::align::{Aligned, Aligner, Decision};
+use crate::hybrid::{FrameInput, HybridConfig, HybridTracker, PoseUpdate};
+use crate::publish::payload::to_wire;
+use crate::publish::{
+    self, control, state, ControlListener, EnvelopeHeader, EnvelopePublisher, PosePublisher,
+    PoseSample, PublishError, ServiceNames, Status, StatusPublisher,
+};
+use crate::sensorless::DecorrelationCurves;
+use crate::shutdown::Shutdown;
+use crate::signal::{EnvelopeConfig, EnvelopeFrame};
+use freehand_clock::HostTime;
+use freehand_xbus::DriverStats;
+use nalgebra::{UnitQuaternion, Vector3};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::thread::{JoinHandle, Thread};
+use std::time::Duration;
+use tokio::sync::watch;
+
+/// Slots in the frame pool (frames in flight between the RF and the tracking stage).
+const FRAME_SLOTS: usize = 8;
+/// Frames waiting beyond this are skipped by the tracking stage (oldest first).
+const MAX_FRAME_BACKLOG: usize = 3;
+/// MT9-B samples the queue to the tracking stage holds (2.5 s at 100 Hz).
+const SAMPLE_QUEUE: usize = 256;
+/// Pose samples the queue to the publisher holds (a sweep's final revisions come at once).
+const POSE_QUEUE: usize = 4096;
+/// How long an idle thread sleeps before it looks at its stop flag again.
+const IDLE: Duration = Duration::from_millis(20);
+
+/// Why a stage stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    #[error("RF stage: {0}")]
+    Rf(#[from] RfStageError),
+    #[error("publishing: {0}")]
+    Publish(#[from] PublishError),
+    #[error("the {0} thread panicked")]
+    Panicked(&'static str),
+}
+
+/// The counters every stage keeps, shared (relaxed atomics: each has one writer).
+#[derive(Debug, Default)]
+pub struct Counters {
+    pub rf_frames: AtomicU64,
+    pub rf_lost: AtomicU64,
+    pub rf_torn: AtomicU64,
+    pub rf_reattached: AtomicU64,
+    pub rf_dropped: AtomicU64,
+    pub sensor_queue_dropped: AtomicU64,
+    pub tracked: AtomicU64,
+    pub orientation_interpolated: AtomicU64,
+    pub orientation_extrapolated: AtomicU64,
+    pub orientation_missing: AtomicU64,
+    pub sensorless_lost: AtomicU64,
+    pub poses_published: AtomicU64,
+    pub poses_dropped: AtomicU64,
+    pub envelopes_published: AtomicU64,
+    pub digitiser_state: AtomicU32,
+    pub sensor_state: AtomicU32,
+    pub sweep: AtomicU32,
+    pub in_sweep: AtomicU32,
+    /// Set when the tracking stage has ended (its last poses are queued).
+    pub tracking_finished: std::sync::atomic::AtomicBool,
+}
+
+fn add(counter: &AtomicU64) {
+    counter.fetch_add(1, Ordering::Relaxed);
+}
+
+fn get(counter: &AtomicU64) -> u64 {
+    counter.load(Ordering::Relaxed)
+}
+
+/// An envelope frame in flight with its acquisition time.
+pub struct FrameSlot {
+    envelope: EnvelopeFrame,
+    acquired: HostTime,
+    dropped_before: bool,
+}
+
+/// A request to the tracking stage.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Request {
+    StartSweep,
+    EndSweep,
+    Reset,
+}
+
+impl Request {
+    pub fn from_event_id(id: usize) -> Option<Request> {
+        match id {
+            control::START_SWEEP => Some(Request::StartSweep),
+            control::END_SWEEP => Some(Request::EndSweep),
+            control::RESET => Some(Request::Reset),
+            _ => None,
+        }
+    }
+}
+
+/// What the pipeline needs to know, from the configuration and the calibration file.
+#[derive(Clone, Debug)]
+pub struct PipelineConfig {
+    pub ring: PathBuf,
+    pub envelope: EnvelopeConfig,
+    pub curves: Option<DecorrelationCurves>,
+    pub r_sb: Option<UnitQuaternion<f64>>,
+    pub sensor_offset_s: f64,
+    pub align: crate::align::AlignConfig,
+    pub tracking: crate::config::TrackingConfig,
+    pub names: ServiceNames,
+    pub publish_envelopes: bool,
+}
+
+/// An MT9-B sample for the aligner.
+#[derive(Clone, Copy, Debug)]
+pub struct OrientationSample {
+    pub acquired: HostTime,
+    pub q_gs: UnitQuaternion<f64>,
+}
+
+/// The sensor side's handle: push samples from the driver's task; never blocks.
+pub struct SampleSink {
+    queue: rtrb::Producer<OrientationSample>,
+    consumer: Thread,
+    counters: Arc<Counters>,
+}
+
+impl SampleSink {
+    pub fn push(&mut self, sample: OrientationSample) {
+        if self.queue.push(sample).is_err() {
+            add(&self.counters.sensor_queue_dropped);
+        }
+        self.consumer.unpark();
+    }
+
+    /// The MT9-B's state for the status stream ([`state`]).
+    pub fn set_state(&self, s: u32) {
+        self.counters.sensor_state.store(s, Ordering::Relaxed);
+    }
+}
+
+/// The running stages.
+pub struct Pipeline {
+    pub counters: Arc<Counters>,
+    threads: Vec<(&'static str, JoinHandle<Result<(), StageError>>)>,
+}
+
+impl Pipeline {
+    /// Starts the three stage threads; `sensor_stats` are the driver's counters for the status
+    /// stream. Returns the pipeline and the sink for the MT9-B's samples.
+    pub fn start(
+        config: PipelineConfig,
+        sensor_stats: watch::Receiver<DriverStats>,
+        shutdown: &Shutdown,
+    ) -> std::io::Result<(Pipeline, SampleSink)> {
+        let counters = Arc::new(Counters::default());
+        let (frames_tx, frames_rx) = rtrb::RingBuffer::<Box<FrameSlot>>::new(FRAME_SLOTS);
+        let (free_tx, free_rx) = rtrb::RingBuffer::<Box<FrameSlot>>::new(FRAME_SLOTS);
+        let (samples_tx, samples_rx) = rtrb::RingBuffer::new(SAMPLE_QUEUE);
+        let (poses_tx, poses_rx) = rtrb::RingBuffer::new(POSE_QUEUE);
+        let (requests_tx, requests_rx) = rtrb::RingBuffer::new(16);
+
+        let publish = {
+            let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
+            stage("publish", shutdown.clone(), move || {
+                publish_stage(
+                    &config,
+                    poses_rx,
+                    requests_tx,
+                    sensor_stats,
+                    &counters,
+                    &shutdown,
+                )
+            })?
+        };
+        let track = {
+            let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
+            let publisher = publish.thread().clone();
+            stage("track", shutdown.clone(), move || {
+                struct Finished<'a>(&'a Counters);
+                impl Drop for Finished<'_> {
+                    fn drop(&mut self) {
+                        self.0.tracking_finished.store(true, Ordering::Release);
+                    }
+                }
+                let _finished = Finished(&counters);
+                track_stage(
+                    &config,
+                    TrackQueues {
+                        frames: frames_rx,
+                        free: free_tx,
+                        samples: samples_rx,
+                        poses: poses_tx,
+                        requests: requests_rx,
+                        publisher,
+                    },
+                    &counters,
+                    &shutdown,
+                );
+                Ok(())
+            })?
+        };
+        let rf = {
+            let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
+            let consumer = track.thread().clone();
+            stage("rf", shutdown.clone(), move || {
+                rf_stage_thread(&config, frames_tx, free_rx, consumer, &counters, &shutdown)
+            })?
+        };
+        let sink = SampleSink {
+            queue: samples_tx,
+            consumer: track.thread().clone(),
+            counters: counters.clone(),
+        };
+        Ok((
+            Pipeline {
+                counters,
+                threads: vec![("rf", rf), ("track", track), ("publish", publish)],
+            },
+            sink,
+        ))
+    }
+
+    /// A stage that ended while the daemon runs: it failed (its error comes from `finish`).
+    pub fn stage_ended(&self) -> Option<&'static str> {
+        self.threads
+            .iter()
+            .find(|(_, h)| h.is_finished())
+            .map(|(name, _)| *name)
+    }
+
+    /// Joins every stage (the shutdown must be triggered); the first error, if any.
+    pub fn finish(self) -> Result<(), StageError> {
+        let mut result = Ok(());
+        for (name, handle) in self.threads {
+            let r = handle.join().unwrap_or(Err(StageError::Panicked(name)));
+            if let Err(e) = r {
+                tracing::error!(stage = name, %e, "stage failed");
+                if result.is_ok() {
+                    result = Err(e);
+                }
+            }
+        }
+        result
+    }
+}
+
+/// A stage on a named thread: its end — an error or a panic — triggers the shutdown.
+fn stage(
+    name: &'static str,
+    shutdown: Shutdown,
+    body: impl FnOnce() -> Result<(), StageError> + Send + 'static,
+) -> std::io::Result<JoinHandle<Result<(), StageError>>> {
+    std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            struct OnExit(Shutdown);
+            impl Drop for OnExit {
+                fn drop(&mut self) {
+                    self.0.trigger();
+                }
+            }
+            let _on_exit = OnExit(shutdown);
+            body()
+        })
+}
+
+/// The RF stage: ring → envelope → a free slot → the tracking stage; envelopes published too.
+fn rf_stage_thread(
+    config: &PipelineConfig,
+    mut frames: rtrb::Producer<Box<FrameSlot>>,
+    mut free: rtrb::Consumer<Box<FrameSlot>>,
+    consumer: Thread,
+    counters: &Counters,
+    shutdown: &Shutdown,
+) -> Result<(), StageError> {
+    let node = publish::node("freehand-rf")?;
+    let mut envelope_publisher: Option<EnvelopePublisher> = None;
+    let mut pool: usize = 0;
+    let mut dropped_before = false;
+    let mut publish_error = None;
+    let stats = run_rf_stage(
+        &config.ring,
+        &config.envelope,
+        shutdown.flag(),
+        |envelope, acquired, stats| {
+            counters.rf_frames.store(stats.frames, Ordering::Relaxed);
+            counters.rf_lost.store(stats.lost, Ordering::Relaxed);
+            counters.rf_torn.store(stats.torn, Ordering::Relaxed);
+            counters
+                .rf_reattached
+                .store(stats.reattached, Ordering::Relaxed);
+            counters
+                .digitiser_state
+                .store(state::RUNNING, Ordering::Relaxed);
+            if config.publish_envelopes && publish_error.is_none() {
+                let len = envelope.data.len();
+                if envelope_publisher.as_ref().is_none_or(|p| p.len() != len) {
+                    envelope_publisher = None;
+                    match EnvelopePublisher::create(&node, &config.names, len) {
+                        Ok(p) => envelope_publisher = Some(p),
+                        Err(e) => publish_error = Some(e),
+                    }
+                }
+                if let Some(p) = &envelope_publisher {
+                    let g = envelope.geometry;
+                    let header = EnvelopeHeader {
+                        frame: envelope.frame_number,
+                        acquired_ns: acquired.as_nanos(),
+                        vectors: g.vectors,
+                        samples: g.samples,
+                        vector_pitch_mm: g.vector_pitch_mm,
+                        sample_spacing_mm: g.axial_spacing_mm,
+                    };
+                    match p.send(header, &envelope.data) {
+                        Ok(()) => add(&counters.envelopes_published),
+                        Err(e) => publish_error = Some(e),
+                    }
+                }
+            }
+            // A free slot of this geometry, or a new one while the pool fills (and after a
+            // geometry change).
+            let slot = match free.pop() {
+                Ok(slot) if slot.envelope.data.len() == envelope.data.len() => Some(slot),
+                Ok(_) => Some(new_slot(envelope)),
+                Err(_) if pool < FRAME_SLOTS => {
+                    pool += 1;
+                    Some(new_slot(envelope))
+                }
+                Err(_) => None,
+            };
+            match slot {
+                Some(mut slot) => {
+                    std::mem::swap(&mut slot.envelope, envelope);
+                    slot.acquired = acquired;
+                    slot.dropped_before = std::mem::take(&mut dropped_before);
+                    if let Err(rtrb::PushError::Full(slot)) = frames.push(slot) {
+                        // Cannot happen (the pool is the queue's size), but never block.
+                        drop(slot);
+                        pool -= 1;
+                        add(&counters.rf_dropped);
+                        dropped_before = true;
+                    }
+                    consumer.unpark();
+                }
+                None => {
+                    add(&counters.rf_dropped);
+                    dropped_before = true;
+                }
+            }
+        },
+    )?;
+    tracing::info!(
+        frames = stats.frames,
+        lost = stats.lost,
+        torn = stats.torn,
+        "RF stage stopped"
+    );
+    match publish_error {
+        Some(e) => Err(e.into()),
+        None => Ok(()),
+    }
+}
+
+fn new_slot(like: &EnvelopeFrame) -> Box<FrameSlot> {
+    Box::new(FrameSlot {
+        envelope: like.clone(),
+        acquired: HostTime::from_nanos(0),
+        dropped_before: false,
+    })
+}
+
+struct TrackQueues {
+    frames: rtrb::Consumer<Box<FrameSlot>>,
+    free: rtrb::Producer<Box<FrameSlot>>,
+    samples: rtrb::Consumer<OrientationSample>,
+    poses: rtrb::Producer<PoseSample>,
+    requests: rtrb::Consumer<Request>,
+    publisher: Thread,
+}
+
+/// The tracking stage: align, track, correct; poses to the publisher.
+fn track_stage(
+    config: &PipelineConfig,
+    mut q: TrackQueues,
+    counters: &Counters,
+    shutdown: &Shutdown,
+) {
+    let mut aligner: Aligner<UnitQuaternion<f64>> = Aligner::new(config.align);
+    let mut hybrid: Option<HybridTracker> = None;
+    let poses = &mut q.poses;
+    let publisher = &q.publisher;
+    let mut emit = |u: &PoseUpdate| {
+        if poses.push(pose_sample(u)).is_err() {
+            add(&counters.poses_dropped);
+        }
+        publisher.unpark();
+    };
+    let mut skipped = false;
+    while !shutdown.is_triggered() {
+        while let Ok(request) = q.requests.pop() {
+            tracing::info!(?request, "control request");
+            if let Some(h) = hybrid.as_mut() {
+                match request {
+                    Request::StartSweep => h.request_start(&mut emit),
+                    Request::EndSweep => h.request_end(&mut emit),
+                    Request::Reset => h.reset(&mut emit),
+                }
+            }
+            if request == Request::Reset {
+                aligner.clear();
+            }
+        }
+        while let Ok(s) = q.samples.pop() {
+            aligner.push(s.acquired, s.q_gs);
+        }
+        // Behind: the oldest frames go back to the pool.
+        while q.frames.slots() > MAX_FRAME_BACKLOG {
+            match q.frames.pop() {
+                Ok(slot) => {
+                    add(&counters.rf_dropped);
+                    skipped = true;
+                    let _ = q.free.push(slot);
+                }
+                Err(_) => break,
+            }
+        }
+        let Ok(slot) = q.frames.peek() else {
+            std::thread::park_timeout(IDLE);
+            continue;
+        };
+        let aligned = match aligner.align(slot.acquired, HostTime::now()) {
+            Decision::Ready(a) => a,
+            Decision::WaitUntil(deadline) => {
+                let wait = deadline.saturating_duration_since(HostTime::now());
+                std::thread::park_timeout(wait.min(IDLE));
+                continue;
+            }
+        };
+        let slot = q.frames.pop().expect("peeked");
+        tracing::debug!(
+            frame = slot.envelope.frame_number,
+            ?aligned,
+            newest_sample_ms = aligner
+                .newest()
+                .map(|t| t.signed_nanos_since(slot.acquired) as f64 * 1e-6),
+            lag_ms = HostTime::now().signed_nanos_since(slot.acquired) as f64 * 1e-6,
+            "frame aligned"
+        );
+        match aligned {
+            Aligned::Interpolated(_) => add(&counters.orientation_interpolated),
+            Aligned::Extrapolated(_) => add(&counters.orientation_extrapolated),
+            Aligned::Missing => add(&counters.orientation_missing),
+        }
+        let h = hybrid.get_or_insert_with(|| {
+            let g = slot.envelope.geometry;
+            let centre = Vector3::new(
+                (g.vectors - 1) as f64 * g.vector_pitch_mm / 2.0,
+                (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
+                0.0,
+            );
+            HybridTracker::new(
+                HybridConfig {
+                    centre,
+                    r_sb: config.r_sb,
+                    sweep: config.tracking.sweep(),
+                    max_segment_frames: config.tracking.max_sweep_frames,
+                    references: config.tracking.references.clone(),
+                    grid: Default::default(),
+                },
+                config.curves.clone(),
+            )
+        });
+        let mut lost = false;
+        let began = std::time::Instant::now();
+        h.push(
+            FrameInput {
+                envelope: &slot.envelope,
+                acquired: slot.acquired,
+                orientation: aligned,
+                dropped_before: slot.dropped_before || std::mem::take(&mut skipped),
+            },
+            &mut |u: &PoseUpdate| {
+                lost |= u.revision == 0 && u.flags & publish::flags::SENSORLESS_LOST != 0;
+                emit(u)
+            },
+        );
+        if lost {
+            add(&counters.sensorless_lost);
+        }
+        tracing::debug!(ms = began.elapsed().as_secs_f64() * 1e3, "frame tracked");
+        let (sweep, on) = h.sweep();
+        counters.sweep.store(sweep, Ordering::Relaxed);
+        counters.in_sweep.store(on as u32, Ordering::Relaxed);
+        add(&counters.tracked);
+        let _ = q.free.push(slot);
+    }
+    if let Some(h) = hybrid.as_mut() {
+        // The frames not yet final get their final revision before the daemon stops.
+        h.reset(&mut emit);
+    }
+}
+
+fn pose_sample(u: &PoseUpdate) -> PoseSample {
+    let (sensorless_translation_mm, sensorless_rotation_wxyz) = to_wire(&u.sensorless);
+    let (corrected_translation_mm, corrected_rotation_wxyz) = to_wire(&u.corrected);
+    PoseSample {
+        frame: u.frame,
+        acquired_ns: u.acquired.as_nanos(),
+        published_ns: 0,
+        revision: u.revision,
+        sweep: u.sweep,
+        flags: u.flags,
+        reserved: 0,
+        sensorless_translation_mm,
+        sensorless_rotation_wxyz,
+        corrected_translation_mm,
+        corrected_rotation_wxyz,
+        elevation_sd_mm: u.elevation_sd_mm,
+        tilt_sd_rad: u.tilt_sd_rad,
+        yaw_sd_rad: u.yaw_sd_rad,
+        quality: u.quality,
+    }
+}
+
+/// The publishing stage: poses as they come, the status once a second and on a change of state,
+/// control requests to the tracking stage.
+fn publish_stage(
+    config: &PipelineConfig,
+    mut poses: rtrb::Consumer<PoseSample>,
+    mut requests: rtrb::Producer<Request>,
+    sensor_stats: watch::Receiver<DriverStats>,
+    counters: &Counters,
+    shutdown: &Shutdown,
+) -> Result<(), StageError> {
+    let node = publish::node("freehand-publish")?;
+    let pose_publisher = PosePublisher::create_pose(&node, &config.names)?;
+    let status_publisher = StatusPublisher::create_status(&node, &config.names)?;
+    let control = ControlListener::create(&node, &config.names)?;
+    let started = HostTime::now();
+    let mut last_status: Option<(HostTime, (u32, u32, u32, u32))> = None;
+    loop {
+        // Stop once the tracking stage has queued its last poses.
+        let stopping =
+            shutdown.is_triggered() && counters.tracking_finished.load(Ordering::Acquire);
+        while let Ok(mut p) = poses.pop() {
+            p.published_ns = HostTime::now().as_nanos();
+            pose_publisher.send(&p)?;
+            add(&counters.poses_published);
+        }
+        if stopping {
+            break;
+        }
+        control.poll(|id| match Request::from_event_id(id) {
+            Some(r) => {
+                let _ = requests.push(r);
+            }
+            None => tracing::warn!(event_id = id, "unknown control request"),
+        })?;
+        let now = HostTime::now();
+        let states = (
+            counters.digitiser_state.load(Ordering::Relaxed),
+            counters.sensor_state.load(Ordering::Relaxed),
+            counters.sweep.load(Ordering::Relaxed),
+            counters.in_sweep.load(Ordering::Relaxed),
+        );
+        let due = last_status.is_none_or(|(at, s)| {
+            s != states || now.saturating_duration_since(at) >= Duration::from_secs(1)
+        });
+        if due {
+            let s = *sensor_stats.borrow();
+            status_publisher.send(&status(config, counters, &s, started, now))?;
+            last_status = Some((now, states));
+        }
+        std::thread::park_timeout(Duration::from_millis(5));
+    }
+    Ok(())
+}
+
+fn status(
+    config: &PipelineConfig,
+    c: &Counters,
+    sensor: &DriverStats,
+    started: HostTime,
+    now: HostTime,
+) -> Status {
+    let r_sb = config.r_sb.map_or([0.0; 4], |q| {
+        let q = q.quaternion();
+        [q.w, q.i, q.j, q.k]
+    });
+    Status {
+        published_ns: now.as_nanos(),
+        uptime_ns: now.saturating_duration_since(started).as_nanos() as u64,
+        rf_frames: get(&c.rf_frames),
+        rf_lost: get(&c.rf_lost),
+        rf_torn: get(&c.rf_torn),
+        rf_reattached: get(&c.rf_reattached),
+        rf_dropped: get(&c.rf_dropped),
+        sensor_samples: sensor.session.samples,
+        sensor_dropped: sensor.session.dropped_samples,
+        sensor_checksum_errors: sensor.session.decoder.checksum_errors,
+        sensor_gaps: sensor.session.gaps,
+        sensor_link_losses: sensor.link_losses,
+        sensor_queue_dropped: get(&c.sensor_queue_dropped),
+        tracked: get(&c.tracked),
+        orientation_interpolated: get(&c.orientation_interpolated),
+        orientation_extrapolated: get(&c.orientation_extrapolated),
+        orientation_missing: get(&c.orientation_missing),
+        sensorless_lost: get(&c.sensorless_lost),
+        poses_published: get(&c.poses_published),
+        poses_dropped: get(&c.poses_dropped),
+        envelopes_published: get(&c.envelopes_published),
+        digitiser_state: c.digitiser_state.load(Ordering::Relaxed),
+        sensor_state: c.sensor_state.load(Ordering::Relaxed),
+        sweep: c.sweep.load(Ordering::Relaxed),
+        in_sweep: c.in_sweep.load(Ordering::Relaxed),
+        calibrated: config.r_sb.is_some() as u32,
+        reserved: 0,
+        r_sb_wxyz: r_sb,
+        sensor_offset_s: config.sensor_offset_s,
+        sensor_clock_ppm: sensor.clock_rate_error_ppm.unwrap_or(f64::NAN),
+    }
+}

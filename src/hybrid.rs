@@ -1,0 +1,332 @@
+//! Hybrid tracking, frame by frame: the composition that the daemon's tracking stage runs and
+//! that a replay or a test can drive the same way (sans-IO, deterministic).
+//!
+//! For each envelope frame with the MT9-B's orientation at its time (from [`crate::align`]):
+//!
+//! 1. the sensorless tracker, given the measured B-scan orientation M_f = R_GS · R_SB so that
+//!    the RANSAC filter leaves out distance estimates inconsistent with it;
+//! 2. sweep boundaries ([`crate::drift::sweep`]) from the tracked elevation, or requests;
+//! 3. the incremental orientation-only correction ([`crate::drift::IncrementalOrientation`]) over
+//!    the current *segment*: a sweep, with the frames of the speed window that started it, or the
+//!    frames between sweeps;
+//! 4. a [`PoseUpdate`] at once (revision 0), and when the segment ends, its final correction
+//!    (revision 1) for every frame of it.
+//!
+//! Poses are `recon_from_bscan`: the reconstruction frame has the MT9-B's global axes; each
+//! segment's corrected poses start where the previous segment's final revision ended, so the
+//! corrected path is continuous. Without a measured orientation (sensor silent, no calibration)
+//! a frame adds nothing to the correction's fit (flagged): its pose follows its neighbours'
+//! correction and the images' motion. Not real-time clean yet: the corrector's fit allocates.
+
+use crate::align::Aligned;
+use crate::drift::sweep::{SweepBoundaries, SweepConfig, SweepEvent};
+use crate::drift::IncrementalOrientation;
+use crate::publish::flags;
+use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
+use crate::signal::EnvelopeFrame;
+use freehand_clock::HostTime;
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use std::collections::VecDeque;
+
+/// Fewer frames than this in a segment: its final revision is its incremental one (the corrector
+/// needs four frames to fit).
+const MIN_FIT_FRAMES: usize = 4;
+
+/// The tracking stage's settings.
+#[derive(Clone, Debug)]
+pub struct HybridConfig {
+    /// The frame centre c (B-scan mm).
+    pub centre: Vector3<f64>,
+    /// The calibration's R_SB (B-scan → sensor), when there is a calibration.
+    pub r_sb: Option<UnitQuaternion<f64>>,
+    pub sweep: SweepConfig,
+    /// A segment longer than this ends (a sweep ends with it).
+    pub max_segment_frames: usize,
+    /// The tracker's references (frames back).
+    pub references: Vec<usize>,
+    pub grid: PatchGrid,
+}
+
+/// One frame's input.
+#[derive(Clone, Copy)]
+pub struct FrameInput<'a> {
+    pub envelope: &'a EnvelopeFrame,
+    /// The frame's acquisition time on the host clock.
+    pub acquired: HostTime,
+    /// The MT9-B's q_GS at that time.
+    pub orientation: Aligned<UnitQuaternion<f64>>,
+    /// Frames were dropped before this one.
+    pub dropped_before: bool,
+}
+
+/// A frame's pose as published.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PoseUpdate {
+    pub frame: u64,
+    pub acquired: HostTime,
+    pub revision: u32,
+    pub sweep: u32,
+    pub flags: u32,
+    pub sensorless: Isometry3<f64>,
+    pub corrected: Isometry3<f64>,
+    pub elevation_sd_mm: f64,
+    pub tilt_sd_rad: f64,
+    pub yaw_sd_rad: f64,
+    pub quality: f64,
+}
+
+/// A frame not yet final: its first update, its measured (or predicted) orientation, its time.
+#[derive(Clone, Copy)]
+struct Record {
+    update: PoseUpdate,
+    measured: Option<UnitQuaternion<f64>>,
+    time_s: f64,
+}
+
+/// A sweep being corrected: its corrector, where it starts, its frames.
+struct Segment {
+    corrector: IncrementalOrientation,
+    origin: Translation3<f64>,
+    records: Vec<Record>,
+}
+
+/// The tracking stage's state. See the module documentation.
+pub struct HybridTracker {
+    config: HybridConfig,
+    curves: Option<DecorrelationCurves>,
+    tracker: Option<SensorlessTracker>,
+    boundaries: SweepBoundaries,
+    /// The sweep being corrected, if one is on.
+    segment: Option<Segment>,
+    /// Between sweeps: the frames of the last speed window (a sweep that starts takes them).
+    pending: VecDeque<Record>,
+    sweeps: u32,
+    first_time: Option<HostTime>,
+    last_sensorless: Isometry3<f64>,
+    last_corrected: Isometry3<f64>,
+}
+
+impl HybridTracker {
+    /// `curves`: the probe's decorrelation curves; without them the images are not tracked
+    /// (every frame flagged [`flags::SENSORLESS_LOST`]; the poses carry the orientation only).
+    pub fn new(config: HybridConfig, curves: Option<DecorrelationCurves>) -> HybridTracker {
+        let tracker = curves.as_ref().map(|c| {
+            SensorlessTracker::new(c.clone(), config.grid.clone(), config.references.clone())
+        });
+        HybridTracker {
+            boundaries: SweepBoundaries::new(config.sweep),
+            segment: None,
+            pending: VecDeque::with_capacity(1024),
+            config,
+            curves,
+            tracker,
+            sweeps: 0,
+            first_time: None,
+            last_sensorless: Isometry3::identity(),
+            last_corrected: Isometry3::identity(),
+        }
+    }
+
+    /// The current sweep's number (0 before the first) and whether it is on.
+    pub fn sweep(&self) -> (u32, bool) {
+        (self.sweeps, self.segment.is_some())
+    }
+
+    /// Forgets everything: the next frame starts a new track (the frames not yet final get
+    /// their final revision first).
+    pub fn reset(&mut self, out: &mut impl FnMut(&PoseUpdate)) {
+        self.end_sweep(None, out);
+        self.flush_pending(f64::INFINITY, out);
+        let sweeps = self.sweeps;
+        *self = HybridTracker::new(self.config.clone(), self.curves.take());
+        self.sweeps = sweeps;
+    }
+
+    /// Starts a sweep at the next frame (ending the current one); only a request ends it.
+    pub fn request_start(&mut self, out: &mut impl FnMut(&PoseUpdate)) {
+        self.request_end(out);
+        self.boundaries.request_start();
+        self.flush_pending(f64::INFINITY, out);
+        self.begin_sweep(Vec::new());
+    }
+
+    /// Ends the current sweep at the last frame.
+    pub fn request_end(&mut self, out: &mut impl FnMut(&PoseUpdate)) {
+        if self.boundaries.request_end().is_some() || self.segment.is_some() {
+            let last = self
+                .segment
+                .as_ref()
+                .map(|s| s.records.len().saturating_sub(1));
+            self.end_sweep(last, out);
+        }
+    }
+
+    /// Tracks one frame: its first pose goes to `out` at once, and the final revisions it causes.
+    pub fn push(&mut self, input: FrameInput<'_>, out: &mut impl FnMut(&PoseUpdate)) {
+        let first = *self.first_time.get_or_insert(input.acquired);
+        let time_s = input.acquired.signed_nanos_since(first) as f64 * 1e-9;
+        let measured = match (input.orientation.value(), self.config.r_sb) {
+            (Some(q_gs), Some(r_sb)) => Some(q_gs * r_sb),
+            _ => None,
+        };
+        let mut flag = match input.orientation {
+            Aligned::Interpolated(_) => flags::ORIENTATION_INTERPOLATED,
+            Aligned::Extrapolated(_) => flags::ORIENTATION_EXTRAPOLATED,
+            Aligned::Missing => flags::ORIENTATION_MISSING,
+        };
+        if measured.is_none() {
+            flag |= flags::ORIENTATION_MISSING;
+        }
+        if input.dropped_before {
+            flag |= flags::FRAMES_DROPPED_BEFORE;
+        }
+        let (sensorless, tracked, quality) = match self.tracker.as_mut() {
+            Some(tracker) => {
+                let tracked = match measured {
+                    Some(m) => tracker.push_oriented(input.envelope, m),
+                    None => tracker.push(input.envelope),
+                };
+                let (kept, all) = tracker.references().iter().fold((0, 0), |(k, a), r| {
+                    let n = r.patches.len();
+                    (k + n - r.outliers.min(n), a + n)
+                });
+                let quality = if all > 0 {
+                    kept as f64 / all as f64
+                } else {
+                    0.0
+                };
+                (
+                    SensorlessTracker::pose(&tracked, self.config.centre),
+                    Some(tracked),
+                    quality,
+                )
+            }
+            None => {
+                flag |= flags::SENSORLESS_LOST;
+                (self.last_sensorless, None, 0.0)
+            }
+        };
+        // The motion the images saw since the last frame, applied to the last corrected pose.
+        let predicted = self.last_corrected * (self.last_sensorless.inverse() * sensorless);
+        self.last_sensorless = sensorless;
+        let event = self
+            .boundaries
+            .push(time_s, tracked.map_or(0.0, |t| t.elevation_mm));
+        if event == Some(SweepEvent::Started) {
+            // The frames of the speed window moved already: the sweep starts with them.
+            let lead_in: Vec<Record> = self
+                .pending
+                .iter()
+                .filter(|r| time_s - r.time_s <= self.config.sweep.window_s)
+                .copied()
+                .collect();
+            self.flush_pending(f64::INFINITY, out);
+            self.begin_sweep(lead_in);
+            flag |= flags::SWEEP_START;
+        }
+        let mut update = PoseUpdate {
+            frame: input.envelope.frame_number,
+            acquired: input.acquired,
+            revision: 0,
+            sweep: 0,
+            flags: flag,
+            sensorless,
+            corrected: Isometry3::from_parts(
+                predicted.translation,
+                measured.unwrap_or(predicted.rotation),
+            ),
+            elevation_sd_mm: tracked.map_or(0.0, |t| t.elevation_var.sqrt()),
+            tilt_sd_rad: tracked.map_or(0.0, |t| t.tilt_var.sqrt()),
+            yaw_sd_rad: tracked.map_or(0.0, |t| t.yaw_var.sqrt()),
+            quality,
+        };
+        if let Some(segment) = self.segment.as_mut() {
+            update.sweep = self.sweeps;
+            update.corrected = segment.origin * segment.corrector.push_frame(sensorless, measured);
+        }
+        self.last_corrected = update.corrected;
+        let record = Record {
+            update,
+            measured,
+            time_s,
+        };
+        out(&update);
+        match self.segment.as_mut() {
+            Some(segment) => {
+                segment.records.push(record);
+                let n = segment.records.len();
+                if let Some(SweepEvent::Ended { last_frame }) = event {
+                    // `last_frame` counts the detector's frames; this frame is its last.
+                    let back = (self.boundaries.frames() - 1).saturating_sub(last_frame) as usize;
+                    self.end_sweep(Some(n.saturating_sub(1 + back)), out);
+                } else if n >= self.config.max_segment_frames {
+                    self.boundaries.request_end();
+                    self.end_sweep(Some(n - 1), out);
+                }
+            }
+            None => {
+                self.pending.push_back(record);
+                self.flush_pending(time_s - self.config.sweep.window_s, out);
+            }
+        }
+    }
+
+    fn begin_sweep(&mut self, lead_in: Vec<Record>) {
+        self.sweeps += 1;
+        let origin = lead_in
+            .first()
+            .map_or(self.last_corrected.translation, |r| {
+                r.update.corrected.translation
+            });
+        let mut segment = Segment {
+            corrector: IncrementalOrientation::new(self.config.centre),
+            origin,
+            records: Vec::with_capacity(self.config.max_segment_frames),
+        };
+        for mut r in lead_in {
+            r.update.sweep = self.sweeps;
+            r.update.corrected = origin
+                * segment
+                    .corrector
+                    .push_frame(r.update.sensorless, r.measured);
+            segment.records.push(r);
+        }
+        self.segment = Some(segment);
+    }
+
+    /// Frames between sweeps older than `before_s` are final as they are.
+    fn flush_pending(&mut self, before_s: f64, out: &mut impl FnMut(&PoseUpdate)) {
+        while self.pending.front().is_some_and(|r| r.time_s < before_s) {
+            let r = self.pending.pop_front().expect("a front");
+            let mut update = r.update;
+            update.revision = 1;
+            out(&update);
+        }
+    }
+
+    /// Ends the sweep: the final correction of its frames (the frame at `sweep_end` flagged as
+    /// its last).
+    fn end_sweep(&mut self, sweep_end: Option<usize>, out: &mut impl FnMut(&PoseUpdate)) {
+        let Some(mut segment) = self.segment.take() else {
+            return;
+        };
+        let poses = if segment.records.len() >= MIN_FIT_FRAMES {
+            match segment.corrector.finish() {
+                Ok(sweep) => sweep.poses,
+                Err(_) => segment.corrector.poses(),
+            }
+        } else {
+            segment.corrector.poses()
+        };
+        for (k, (r, pose)) in segment.records.iter().zip(&poses).enumerate() {
+            let mut update = r.update;
+            update.revision = 1;
+            update.corrected = segment.origin * pose;
+            if Some(k) == sweep_end {
+                update.flags |= flags::SWEEP_END;
+            }
+            self.last_corrected = update.corrected;
+            out(&update);
+        }
+    }
+}
