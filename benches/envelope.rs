@@ -67,16 +67,56 @@ fn bench(c: &mut Criterion) {
     let bytes: Vec<u8> = rf.samples().iter().flat_map(|s| s.to_le_bytes()).collect();
     std::fs::write(&path, bytes).unwrap();
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/envelope_scipy.py");
-    match Command::new("python3").arg(script).arg(&path).output() {
+    let python = match bench_python() {
+        Ok(p) => p,
+        Err(e) => {
+            println!("SciPy baseline not run: {e}");
+            return;
+        }
+    };
+    match Command::new(&python).arg(script).arg(&path).output() {
         Ok(out) if out.status.success() => println!(
             "SciPy baseline: {}",
             String::from_utf8_lossy(&out.stdout).trim()
         ),
         Ok(out) => println!(
-            "SciPy baseline failed (pip install numpy scipy): {}",
+            "SciPy baseline failed: {}",
             String::from_utf8_lossy(&out.stderr).trim()
         ),
-        Err(e) => println!("SciPy baseline not run: python3: {e}"),
+        Err(e) => println!("SciPy baseline not run: {}: {e}", python.display()),
+    }
+}
+
+/// The baselines' own Python: target/bench-venv with bench/requirements.txt, made when missing.
+fn bench_python() -> Result<std::path::PathBuf, String> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let venv = root.join("target/bench-venv");
+    let python = venv.join("bin/python");
+    let ready = || {
+        Command::new(&python)
+            .args(["-c", "import numpy, scipy"])
+            .output()
+            .is_ok_and(|o| o.status.success())
+    };
+    if ready() {
+        return Ok(python);
+    }
+    let run = |cmd: &mut Command| match cmd.status() {
+        Ok(s) if s.success() => Ok(()),
+        Ok(s) => Err(format!("{cmd:?}: {s}")),
+        Err(e) => Err(format!("{cmd:?}: {e}")),
+    };
+    run(Command::new("python3").args(["-m", "venv"]).arg(&venv))?;
+    run(Command::new(&python)
+        .args(["-m", "pip", "install", "-q", "-r"])
+        .arg(root.join("bench/requirements.txt")))?;
+    if ready() {
+        Ok(python)
+    } else {
+        Err(format!(
+            "{}: numpy and scipy did not install",
+            venv.display()
+        ))
     }
 }
 

@@ -329,7 +329,6 @@ impl Config {
             ("tracking.moving_mm_s", t.moving_mm_s),
             ("tracking.window_s", t.window_s),
             ("tracking.still_for_s", t.still_for_s),
-            ("align.max_wait_ms", self.align.max_wait_ms),
             ("align.missing_after_ms", self.align.missing_after_ms),
         ] {
             if !(value.is_finite() && value > 0.0) {
@@ -338,6 +337,13 @@ impl Config {
                     format!("expected a positive number, found {value}"),
                 ));
             }
+        }
+        if !(self.align.max_wait_ms.is_finite() && (0.0..=1000.0).contains(&self.align.max_wait_ms))
+        {
+            return Err(invalid(
+                "align.max_wait_ms",
+                format!("expected 0 to 1000 ms, found {}", self.align.max_wait_ms),
+            ));
         }
         if !(self.align.smoothing_ms.is_finite()
             && (0.0..=500.0).contains(&self.align.smoothing_ms))

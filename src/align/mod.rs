@@ -67,7 +67,8 @@ pub struct AlignConfig {
     /// The sign of `offset` (a `Duration` is not negative).
     pub offset_negative: bool,
     /// How long after a frame's time the sample after it may still be waited for (one sample
-    /// period plus the USB-serial latency), beyond the stream's own lag.
+    /// period plus the USB-serial latency), beyond the stream's own lag. Zero: never wait (the
+    /// orientation at a frame whose next sample has not come is extrapolated at once).
     pub max_wait: Duration,
     /// Extrapolate at most this far past the last sample; beyond, the stream is missing.
     pub missing_after: Duration,
@@ -190,8 +191,10 @@ impl<T: Interpolate> Aligner<T> {
         };
         let window_end = frame + smoothing;
         let complete = self.samples.back().is_some_and(|&(t, _)| t >= window_end);
+        // No wait at all (the lowest latency: the orientation is extrapolated) when max_wait is 0.
+        let waits = !self.config.max_wait.is_zero();
         let deadline = window_end + self.config.max_wait + lag;
-        if !complete && now < deadline && !self.samples.is_empty() {
+        if waits && !complete && now < deadline && !self.samples.is_empty() {
             return Decision::WaitUntil(deadline);
         }
         match (

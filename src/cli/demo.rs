@@ -63,7 +63,7 @@ fn built_in(name: &str, text: &str) -> anyhow::Result<Scenario> {
 }
 
 /// The curves and the calibration file, made from the calibration sessions when missing.
-fn calibrate(work: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
+pub(super) fn calibrate(work: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
     let curves = work.join("curves.json");
     if !curves.exists() {
         let dir = session_of(
@@ -125,11 +125,14 @@ struct Received {
     last: BTreeMap<u64, PoseSample>,
 }
 
+/// Where the demo (and the pipeline bench) keep their simulated sessions unless told.
+pub(super) fn default_work_dir() -> PathBuf {
+    std::env::temp_dir().join("freehand-demo")
+}
+
 pub fn run(config: &Config, args: DemoArgs) -> anyhow::Result<()> {
     let interrupt = Shutdown::on_signals()?;
-    let work = args
-        .work
-        .unwrap_or_else(|| std::env::temp_dir().join("freehand-demo"));
+    let work = args.work.unwrap_or_else(default_work_dir);
     std::fs::create_dir_all(&work).with_context(|| format!("{}", work.display()))?;
     println!(
         "freehand demo: sessions and calibrations in {}",

@@ -1,6 +1,7 @@
 //! The `freehand` command line: one file per command group, each with its arguments and its
 //! `run`. The work is done by the library; these files parse, print and write files.
 
+pub mod bench;
 pub mod calibrate;
 pub mod daemon;
 pub mod demo;
@@ -65,6 +66,9 @@ pub enum Command {
     /// Evaluations against ground truth.
     #[command(subcommand)]
     Evaluate(evaluate::EvaluateCommand),
+    /// Latency harnesses.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
 }
 
 impl Command {
@@ -90,6 +94,7 @@ impl Command {
             Command::Export(args) => export::run(args),
             Command::Evaluate(c) => evaluate::run(c),
             Command::Subscribe(args) => subscribe::run(config, args),
+            Command::Bench(c) => bench::run(c),
             Command::Control(args) => subscribe::control(config, args),
         }
     }

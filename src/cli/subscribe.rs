@@ -3,6 +3,7 @@
 
 use anyhow::Context;
 use clap::{Args, ValueEnum};
+use freehand::clock::HostTime;
 use freehand::config::Config;
 use freehand::publish::{
     self, control, EnvelopeSubscriber, FixedSubscriber, PoseSample, ServiceNames, Status,
@@ -30,6 +31,10 @@ pub struct SubscribeArgs {
     /// Stop after this long (s); also how long to wait for the daemon's services to appear.
     #[arg(long)]
     seconds: Option<f64>,
+    /// Add each sample's receipt time (`received_ns`, host CLOCK_MONOTONIC) for latency
+    /// measurements.
+    #[arg(long)]
+    timing: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -102,7 +107,12 @@ pub fn run(config: &Config, args: SubscribeArgs) -> anyhow::Result<()> {
                             .receive(wait, |s| {
                                 if left > 0 {
                                     left -= 1;
-                                    print(serde_json::to_value(s).expect("plain data"));
+                                    let received = HostTime::now().as_nanos();
+                                    let mut v = serde_json::to_value(s).expect("plain data");
+                                    if args.timing {
+                                        v["received_ns"] = received.into();
+                                    }
+                                    print(v);
                                 }
                             })
                             .with_context(|| format!("reading {name}"))?;

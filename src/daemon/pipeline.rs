@@ -37,10 +37,12 @@ use std::thread::{JoinHandle, Thread};
 use std::time::Duration;
 use tokio::sync::watch;
 
-/// Slots in the frame pool (frames in flight between the RF and the tracking stage).
-const FRAME_SLOTS: usize = 8;
-/// Frames waiting beyond this are skipped by the tracking stage (oldest first).
-const MAX_FRAME_BACKLOG: usize = 3;
+/// Slots in the frame pool (frames in flight between the RF and the tracking stage): a frame
+/// waits for the MT9-B's samples after it (up to ~70 ms with the defaults: 14 frames at
+/// 200 frames/s), and the frames behind it queue meanwhile.
+const FRAME_SLOTS: usize = 32;
+/// Frames waiting beyond this are skipped by the tracking stage (oldest first): it lags.
+const MAX_FRAME_BACKLOG: usize = 24;
 /// MT9-B samples the queue to the tracking stage holds (2.5 s at 100 Hz).
 const SAMPLE_QUEUE: usize = 256;
 /// Pose samples the queue to the publisher holds (a sweep's final revisions come at once).

@@ -3,18 +3,32 @@
 //! ([`IncrementalOrientation::finish`]) the fit is run to convergence over the whole sweep: the
 //! final revision is the batch result ([`super::correct_orientation`]).
 //!
+//! Once the sweep is longer than [`LIVE_WINDOW`] frames, the live fit spans only the last
+//! window (its first frame keeping the pose the last fit gave it), so a push costs the same
+//! however long the sweep; the final revision is still the fit over all of it.
+//!
 //! Each push re-normalises the cubics to the grown sweep (t = f / (F − 1): a coefficient of tᵏ
 //! scales by ((F' − 1) / (F − 1))ᵏ, so the curves keep their shape in frames) and warm-starts a
 //! few Levenberg–Marquardt steps from the previous solution.
 
 use super::correction::{orientation_start, CorrectedSweep, CorrectionError, OrientationProblem};
 use crate::optimize::levenberg_marquardt;
-use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 /// Fewer frames than this: no fit yet (the poses are the sensorless ones in G).
 const MIN_FRAMES: usize = 4;
 /// Levenberg–Marquardt steps per pushed frame (warm start).
 const STEPS_PER_FRAME: usize = 3;
+/// Frames the live fit spans once the sweep is longer (5 s at 30 frames/s): the cost of a push
+/// stays bounded however long the sweep.
+pub const LIVE_WINDOW: usize = 150;
+
+/// The live fit over the last [`LIVE_WINDOW`] frames: where it starts, its parameters, its poses.
+struct Window {
+    start: usize,
+    parameters: Vec<f64>,
+    poses: Vec<Isometry3<f64>>,
+}
 
 /// The incremental corrector of one sweep. See the module documentation.
 pub struct IncrementalOrientation {
@@ -27,6 +41,8 @@ pub struct IncrementalOrientation {
     /// The sweep's first sensorless pose.
     first: Option<Isometry3<f64>>,
     parameters: Vec<f64>,
+    /// Once the sweep is longer than the live window.
+    window: Option<Window>,
 }
 
 impl IncrementalOrientation {
@@ -39,6 +55,7 @@ impl IncrementalOrientation {
             measured: Vec::new(),
             first: None,
             parameters: Vec::new(),
+            window: None,
         }
     }
 
@@ -85,6 +102,9 @@ impl IncrementalOrientation {
                 self.parameters = orientation_start(&first, &sensorless, &m);
             }
         }
+        if n + 1 > LIVE_WINDOW {
+            return self.push_windowed(n + 1);
+        }
         if n + 1 >= MIN_FRAMES {
             if n >= MIN_FRAMES {
                 // The sweep grew from n to n + 1 frames: keep the curves' shape in frames.
@@ -102,6 +122,34 @@ impl IncrementalOrientation {
         *self.poses().last().expect("a frame")
     }
 
+    /// The live fit once the sweep is longer than the window: the window moves on by one frame,
+    /// its new first frame keeps the pose the last fit gave it (translation and, through O,
+    /// rotation), the curves are warm-started.
+    fn push_windowed(&mut self, frames: usize) -> Isometry3<f64> {
+        let start = frames - LIVE_WINDOW;
+        let (anchor, mut parameters) = match self.window.take() {
+            Some(w) => (w.poses[start - w.start], w.parameters),
+            // Leaving the growing fit: its pose of the new first frame.
+            None => (self.poses()[start], self.parameters.clone()),
+        };
+        parameters[12..15].copy_from_slice(anchor.rotation.scaled_axis().as_slice());
+        let problem = OrientationProblem {
+            relative: &self.relative[start..],
+            measured: &self.measured[start..],
+            centre: self.centre,
+        };
+        let (p, _) = levenberg_marquardt(&problem, parameters, STEPS_PER_FRAME);
+        let shift = Translation3::from(anchor.translation.vector);
+        let poses: Vec<Isometry3<f64>> = problem.poses(&p).into_iter().map(|q| shift * q).collect();
+        let last = *poses.last().expect("a window");
+        self.window = Some(Window {
+            start,
+            parameters: p,
+            poses,
+        });
+        last
+    }
+
     fn problem(&self) -> OrientationProblem<'_> {
         OrientationProblem {
             relative: &self.relative,
@@ -110,9 +158,15 @@ impl IncrementalOrientation {
         }
     }
 
-    /// The current revision of every frame's corrected pose.
+    /// The current revision of every frame's corrected pose (before the live window: the last
+    /// full fit's).
     pub fn poses(&self) -> Vec<Isometry3<f64>> {
-        self.problem().poses(&self.parameters)
+        let mut poses = self.problem().poses(&self.parameters);
+        if let Some(w) = &self.window {
+            poses.truncate(w.start);
+            poses.extend_from_slice(&w.poses);
+        }
+        poses
     }
 
     /// Ends the sweep: the fit to convergence over all of it (the batch result).
@@ -124,7 +178,22 @@ impl IncrementalOrientation {
             });
         }
         let problem = self.problem();
-        let (p, cost) = levenberg_marquardt(&problem, self.parameters.clone(), 100);
+        // After a live window the full fit's parameters are stale: start as the batch does.
+        let start = match (&self.window, self.first) {
+            (Some(_), Some(first)) => match self.measured.iter().position(Option::is_some) {
+                Some(k) => {
+                    let sk = first
+                        * self.relative[1..=k]
+                            .iter()
+                            .fold(Isometry3::identity(), |a, r| a * r);
+                    orientation_start(&first, &sk, &self.measured[k].expect("measured"))
+                }
+                None => self.parameters.clone(),
+            },
+            _ => self.parameters.clone(),
+        };
+        let (p, cost) = levenberg_marquardt(&problem, start, 100);
+        self.window = None;
         self.parameters = p;
         Ok(CorrectedSweep {
             poses: self.poses(),
@@ -146,11 +215,21 @@ mod tests {
 
     #[test]
     fn each_frame_is_corrected_at_once_and_the_final_revision_is_the_batch_result() {
+        corrected_at_once_and_finally_as_the_batch(90);
+    }
+
+    /// Longer than the live window: the live fit slides, the final revision is still the batch.
+    #[test]
+    fn a_long_sweep_is_corrected_live_over_a_sliding_window() {
+        corrected_at_once_and_finally_as_the_batch(3 * LIVE_WINDOW);
+    }
+
+    fn corrected_at_once_and_finally_as_the_batch(frames: usize) {
         let centre = Vector3::new(19.0, 22.0, 0.0);
         let o = rotation(-90f64.to_radians(), 0.0, 0.3);
         let (mut truth, mut sensorless) = (Vec::new(), vec![Isometry3::identity()]);
-        for f in 0..90 {
-            let t = f as f64 / 89.0;
+        for f in 0..frames {
+            let t = f as f64 / (frames - 1) as f64;
             let r = rotation((3.0 * t).to_radians(), (-1.5 * t).to_radians(), 0.0);
             truth.push(
                 Isometry3::translation(0.0, 0.0, 10.0 * t)
@@ -199,9 +278,9 @@ mod tests {
         // sensor's noise (0.17° per axis here); once the sweep has grown, within 1.5× the
         // batch's error (or 0.1°).
         let (first, batch_error) = (error(&published), error(&batch.poses));
-        let later = published[45..]
+        let later = published[frames / 2..]
             .iter()
-            .zip(&truth[45..])
+            .zip(&truth[frames / 2..])
             .map(|(q, t)| q.rotation.angle_to(&(o * t.rotation)).to_degrees())
             .fold(0.0, f64::max);
         assert!(sensorless_error > 3.0, "{sensorless_error}");

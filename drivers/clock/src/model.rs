@@ -45,6 +45,11 @@ impl ClockFit {
 #[derive(Clone, Debug)]
 pub struct ClockModel {
     nominal_ns_per_tick: f64,
+    /// The rate used while the window is too short to fit one: the nominal rate, or the last
+    /// rate fitted before a reset (a device's clock keeps its rate across a reconnect).
+    prior_ns_per_tick: f64,
+    /// True when the current fit's slope was fitted (not the prior).
+    rate_fitted: bool,
     max_rate_error: f64,
     min_points: usize,
     capacity: usize,
@@ -60,10 +65,15 @@ impl ClockModel {
         let capacity = window.max(2);
         ClockModel {
             nominal_ns_per_tick,
-            // A fitted rate further than 2% from nominal is not drift but a bad window (too short,
-            // or a stall): fall back to the nominal rate.
+            prior_ns_per_tick: nominal_ns_per_tick,
+            rate_fitted: false,
+            // A fitted rate further than 2% from nominal is not drift but a bad window (a
+            // stall): fall back to the prior rate.
             max_rate_error: 0.02,
-            min_points: 8.min(capacity),
+            // Over a short window the arrival jitter swamps the drift (seen: ±2600 ppm for
+            // seconds after a reconnect): only the offset is fitted until the window is half
+            // full.
+            min_points: (capacity / 2).max(8).min(capacity),
             capacity,
             window: VecDeque::with_capacity(capacity),
             hull: Vec::with_capacity(capacity),
@@ -71,10 +81,29 @@ impl ClockModel {
         }
     }
 
-    /// Forgets every pair: the device clock restarted (reconnect, counter reset).
+    /// Forgets every pair: the device clock restarted (reconnect, counter reset). A rate
+    /// fitted before is kept as the prior.
     pub fn reset(&mut self) {
+        if let (Some(fit), true) = (self.fit, self.rate_fitted) {
+            self.prior_ns_per_tick = fit.ns_per_tick;
+        }
         self.window.clear();
         self.fit = None;
+        self.rate_fitted = false;
+    }
+
+    /// True once the window is long enough for the rate to be fitted; before, the fit uses the
+    /// prior rate and the rate is unknown.
+    pub fn rate_known(&self) -> bool {
+        self.rate_fitted
+    }
+
+    /// The estimated host time of `ticks` from the current fit, never after `arrival`.
+    pub fn estimate(&self, ticks: u64, arrival: HostTime) -> HostTime {
+        match self.fit {
+            Some(fit) => fit.host_time(ticks).min(arrival),
+            None => arrival,
+        }
     }
 
     /// The current fit, once at least one pair was pushed.
@@ -99,18 +128,17 @@ impl ClockModel {
         }
         self.window.push_back((ticks, arrival.as_nanos()));
         self.refit();
-        match self.fit {
-            Some(fit) => fit.host_time(ticks).min(arrival),
-            None => arrival,
-        }
+        self.estimate(ticks, arrival)
     }
 
     fn refit(&mut self) {
         let (x0, y0) = self.window[0];
-        let rel = |&(x, y): &(u64, u64)| ((x - x0) as f64, y as f64 - y0 as f64);
+        // Integers first, then f64: host nanoseconds since boot exceed f64's exact range.
+        let rel = |&(x, y): &(u64, u64)| ((x - x0) as f64, y.wrapping_sub(y0) as i64 as f64);
 
         let nominal = self.nominal_ns_per_tick;
-        let mut slope = nominal;
+        let mut slope = self.prior_ns_per_tick;
+        self.rate_fitted = false;
         let mut intercept = None;
         if self.window.len() >= self.min_points {
             // Lower convex hull, monotone chain (ticks are non-decreasing).
@@ -149,10 +177,11 @@ impl ClockModel {
                 if (s / nominal - 1.0).abs() <= self.max_rate_error {
                     slope = s;
                     intercept = Some(edge[0].1 - s * edge[0].0);
+                    self.rate_fitted = true;
                 }
             }
         }
-        // Nominal rate (short window, implausible fit): the lowest line of that slope.
+        // The prior rate (short window, implausible fit): the lowest line of that slope.
         let intercept = intercept.unwrap_or_else(|| {
             self.window
                 .iter()
@@ -233,6 +262,25 @@ mod tests {
         model.push(3, HostTime::from_nanos(9_000_000_000));
         assert_ne!(model.fit().unwrap(), before);
         assert_eq!(model.window.len(), 1);
+    }
+
+    #[test]
+    fn a_short_window_fits_only_the_offset_and_a_reset_keeps_the_rate() {
+        let stream = bursty_stream(3000, 11);
+        let mut model = ClockModel::new(10_000_000.0, 1000);
+        for &(k, _, arrival) in &stream[..400] {
+            model.push(k, HostTime::from_nanos(arrival));
+            assert!(!model.rate_known(), "rate known after {} samples", k + 1);
+        }
+        for &(k, _, arrival) in &stream[400..] {
+            model.push(k, HostTime::from_nanos(arrival));
+        }
+        assert!(model.rate_known());
+        let fitted = model.fit().unwrap().ns_per_tick;
+        model.reset();
+        model.push(0, HostTime::from_nanos(100_000_000_000));
+        assert!(!model.rate_known());
+        assert_eq!(model.fit().unwrap().ns_per_tick, fitted);
     }
 
     #[test]

@@ -71,6 +71,9 @@ pub struct SampleTimer<T> {
     rejected_in_row: u32,
     dropped: u64,
     rejected: u64,
+    /// The last counter whose pair went into the clock model (the sample after a released one
+    /// goes in early: see `release`).
+    pushed: Option<u64>,
 }
 
 impl<T: Copy + Continuity> SampleTimer<T> {
@@ -85,6 +88,7 @@ impl<T: Copy + Continuity> SampleTimer<T> {
             rejected_in_row: 0,
             dropped: 0,
             rejected: 0,
+            pushed: None,
         }
     }
 
@@ -98,6 +102,7 @@ impl<T: Copy + Continuity> SampleTimer<T> {
             self.dropped += 1;
         }
         self.clock.reset();
+        self.pushed = None;
         self.released = None;
         self.rejected_in_row = 0;
     }
@@ -112,8 +117,11 @@ impl<T: Copy + Continuity> SampleTimer<T> {
         self.rejected
     }
 
-    /// Device clock rate error in ppm, once fitted.
+    /// Device clock rate error in ppm, once the window is long enough to fit it.
     pub fn rate_error_ppm(&self) -> Option<f64> {
+        if !self.clock.rate_known() {
+            return None;
+        }
         self.clock.fit().map(|f| f.rate_error_ppm(self.period_ns))
     }
 
@@ -215,11 +223,18 @@ impl<T: Copy + Continuity> SampleTimer<T> {
         self.rejected_in_row = 0;
         self.held = None;
         self.clock.reset();
+        self.pushed = None;
         // Keep the unwrapped counter going from the elapsed time, so it never steps back.
         if let Some(r) = self.released.as_mut() {
             r.raw = None;
         }
         true
+    }
+
+    /// When the sample's message left the device: its arrival less its time on the wire.
+    fn sent(&self, h: &Held<T>) -> HostTime {
+        h.arrival
+            .offset_nanos(-((h.frame_len as f64 * self.wire_ns_per_byte) as i64))
     }
 
     fn release(&mut self, h: Held<T>) -> (SampleTime, T) {
@@ -237,10 +252,24 @@ impl<T: Copy + Continuity> SampleTimer<T> {
             arrival: h.arrival,
             item: h.item,
         });
-        let sent = h
-            .arrival
-            .offset_nanos(-((h.frame_len as f64 * self.wire_ns_per_byte) as i64));
-        let acquired = self.clock.push(counter, sent);
+        let sent = self.sent(&h);
+        if self.pushed.is_none_or(|p| counter > p) {
+            self.clock.push(counter, sent);
+            self.pushed = Some(counter);
+        }
+        // The sample that confirmed this one is held now: its pair goes into the model first, so
+        // that a burst (the first two samples after a connect arrive together) does not give two
+        // samples the same time — the lower envelope needs the later point to place the earlier.
+        if let Some(next) = self.held {
+            if let Some(step) = self.step(h.raw, h.arrival, next.raw, next.arrival) {
+                let next_counter = counter + step;
+                if self.pushed.is_none_or(|p| next_counter > p) {
+                    self.clock.push(next_counter, self.sent(&next));
+                    self.pushed = Some(next_counter);
+                }
+            }
+        }
+        let acquired = self.clock.estimate(counter, sent);
         (
             SampleTime {
                 counter,
@@ -378,5 +407,35 @@ mod tests {
         // 23 bytes at 115200 baud: 1.9965 ms on the wire.
         let on_wire = time.arrival.signed_nanos_since(time.acquired);
         assert!((on_wire - 1_996_528).abs() < 10, "{on_wire}");
+    }
+
+    /// After a connect the first two samples arrive in one USB burst (a 16 ms latency timer, a
+    /// 10 ms period): each still gets its own time, a period apart — the sample after each is in
+    /// the clock model before it is placed. (Before: the first two got the same time.) Measured
+    /// against the emulator with `sensor stream` and `--unplug-every 3`: 10.0 ms between counters
+    /// 0 and 1 after every connect.
+    #[test]
+    fn samples_of_one_burst_after_a_connect_are_a_period_apart() {
+        let mut t = timer();
+        let mut times = Vec::new();
+        // Sample k leaves at 10k ms, is on the wire 2 ms, and is delivered at the next 16 ms flush.
+        let arrivals = [16.0, 16.0, 32.0, 32.0, 48.0, 64.0, 64.0, 80.0];
+        for (raw, ms) in arrivals.into_iter().enumerate() {
+            let raw = raw as u16;
+            if let Some((time, _)) = t.on_sample(Some(raw), at(ms), 23, raw) {
+                times.push(time.acquired);
+            }
+        }
+        let steps: Vec<f64> = times
+            .windows(2)
+            .map(|w| w[1].signed_nanos_since(w[0]) as f64 * 1e-6)
+            .collect();
+        assert_eq!(steps.len(), 6);
+        // The lower envelope settles as the minimum delay shows (here a step of 6 ms once), but
+        // no two samples share a time.
+        for s in &steps {
+            assert!((5.0..=15.0).contains(s), "steps {steps:?} ms");
+        }
+        assert!((steps[0] - 10.0).abs() < 1e-6, "steps {steps:?} ms");
     }
 }
