@@ -18,8 +18,10 @@
 //! S / (S + N) from the envelope's noise estimate); see their `with_…` constructors.
 //!
 //! Estimates from the references are combined by their variances. The sign of elevational motion
-//! comes from the pattern of distances: with a = |f − (f−1)|, a' = |(f−1) − (f−2)| and
-//! a₂ = |f − (f−2)|, continuing motion gives a₂ ≈ a + a', a reversal a₂ ≈ |a − a'|.
+//! comes from the pattern of distances: the step a = |f − (f−1)| taken forward or backward places
+//! f, and the distances a_k = |f − (f−k)| to the older references say which place fits (χ² with
+//! their uncertainties); a reversal is believed only when it fits clearly better and the step is
+//! above its noise (continuing motion gives a₂ ≈ a + a', a reversal a₂ ≈ |a − a'|).
 //! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
 //!
 //! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`]
@@ -148,7 +150,6 @@ pub struct SensorlessTracker {
     samples: usize,
     pitch_mm: f64,
     spacing_mm: f64,
-    last_step: Option<f64>,
     direction: f64,
     /// The last frame's fits, one per reference (buffers reused); the first `used` are valid.
     fits: Vec<ReferenceFit>,
@@ -165,6 +166,10 @@ pub struct SensorlessTracker {
     /// Compensate the correlation lost to electronic noise (see `with_noise_compensation`).
     noise_compensation: bool,
 }
+
+/// How much better (in χ², units of the distances' variances) the other direction must explain
+/// the distances to the older references before the tracker believes a reversal.
+const REVERSAL_EVIDENCE: f64 = 4.0;
 
 /// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
 /// correlation, inflated by the alignment search's maximum, cannot be scaled back — and is left
@@ -243,7 +248,6 @@ impl SensorlessTracker {
             samples: 0,
             pitch_mm: 0.3,
             spacing_mm: 0.1,
-            last_step: None,
             direction: 1.0,
             fits,
             used: 0,
@@ -371,19 +375,30 @@ impl SensorlessTracker {
             return t;
         }
         let fits = &self.fits[..self.used];
-        // Direction from the pattern of distances (see the module documentation).
-        let a1 = fits.iter().find(|f| f.back == 1).map(|f| f.offset_mm);
-        let a2 = fits.iter().find(|f| f.back == 2).map(|f| f.offset_mm);
-        if let (Some(a), Some(a_prev), Some(a2)) = (a1, self.last_step, a2) {
-            let same = (a2 - (a + a_prev)).abs();
-            let reverse = (a2 - (a - a_prev).abs()).abs();
-            if reverse < same && a2 < 0.8 * (a + a_prev) {
+        let prev = self.state_of(index - 1);
+        // Direction from the pattern of distances (see the module documentation): each sign of
+        // the step to f − 1 places f; the distances to the older references, with their
+        // uncertainties, say which place fits (χ²). A reversal needs clear evidence (hysteresis):
+        // near a slowdown the two places are close and the curve flattest, and one false
+        // reversal would integrate the rest of the sweep backwards.
+        if let Some(f1) = fits.iter().find(|f| f.back == 1) {
+            let chi2 = |s: f64| {
+                let z = prev.elevation_mm + s * f1.offset_mm;
+                fits.iter()
+                    .filter(|f| f.back == 2)
+                    .map(|f| {
+                        let base = self.state_of(index - f.back);
+                        let sigma2 = f.offset_sigma_mm.powi(2) + f1.offset_sigma_mm.powi(2);
+                        ((z - base.elevation_mm).abs() - f.offset_mm).powi(2) / sigma2.max(1e-12)
+                    })
+                    .sum::<f64>()
+            };
+            let moving = f1.offset_mm > 2.0 * f1.offset_sigma_mm;
+            if moving && chi2(-self.direction) + REVERSAL_EVIDENCE < chi2(self.direction) {
                 self.direction = -self.direction;
             }
         }
-        self.last_step = a1;
         let s = self.direction;
-        let prev = self.state_of(index - 1);
         // Each reference proposes base + step, with the base's accumulated variance plus the
         // step's; inverse-variance fusion then favours long baselines for slowly changing
         // quantities (tilt and yaw), where short ones add up their errors frame after frame.
