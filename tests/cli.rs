@@ -442,20 +442,42 @@ fn sim_beam_prints_the_probes_beam_from_its_physical_parameters() {
     assert!(tall_20 < get(20.0, "elevational_fwhm_mm"), "{tall_20}");
 }
 
+/// A daemon configuration with no sensor and `ring`, its services under a prefix of its own.
+fn daemon_config(dir: &Path, ring: &Path, tag: &str) -> std::path::PathBuf {
+    let config = dir.join("cart.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[sensor]\nport = \"{}\"\n[digitiser]\nring = \"{}\"\n[publish]\nprefix = \"freehand-test-{tag}-{}\"\n",
+            dir.join("no-port").display(),
+            ring.display(),
+            std::process::id()
+        ),
+    )
+    .unwrap();
+    config
+}
+
+/// Waits for `child` to exit, failing the test after 10 s with `what`.
+fn exit_within_10_s(child: &mut std::process::Child, what: &str) -> std::process::ExitStatus {
+    let start = std::time::Instant::now();
+    loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            return s;
+        }
+        assert!(
+            start.elapsed() < std::time::Duration::from_secs(10),
+            "{what}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
 #[test]
 fn the_daemon_stops_cleanly_on_sigterm() {
     // No sensor and no ring: the daemon retries both and must still stop on the signal.
     let dir = tempfile::tempdir().unwrap();
-    let config = dir.path().join("cart.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "[sensor]\nport = \"{}\"\n[digitiser]\nring = \"{}\"\n",
-            dir.path().join("no-port").display(),
-            dir.path().join("no-ring").display()
-        ),
-    )
-    .unwrap();
+    let config = daemon_config(dir.path(), &dir.path().join("no-ring"), "sigterm");
     let mut child = freehand()
         .arg("run")
         .arg("--config")
@@ -469,16 +491,40 @@ fn the_daemon_stops_cleanly_on_sigterm() {
         .status()
         .unwrap();
     assert!(killed.success());
-    let start = std::time::Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            start.elapsed() < std::time::Duration::from_secs(10),
-            "still running 10 s after SIGTERM"
-        );
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    };
+    let status = exit_within_10_s(&mut child, "still running 10 s after SIGTERM");
     assert!(status.success(), "{status:?}");
+}
+
+#[test]
+fn a_stage_that_fails_ends_the_daemon_with_its_error() {
+    // A ring whose sampling rate (10 MHz) leaves no room for the envelope's 5–10 MHz band: the RF
+    // stage cannot run. The daemon must not keep running with frozen counters (systemd restarts
+    // a daemon that exits with an error).
+    let dir = tempfile::tempdir().unwrap();
+    let ring = dir.path().join("ring");
+    let _writer = freehand::digitiser::RingWriter::create(
+        &ring,
+        freehand::digitiser::Geometry::new(8, 200, 14, 10e6, 0.3),
+        4,
+    )
+    .unwrap();
+    let config = daemon_config(dir.path(), &ring, "failing");
+    let mut child = freehand()
+        .arg("run")
+        .arg("--config")
+        .arg(&config)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let status = exit_within_10_s(
+        &mut child,
+        "the daemon kept running 10 s with a failed RF stage",
+    );
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+    assert!(!status.success(), "exit {status:?}");
+    assert!(
+        stderr.contains(&ring.display().to_string()) && stderr.contains("envelope"),
+        "{stderr}"
+    );
 }

@@ -19,7 +19,7 @@ use freehand::publish::{self, control, flags, FixedSubscriber, PoseSample, Servi
 use freehand::sensorless::PatchGrid;
 use freehand::session_dir::SessionDir;
 use freehand::shutdown::Shutdown;
-use freehand::sim::{session, Scenario};
+use freehand::sim::Scenario;
 use nalgebra::Isometry3;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -48,7 +48,7 @@ fn session_of(work: &Path, name: &str, scenario: &Scenario) -> anyhow::Result<Se
     if !dir.exists() {
         let t = Instant::now();
         let _ = std::fs::remove_dir_all(dir.root());
-        session::run(scenario, dir.root())?;
+        super::render_session(scenario, dir.root())?;
         println!(
             "  rendered {name} ({:.1} s) into {}",
             t.elapsed().as_secs_f64(),

@@ -246,7 +246,7 @@ fn sessions(inputs: &[PathBuf], repeats: usize, work: &Path) -> anyhow::Result<V
                 s.seed = scenario.seed + k as u64;
                 let dir = SessionDir::new(work.join(format!("{}-{k:02}", s.name)));
                 if !dir.exists() {
-                    freehand::sim::session::run(&s, dir.root())?;
+                    super::render_session(&s, dir.root())?;
                 }
                 dirs.push(dir);
             }

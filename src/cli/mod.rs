@@ -76,7 +76,11 @@ impl Command {
     /// otherwise.
     pub fn log_level<'a>(&self, config: &'a Config, configured: bool) -> &'a str {
         match self {
-            Command::Demo(_) if !configured => "warn",
+            // iceoryx2's note that it runs on its default config, and the emulated MT9-B's link
+            // closing at the demo's end, are expected.
+            Command::Demo(_) if !configured => {
+                "warn,iceoryx2_bb_loggers=error,freehand_xbus::port=error"
+            }
             _ => config.log.level.as_str(),
         }
     }
@@ -98,6 +102,27 @@ impl Command {
             Command::Control(args) => subscribe::control(config, args),
         }
     }
+}
+
+/// Renders a scenario into `dir` with a progress bar on a terminal (nothing when stderr is not
+/// one).
+pub fn render_session(
+    scenario: &freehand::sim::Scenario,
+    dir: &std::path::Path,
+) -> anyhow::Result<freehand::session_dir::SessionSummary> {
+    let bar = indicatif::ProgressBar::new(scenario.frames() as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "  {msg} [{bar:30}] {pos}/{len} frames, {eta} left",
+        )
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(format!("rendering {}", scenario.name));
+    let summary = freehand::sim::session::run_with_progress(scenario, dir, &mut |done, _| {
+        bar.set_position(done as u64)
+    })?;
+    bar.finish_and_clear();
+    Ok(summary)
 }
 
 /// Seconds from the command line as a duration (negative: zero).

@@ -77,7 +77,7 @@ pub fn run(command: SimCommand) -> anyhow::Result<()> {
         SimCommand::Run { scenario, out } => {
             let s = freehand::sim::Scenario::load(&scenario)?;
             let t = Instant::now();
-            let summary = freehand::sim::session::run(&s, &out)?;
+            let summary = super::render_session(&s, &out)?;
             eprintln!(
                 "{}: {} frames, {} MT9-B samples, {} tracker samples in {} ({:.1} s)",
                 s.name,

@@ -46,9 +46,18 @@ pub enum SessionError {
 /// Writes the session of `scenario` into `dir` (created; existing capture files are never
 /// overwritten).
 pub fn run(scenario: &Scenario, dir: &Path) -> Result<SessionSummary, SessionError> {
+    run_with_progress(scenario, dir, &mut |_, _| {})
+}
+
+/// As [`run`], calling `progress(frames rendered, frames)` after each frame (for a progress bar).
+pub fn run_with_progress(
+    scenario: &Scenario,
+    dir: &Path,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<SessionSummary, SessionError> {
     let dir = &SessionDir::new(dir);
     dir.create()?;
-    let frames = write_rf(scenario, dir)?;
+    let frames = write_rf(scenario, dir, progress)?;
     let sensor_samples = if scenario.sensor.enabled {
         write_sensor(scenario, dir)?
     } else {
@@ -88,7 +97,11 @@ pub fn run(scenario: &Scenario, dir: &Path) -> Result<SessionSummary, SessionErr
 }
 
 /// The frames: rendered one by one (bounded memory) into `rf.cap`, truth in `truth/frames.csv`.
-fn write_rf(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
+fn write_rf(
+    s: &Scenario,
+    dir: &SessionDir,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<usize, SessionError> {
     let mut renderer = Renderer::new(s.probe.clone(), s.phantom.clone(), s.seed);
     renderer.add_noise = s.electronic_noise;
     let g = renderer.geometry();
@@ -115,6 +128,7 @@ fn write_rf(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
             acquired_ns: acquired,
             pose,
         })?;
+        progress(f + 1, n);
     }
     recorder.finish()?;
     truth.finish()?;
