@@ -1,7 +1,8 @@
 //! `freehand bench pipeline`: the latency harness. The real daemon (`freehand run`, a child
 //! process) reads full-geometry RF frames that an emulated digitiser commits at 30 frames/s and
 //! an emulated MT9-B; a subscriber in another process (`freehand subscribe pose --timing`) receives
-//! the poses. Reported: frame acquisition → pose received (p50 / p99 / max), in the same run
+//! the poses. Reported: frame acquisition → pose received (p50 / p99 / max), the daemon's
+//! publication → receipt (the publishing stage alone), in the same run
 //! iceoryx2's bare publish → receive latency to a subscriber of the same kind (the baseline), the
 //! daemon's CPU and RSS each second, and an overload phase (200 frames/s) with the drops of every
 //! stage, followed by a recovery phase at 30 frames/s.
@@ -107,6 +108,20 @@ fn latencies(samples: &[Value], since: HostTime) -> Vec<f64> {
             let r = s["received_ns"].as_u64()?;
             let a = s["acquired_ns"].as_u64()?;
             Some((r as i64 - a as i64) as f64 * 1e-6)
+        })
+        .collect()
+}
+
+/// Latencies (ms) from the daemon's publication to receipt: received − published.
+fn publish_latencies(samples: &[Value], since: HostTime) -> Vec<f64> {
+    samples
+        .iter()
+        .filter(|s| s["revision"].as_u64() == Some(0))
+        .filter(|s| s["acquired_ns"].as_u64() >= Some(since.as_nanos()))
+        .filter_map(|s| {
+            let r = s["received_ns"].as_u64()?;
+            let p = s["published_ns"].as_u64()?;
+            Some((r as i64 - p as i64) as f64 * 1e-6)
         })
         .collect()
 }
@@ -273,6 +288,7 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
             .last()
             .cloned()
             .ok_or_else(|| anyhow!("no status from the daemon"))?;
+        let received = poses.take();
         let previous = before.replace(after.clone());
         let delta = |key: &str| {
             after[key].as_u64().unwrap_or(0)
@@ -283,7 +299,8 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
             "fps": fps,
             "seconds": seconds,
             "committed": committed,
-            "latency": quantiles(latencies(&poses.take(), began)),
+            "latency": quantiles(latencies(&received, began)),
+            "publish_to_receive": quantiles(publish_latencies(&received, began)),
             "baseline": quantiles(latencies(&baseline_poses.take(), began)),
             "tracked": delta("tracked"),
             "rf_lost": delta("rf_lost"),

@@ -420,15 +420,18 @@ fn track_stage(
         publisher.unpark();
     };
     let mut skipped = false;
+    let mut early_start = false;
     while !shutdown.is_triggered() {
         while let Ok(request) = q.requests.pop() {
             tracing::info!(?request, "control request");
-            if let Some(h) = hybrid.as_mut() {
-                match request {
+            match hybrid.as_mut() {
+                Some(h) => match request {
                     Request::StartSweep => h.request_start(&mut emit),
                     Request::EndSweep => h.request_end(&mut emit),
                     Request::Reset => h.reset(&mut emit),
-                }
+                },
+                // Before the first frame: a start waits for it; an end or a reset undoes it.
+                None => early_start = request == Request::StartSweep,
             }
             if request == Request::Reset {
                 aligner.clear();
@@ -494,6 +497,9 @@ fn track_stage(
                 config.curves.clone(),
             )
         });
+        if std::mem::take(&mut early_start) {
+            h.request_start(&mut emit);
+        }
         let mut lost = false;
         let began = std::time::Instant::now();
         h.push(
