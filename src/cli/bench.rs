@@ -97,31 +97,17 @@ impl Drop for Lines {
     }
 }
 
-/// Latencies (ms) of first publications of frames acquired from `since` on: received −
-/// acquired.
-fn latencies(samples: &[Value], since: HostTime) -> Vec<f64> {
+/// Latencies (ms) of first publications of frames acquired from `since` on: received − the
+/// sample's `from` time (`acquired_ns`: the whole path; `published_ns`: the publishing alone).
+fn latencies(samples: &[Value], since: HostTime, from: &str) -> Vec<f64> {
     samples
         .iter()
         .filter(|s| s["revision"].as_u64() == Some(0))
         .filter(|s| s["acquired_ns"].as_u64() >= Some(since.as_nanos()))
         .filter_map(|s| {
             let r = s["received_ns"].as_u64()?;
-            let a = s["acquired_ns"].as_u64()?;
-            Some((r as i64 - a as i64) as f64 * 1e-6)
-        })
-        .collect()
-}
-
-/// Latencies (ms) from the daemon's publication to receipt: received − published.
-fn publish_latencies(samples: &[Value], since: HostTime) -> Vec<f64> {
-    samples
-        .iter()
-        .filter(|s| s["revision"].as_u64() == Some(0))
-        .filter(|s| s["acquired_ns"].as_u64() >= Some(since.as_nanos()))
-        .filter_map(|s| {
-            let r = s["received_ns"].as_u64()?;
-            let p = s["published_ns"].as_u64()?;
-            Some((r as i64 - p as i64) as f64 * 1e-6)
+            let t = s[from].as_u64()?;
+            Some((r as i64 - t as i64) as f64 * 1e-6)
         })
         .collect()
 }
@@ -299,9 +285,9 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
             "fps": fps,
             "seconds": seconds,
             "committed": committed,
-            "latency": quantiles(latencies(&received, began)),
-            "publish_to_receive": quantiles(publish_latencies(&received, began)),
-            "baseline": quantiles(latencies(&baseline_poses.take(), began)),
+            "latency": quantiles(latencies(&received, began, "acquired_ns")),
+            "publish_to_receive": quantiles(latencies(&received, began, "published_ns")),
+            "baseline": quantiles(latencies(&baseline_poses.take(), began, "acquired_ns")),
             "tracked": delta("tracked"),
             "rf_lost": delta("rf_lost"),
             "rf_dropped": delta("rf_dropped"),
