@@ -10,7 +10,7 @@ use freehand::publish::{
 };
 use freehand::shutdown::Shutdown;
 use serde_json::json;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Stream {
@@ -69,7 +69,6 @@ pub fn run(config: &Config, args: SubscribeArgs) -> anyhow::Result<()> {
     let names = names(config, &args.prefix);
     let shutdown = Shutdown::on_signals()?.with_limit(args.seconds.map(super::secs))?;
     let node = publish::node(&format!("freehand-subscribe-{}", std::process::id()))?;
-    let started = Instant::now();
     // The daemon creates the services: wait for them while the time allows.
     let open = |what: &str| -> anyhow::Result<()> {
         if shutdown.is_triggered() {
@@ -150,6 +149,5 @@ pub fn run(config: &Config, args: SubscribeArgs) -> anyhow::Result<()> {
             }
         }
     }
-    tracing::debug!(seconds = started.elapsed().as_secs_f64(), "subscriber done");
     Ok(())
 }

@@ -148,7 +148,6 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
         let mut sensor = SensorDriver::start(config, None, shutdown);
         let (pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), shutdown)?;
         let mut report = tokio::time::interval(Duration::from_secs(10));
-        let mut health = tokio::time::interval(Duration::from_millis(100));
         let mut stopping = shutdown.receiver();
         loop {
             tokio::select! {
@@ -166,14 +165,9 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
                     Some(other) => tracing::info!(event = ?other, "sensor"),
                     None => break,
                 },
+                // A signal, or a stage that ended (it triggers the shutdown; its error comes
+                // from `finish`); the driver then ends and closes its events.
                 _ = stopping.changed() => {}
-                // A stage that ends has triggered the shutdown itself; its error comes from
-                // `finish`. This only makes sure the loop notices.
-                _ = health.tick() => {
-                    if let Some(stage) = pipeline.stage_ended() {
-                        tracing::debug!(stage, "stage ended");
-                    }
-                },
                 _ = report.tick() => {
                     let s = *sensor.stats.borrow();
                     let c = &pipeline.counters;

@@ -244,14 +244,6 @@ impl Pipeline {
         ))
     }
 
-    /// A stage that ended while the daemon runs: it failed (its error comes from `finish`).
-    pub fn stage_ended(&self) -> Option<&'static str> {
-        self.threads
-            .iter()
-            .find(|(_, h)| h.is_finished())
-            .map(|(name, _)| *name)
-    }
-
     /// Joins every stage (the shutdown must be triggered); the first error, if any.
     pub fn finish(self) -> Result<(), StageError> {
         let mut result = Ok(());
@@ -501,7 +493,6 @@ fn track_stage(
             h.request_start(&mut emit);
         }
         let mut lost = false;
-        let began = std::time::Instant::now();
         h.push(
             FrameInput {
                 envelope: &slot.envelope,
@@ -517,7 +508,6 @@ fn track_stage(
         if lost {
             add(&counters.sensorless_lost);
         }
-        tracing::debug!(ms = began.elapsed().as_secs_f64() * 1e3, "frame tracked");
         let (sweep, on) = h.sweep();
         counters.sweep.store(sweep, Ordering::Relaxed);
         counters.in_sweep.store(on as u32, Ordering::Relaxed);

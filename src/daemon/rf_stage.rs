@@ -98,15 +98,6 @@ pub fn run_rf_stage(
                 stats.latency_max_us = stats.latency_max_us.max(stats.latency_us);
                 stats.envelope_ms = envelope_time.as_secs_f64() * 1e3 / stats.frames as f64;
                 let acquired = clock.push(rf.digitiser_ticks, rf.committed);
-                tracing::debug!(
-                    frame = rf.frame_number,
-                    ticks = rf.digitiser_ticks,
-                    acquired_behind_commit_ms =
-                        rf.committed.signed_nanos_since(acquired) as f64 * 1e-6,
-                    read_behind_commit_ms =
-                        HostTime::now().signed_nanos_since(rf.committed) as f64 * 1e-6,
-                    "frame read"
-                );
                 on_frame(&mut envelope, acquired, &stats);
             }
             ReadEvent::TimedOut => {}
