@@ -7,7 +7,7 @@
 //! Run: `taskset -c 1 cargo bench --bench drift`. Results: BENCHMARKS.md.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use freehand::drift::ransac::{filter, slopes, DistanceEstimate};
+use freehand::drift::ransac::{filter, slopes, DistanceEstimate, MeasuredSlopes};
 use freehand::drift::{correct_orientation, correct_six_dof, IncrementalOrientation};
 use freehand::orientation::rotation;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -62,7 +62,13 @@ fn bench(c: &mut Criterion) {
         .collect();
     let mut flags = Vec::with_capacity(estimates.len());
     c.bench_function("ransac-filter-104-estimates", |bench| {
-        bench.iter(|| black_box(filter(black_box(&estimates), b, cc, &mut flags)))
+        bench.iter(|| {
+            black_box(filter(
+                black_box(&estimates),
+                MeasuredSlopes::exact(b, cc),
+                &mut flags,
+            ))
+        })
     });
     let (sensorless, measured, tracker) = sweep();
     let mut g = c.benchmark_group("batch-correction-300-frames");
@@ -81,7 +87,7 @@ fn bench(c: &mut Criterion) {
             for (s, m) in sensorless.iter().zip(&measured) {
                 black_box(inc.push(*s, *m));
             }
-            black_box(inc.finish().unwrap())
+            black_box(inc.finish().unwrap().len())
         })
     });
     g.finish();

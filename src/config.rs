@@ -74,8 +74,9 @@ impl TrackingConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AlignSection {
-    /// How long after a frame's time the sample after it is waited for (one sample period plus
-    /// the USB-serial latency), ms; then the orientation is extrapolated.
+    /// How long past a frame's smoothing window (and the sensor's lag) the sample after it is
+    /// waited for before its first pose, ms; then the orientation is extrapolated (and refined
+    /// for the final revision when the samples come). 0, the default: never wait.
     pub max_wait_ms: f64,
     /// A sensor silent for longer than this is missing (sensorless-only poses), ms.
     pub missing_after_ms: f64,
@@ -87,7 +88,7 @@ pub struct AlignSection {
 impl Default for AlignSection {
     fn default() -> Self {
         AlignSection {
-            max_wait_ms: 30.0,
+            max_wait_ms: 0.0,
             missing_after_ms: 250.0,
             smoothing_ms: 33.0,
         }

@@ -9,14 +9,24 @@
 //! 3. the incremental orientation-only correction ([`crate::drift::IncrementalOrientation`]) over
 //!    the current *segment*: a sweep, with the frames of the speed window that started it, or the
 //!    frames between sweeps;
-//! 4. a [`PoseUpdate`] at once (revision 0), and when the segment ends, its final correction
-//!    (revision 1) for every frame of it.
+//! 4. a [`PoseUpdate`] at once (revision 0), and when the segment ends, a [`ClosedSweep`] whose
+//!    [`ClosedSweep::finish`] gives the final correction (revision 1) of every frame of it — on
+//!    the caller's thread or another (the daemon's finishing thread), so that the fit over a long
+//!    sweep never holds up the next frame.
+//!
+//! A frame's orientation may be refined after its first pose ([`HybridTracker::refine`],
+//! [`ClosedSweep::refine`]): the daemon publishes a frame at once with the orientation
+//! extrapolated, and the interpolated value, once the sensor's samples after the frame have
+//! come, goes into the fit and the final revision.
 //!
 //! Poses are `recon_from_bscan`: the reconstruction frame has the MT9-B's global axes; each
-//! segment's corrected poses start where the previous segment's final revision ended, so the
-//! corrected path is continuous. Without a measured orientation (sensor silent, no calibration)
-//! a frame adds nothing to the correction's fit (flagged): its pose follows its neighbours'
-//! correction and the images' motion. Not real-time clean yet: the corrector's fit allocates.
+//! segment's corrected poses start where the live path (revision 0) was when it began. Without a
+//! measured orientation (sensor silent, no calibration) a frame adds nothing to the correction's
+//! fit (flagged): its pose follows its neighbours' correction and the images' motion.
+//!
+//! Real-time clean: the segments' buffers are made at construction for the longest sweep and
+//! go round (a closed sweep comes back by [`HybridTracker::recycle`]); after warm-up a push
+//! allocates nothing (tested over the daemon's pipeline, `tests/no_allocation.rs`).
 
 use crate::align::Aligned;
 use crate::drift::sweep::{SweepBoundaries, SweepConfig, SweepEvent};
@@ -28,9 +38,8 @@ use freehand_clock::HostTime;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::collections::VecDeque;
 
-/// Fewer frames than this in a segment: its final revision is its incremental one (the corrector
-/// needs four frames to fit).
-const MIN_FIT_FRAMES: usize = 4;
+/// Segments made at construction: the live one, one closed and being finished, one spare.
+const SEGMENTS: usize = 3;
 
 /// The tracking stage's settings.
 #[derive(Clone, Debug)]
@@ -75,6 +84,14 @@ pub struct PoseUpdate {
     pub quality: f64,
 }
 
+/// What the tracker gives out.
+pub enum Output<'a> {
+    Pose(&'a PoseUpdate),
+    /// A sweep ended: its final revision comes from [`ClosedSweep::finish`], then its buffers
+    /// go back by [`HybridTracker::recycle`].
+    SweepEnded(ClosedSweep),
+}
+
 /// A frame not yet final: its first update, its measured (or predicted) orientation, its time.
 #[derive(Clone, Copy)]
 struct Record {
@@ -83,11 +100,86 @@ struct Record {
     time_s: f64,
 }
 
+impl Record {
+    /// The interpolated q_GS of the frame has come: M = q_GS · R_SB.
+    fn refine(&mut self, q_gs: UnitQuaternion<f64>, r_sb: UnitQuaternion<f64>) {
+        let m = q_gs * r_sb;
+        self.measured = Some(m);
+        let f = &mut self.update.flags;
+        *f &= !(flags::ORIENTATION_EXTRAPOLATED | flags::ORIENTATION_MISSING);
+        *f |= flags::ORIENTATION_INTERPOLATED;
+    }
+}
+
 /// A sweep being corrected: its corrector, where it starts, its frames.
 struct Segment {
     corrector: IncrementalOrientation,
     origin: Translation3<f64>,
     records: Vec<Record>,
+    /// The frame flagged as the sweep's last.
+    sweep_end: Option<usize>,
+}
+
+impl Segment {
+    fn new(config: &HybridConfig) -> Box<Segment> {
+        Box::new(Segment {
+            corrector: IncrementalOrientation::with_capacity(
+                config.centre,
+                config.max_segment_frames,
+            ),
+            origin: Translation3::identity(),
+            records: Vec::with_capacity(config.max_segment_frames),
+            sweep_end: None,
+        })
+    }
+
+    /// Frame `frame`'s refined orientation; false when the frame is not here.
+    fn refine(&mut self, frame: u64, q_gs: UnitQuaternion<f64>, r_sb: UnitQuaternion<f64>) -> bool {
+        let Some(k) = self.records.iter().rposition(|r| r.update.frame == frame) else {
+            return false;
+        };
+        self.records[k].refine(q_gs, r_sb);
+        self.corrector
+            .set_measured(k, self.records[k].measured.expect("refined"));
+        true
+    }
+}
+
+/// A sweep that has ended, its final revision still to compute. See [`Output::SweepEnded`].
+pub struct ClosedSweep {
+    segment: Box<Segment>,
+    r_sb: Option<UnitQuaternion<f64>>,
+}
+
+impl ClosedSweep {
+    /// The frame number of its last frame.
+    pub fn last_frame(&self) -> Option<u64> {
+        self.segment.records.last().map(|r| r.update.frame)
+    }
+
+    /// As [`HybridTracker::refine`], for the frames of this sweep.
+    pub fn refine(&mut self, frame: u64, q_gs: UnitQuaternion<f64>) -> bool {
+        match self.r_sb {
+            Some(r_sb) => self.segment.refine(frame, q_gs, r_sb),
+            None => false,
+        }
+    }
+
+    /// The final correction of the sweep (the fit to convergence over all of it): revision 1 of
+    /// every frame to `out`.
+    pub fn finish(&mut self, out: &mut impl FnMut(&PoseUpdate)) {
+        let s = &mut *self.segment;
+        let poses = s.corrector.final_revision();
+        for (k, (r, pose)) in s.records.iter().zip(poses).enumerate() {
+            let mut update = r.update;
+            update.revision = 1;
+            update.corrected = s.origin * pose;
+            if Some(k) == s.sweep_end {
+                update.flags |= flags::SWEEP_END;
+            }
+            out(&update);
+        }
+    }
 }
 
 /// The tracking stage's state. See the module documentation.
@@ -97,7 +189,11 @@ pub struct HybridTracker {
     tracker: Option<SensorlessTracker>,
     boundaries: SweepBoundaries,
     /// The sweep being corrected, if one is on.
-    segment: Option<Segment>,
+    segment: Option<Box<Segment>>,
+    /// Segments ready for the next sweep (boxed: they travel as closed sweeps, through the
+    /// daemon's queues).
+    #[allow(clippy::vec_box)]
+    spare: Vec<Box<Segment>>,
     /// Between sweeps: the frames of the last speed window (a sweep that starts takes them).
     pending: VecDeque<Record>,
     sweeps: u32,
@@ -113,9 +209,12 @@ impl HybridTracker {
         let tracker = curves.as_ref().map(|c| {
             SensorlessTracker::new(c.clone(), config.grid.clone(), config.references.clone())
         });
+        let mut spare = Vec::with_capacity(2 * SEGMENTS);
+        spare.extend((0..SEGMENTS).map(|_| Segment::new(&config)));
         HybridTracker {
             boundaries: SweepBoundaries::new(config.sweep),
             segment: None,
+            spare,
             pending: VecDeque::with_capacity(1024),
             config,
             curves,
@@ -132,9 +231,16 @@ impl HybridTracker {
         (self.sweeps, self.segment.is_some())
     }
 
+    /// A closed sweep's buffers, for a next sweep.
+    pub fn recycle(&mut self, closed: ClosedSweep) {
+        if self.spare.len() < self.spare.capacity() {
+            self.spare.push(closed.segment);
+        }
+    }
+
     /// Forgets everything: the next frame starts a new track (the frames not yet final get
-    /// their final revision first).
-    pub fn reset(&mut self, out: &mut impl FnMut(&PoseUpdate)) {
+    /// their final revision first, the sweep on ends).
+    pub fn reset(&mut self, out: &mut impl FnMut(Output<'_>)) {
         self.end_sweep(None, out);
         self.flush_pending(f64::INFINITY, out);
         let sweeps = self.sweeps;
@@ -143,15 +249,15 @@ impl HybridTracker {
     }
 
     /// Starts a sweep at the next frame (ending the current one); only a request ends it.
-    pub fn request_start(&mut self, out: &mut impl FnMut(&PoseUpdate)) {
+    pub fn request_start(&mut self, out: &mut impl FnMut(Output<'_>)) {
         self.request_end(out);
         self.boundaries.request_start();
         self.flush_pending(f64::INFINITY, out);
-        self.begin_sweep(Vec::new());
+        self.begin_sweep();
     }
 
     /// Ends the current sweep at the last frame.
-    pub fn request_end(&mut self, out: &mut impl FnMut(&PoseUpdate)) {
+    pub fn request_end(&mut self, out: &mut impl FnMut(Output<'_>)) {
         if self.boundaries.request_end().is_some() || self.segment.is_some() {
             let last = self
                 .segment
@@ -161,8 +267,36 @@ impl HybridTracker {
         }
     }
 
+    /// Frame `frame`'s orientation (the MT9-B's q_GS) as it will stay, come after its first
+    /// pose: the correction's next fits and the final revision use it. False when the frame is
+    /// already final (or was never seen), or there is no calibration.
+    pub fn refine(&mut self, frame: u64, q_gs: UnitQuaternion<f64>) -> bool {
+        let Some(r_sb) = self.config.r_sb else {
+            return false;
+        };
+        if let Some(segment) = self.segment.as_mut() {
+            if segment.refine(frame, q_gs, r_sb) {
+                return true;
+            }
+        }
+        match self
+            .pending
+            .iter_mut()
+            .rev()
+            .find(|r| r.update.frame == frame)
+        {
+            Some(r) => {
+                r.refine(q_gs, r_sb);
+                // Between sweeps the corrected rotation is the measured one.
+                r.update.corrected.rotation = r.measured.expect("refined");
+                true
+            }
+            None => false,
+        }
+    }
+
     /// Tracks one frame: its first pose goes to `out` at once, and the final revisions it causes.
-    pub fn push(&mut self, input: FrameInput<'_>, out: &mut impl FnMut(&PoseUpdate)) {
+    pub fn push(&mut self, input: FrameInput<'_>, out: &mut impl FnMut(Output<'_>)) {
         let first = *self.first_time.get_or_insert(input.acquired);
         let time_s = input.acquired.signed_nanos_since(first) as f64 * 1e-9;
         let measured = match (input.orientation.value(), self.config.r_sb) {
@@ -214,14 +348,8 @@ impl HybridTracker {
             .push(time_s, tracked.map_or(0.0, |t| t.elevation_mm));
         if event == Some(SweepEvent::Started) {
             // The frames of the speed window moved already: the sweep starts with them.
-            let lead_in: Vec<Record> = self
-                .pending
-                .iter()
-                .filter(|r| time_s - r.time_s <= self.config.sweep.window_s)
-                .copied()
-                .collect();
-            self.flush_pending(f64::INFINITY, out);
-            self.begin_sweep(lead_in);
+            self.flush_pending(time_s - self.config.sweep.window_s, out);
+            self.begin_sweep();
             flag |= flags::SWEEP_START;
         }
         let mut update = PoseUpdate {
@@ -250,7 +378,7 @@ impl HybridTracker {
             measured,
             time_s,
         };
-        out(&update);
+        out(Output::Pose(&update));
         match self.segment.as_mut() {
             Some(segment) => {
                 segment.records.push(record);
@@ -271,19 +399,24 @@ impl HybridTracker {
         }
     }
 
-    fn begin_sweep(&mut self, lead_in: Vec<Record>) {
+    /// A new segment, taking the pending frames (the speed window's) as its lead-in.
+    fn begin_sweep(&mut self) {
         self.sweeps += 1;
-        let origin = lead_in
-            .first()
+        let origin = self
+            .pending
+            .front()
             .map_or(self.last_corrected.translation, |r| {
                 r.update.corrected.translation
             });
-        let mut segment = Segment {
-            corrector: IncrementalOrientation::new(self.config.centre),
-            origin,
-            records: Vec::with_capacity(self.config.max_segment_frames),
-        };
-        for mut r in lead_in {
+        let mut segment = self.spare.pop().unwrap_or_else(|| {
+            tracing::warn!("no spare segment: a sweep's buffers are made anew");
+            Segment::new(&self.config)
+        });
+        segment.corrector.restart();
+        segment.records.clear();
+        segment.origin = origin;
+        segment.sweep_end = None;
+        while let Some(mut r) = self.pending.pop_front() {
             r.update.sweep = self.sweeps;
             r.update.corrected = origin
                 * segment
@@ -295,38 +428,24 @@ impl HybridTracker {
     }
 
     /// Frames between sweeps older than `before_s` are final as they are.
-    fn flush_pending(&mut self, before_s: f64, out: &mut impl FnMut(&PoseUpdate)) {
+    fn flush_pending(&mut self, before_s: f64, out: &mut impl FnMut(Output<'_>)) {
         while self.pending.front().is_some_and(|r| r.time_s < before_s) {
             let r = self.pending.pop_front().expect("a front");
             let mut update = r.update;
             update.revision = 1;
-            out(&update);
+            out(Output::Pose(&update));
         }
     }
 
-    /// Ends the sweep: the final correction of its frames (the frame at `sweep_end` flagged as
-    /// its last).
-    fn end_sweep(&mut self, sweep_end: Option<usize>, out: &mut impl FnMut(&PoseUpdate)) {
+    /// Ends the sweep (the frame at `sweep_end` to be flagged as its last): out as closed.
+    fn end_sweep(&mut self, sweep_end: Option<usize>, out: &mut impl FnMut(Output<'_>)) {
         let Some(mut segment) = self.segment.take() else {
             return;
         };
-        let poses = if segment.records.len() >= MIN_FIT_FRAMES {
-            match segment.corrector.finish() {
-                Ok(sweep) => sweep.poses,
-                Err(_) => segment.corrector.poses(),
-            }
-        } else {
-            segment.corrector.poses()
-        };
-        for (k, (r, pose)) in segment.records.iter().zip(&poses).enumerate() {
-            let mut update = r.update;
-            update.revision = 1;
-            update.corrected = segment.origin * pose;
-            if Some(k) == sweep_end {
-                update.flags |= flags::SWEEP_END;
-            }
-            self.last_corrected = update.corrected;
-            out(&update);
-        }
+        segment.sweep_end = sweep_end;
+        out(Output::SweepEnded(ClosedSweep {
+            segment,
+            r_sb: self.config.r_sb,
+        }));
     }
 }

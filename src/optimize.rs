@@ -6,6 +6,11 @@
 //! manifold update (rotations composed, not added) and a residual-specific Jacobian (angles
 //! wrapped), and the spatial calibration's figures were measured with this exact schedule.
 
+//!
+//! [`levenberg_marquardt_in`] runs in a [`Workspace`] the caller keeps: once its buffers have
+//! grown to the problem's size, a fit allocates nothing (for a problem whose point is a plain
+//! array and that writes its residuals in place: the daemon's incremental drift correction).
+
 use nalgebra::{DMatrix, DVector};
 
 /// A least-squares problem: minimise Σ rᵢ(x)².
@@ -17,24 +22,90 @@ pub trait LeastSquares {
 
     fn residuals(&self, x: &Self::Point) -> DVector<f64>;
 
+    /// The residuals into `out` (its old contents replaced). Problems on the real-time path
+    /// write them in place; the default goes through [`LeastSquares::residuals`].
+    fn residuals_into(&self, x: &Self::Point, out: &mut Vec<f64>) {
+        out.clear();
+        out.extend(self.residuals(x).iter());
+    }
+
     /// `x` moved by `step` (length [`LeastSquares::dimension`]).
     fn moved(&self, x: &Self::Point, step: &[f64]) -> Self::Point;
 
-    /// ∂r/∂step at `x`; central differences unless the problem knows better.
-    fn jacobian(&self, x: &Self::Point) -> DMatrix<f64> {
-        const H: f64 = 1e-6;
-        let n = self.dimension();
-        let mut columns = Vec::with_capacity(n);
-        let mut step = vec![0.0; n];
-        for k in 0..n {
-            step[k] = H;
-            let plus = self.residuals(&self.moved(x, &step));
-            step[k] = -H;
-            let minus = self.residuals(&self.moved(x, &step));
-            step[k] = 0.0;
-            columns.push((plus - minus) / (2.0 * H));
+    /// ∂r/∂step at `x` into `j`, column-major (residuals × dimension); central differences
+    /// unless the problem knows better.
+    fn jacobian_into(&self, x: &Self::Point, scratch: &mut Scratch, j: &mut Vec<f64>) {
+        central_differences(self, x, scratch, j);
+    }
+}
+
+/// Buffers for a Jacobian by differences.
+#[derive(Default)]
+pub struct Scratch {
+    step: Vec<f64>,
+    plus: Vec<f64>,
+    minus: Vec<f64>,
+}
+
+/// ∂r/∂step at `x` by central differences, into `j` (column-major).
+pub fn central_differences<P: LeastSquares + ?Sized>(
+    problem: &P,
+    x: &P::Point,
+    scratch: &mut Scratch,
+    j: &mut Vec<f64>,
+) {
+    const H: f64 = 1e-6;
+    let n = problem.dimension();
+    scratch.step.clear();
+    scratch.step.resize(n, 0.0);
+    j.clear();
+    for k in 0..n {
+        scratch.step[k] = H;
+        problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.plus);
+        scratch.step[k] = -H;
+        problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.minus);
+        scratch.step[k] = 0.0;
+        j.extend(
+            scratch
+                .plus
+                .iter()
+                .zip(&scratch.minus)
+                .map(|(p, m)| (p - m) / (2.0 * H)),
+        );
+    }
+}
+
+/// The buffers of a fit, kept between fits so that a warm one allocates nothing.
+#[derive(Default)]
+pub struct Workspace {
+    r: Vec<f64>,
+    candidate_r: Vec<f64>,
+    j: Vec<f64>,
+    jtj: Vec<f64>,
+    a: Vec<f64>,
+    g: Vec<f64>,
+    step: Vec<f64>,
+    scratch: Scratch,
+}
+
+impl Workspace {
+    /// A workspace already grown for `residuals` residuals of `dimension` parameters.
+    pub fn with_capacity(residuals: usize, dimension: usize) -> Workspace {
+        let v = |n: usize| Vec::with_capacity(n);
+        Workspace {
+            r: v(residuals),
+            candidate_r: v(residuals),
+            j: v(residuals * dimension),
+            jtj: v(dimension * dimension),
+            a: v(dimension * dimension),
+            g: v(dimension),
+            step: v(dimension),
+            scratch: Scratch {
+                step: v(dimension),
+                plus: v(residuals),
+                minus: v(residuals),
+            },
         }
-        DMatrix::from_columns(&columns)
     }
 }
 
@@ -45,32 +116,57 @@ pub fn levenberg_marquardt<P: LeastSquares>(
     start: P::Point,
     iterations: usize,
 ) -> (P::Point, f64) {
+    levenberg_marquardt_in(problem, start, iterations, &mut Workspace::default())
+}
+
+/// [`levenberg_marquardt`] in the caller's workspace.
+pub fn levenberg_marquardt_in<P: LeastSquares>(
+    problem: &P,
+    start: P::Point,
+    iterations: usize,
+    ws: &mut Workspace,
+) -> (P::Point, f64) {
     let n = problem.dimension();
     let mut x = start;
-    let mut r = problem.residuals(&x);
-    let mut cost = r.norm_squared();
+    problem.residuals_into(&x, &mut ws.r);
+    let mut cost = norm_squared(&ws.r);
     let mut lambda = 1e-3;
     for _ in 0..iterations {
-        let j = problem.jacobian(&x);
-        let jtj = j.transpose() * &j;
-        let g = j.transpose() * &r;
+        problem.jacobian_into(&x, &mut ws.scratch, &mut ws.j);
+        let m = ws.r.len();
+        // JᵀJ and g = Jᵀr, from the columns of J.
+        ws.jtj.clear();
+        ws.jtj.resize(n * n, 0.0);
+        ws.g.clear();
+        for a in 0..n {
+            let ca = &ws.j[a * m..(a + 1) * m];
+            ws.g.push(dot(ca, &ws.r));
+            for b in 0..=a {
+                let v = dot(ca, &ws.j[b * m..(b + 1) * m]);
+                ws.jtj[a * n + b] = v;
+                ws.jtj[b * n + a] = v;
+            }
+        }
         let mut improved = false;
         for _ in 0..10 {
-            let mut a = jtj.clone();
+            ws.a.clear();
+            ws.a.extend_from_slice(&ws.jtj);
             for k in 0..n {
-                a[(k, k)] += lambda * (jtj[(k, k)] + 1e-12);
+                ws.a[k * n + k] += lambda * (ws.jtj[k * n + k] + 1e-12);
             }
-            let Some(step) = a.lu().solve(&(-&g)) else {
+            ws.step.clear();
+            ws.step.extend(ws.g.iter().map(|g| -g));
+            if !solve_positive_definite(&mut ws.a, n, &mut ws.step) {
                 lambda *= 10.0;
                 continue;
-            };
-            let candidate = problem.moved(&x, step.as_slice());
-            let rc = problem.residuals(&candidate);
-            let c = rc.norm_squared();
+            }
+            let candidate = problem.moved(&x, &ws.step);
+            problem.residuals_into(&candidate, &mut ws.candidate_r);
+            let c = norm_squared(&ws.candidate_r);
             if c < cost {
                 let converged = cost - c < 1e-14 * (1.0 + cost);
                 x = candidate;
-                r = rc;
+                std::mem::swap(&mut ws.r, &mut ws.candidate_r);
                 cost = c;
                 lambda = (lambda * 0.3).max(1e-9);
                 improved = !converged;
@@ -83,6 +179,60 @@ pub fn levenberg_marquardt<P: LeastSquares>(
         }
     }
     (x, cost)
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn norm_squared(r: &[f64]) -> f64 {
+    dot(r, r)
+}
+
+/// Solves A x = b in place (b becomes x) by Cholesky, A (n × n, row-major) symmetric positive
+/// definite; false when it is not (a pivot not positive). In place: no allocation.
+fn solve_positive_definite(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
+    // A = L Lᵀ, L in the lower triangle of `a`.
+    for j in 0..n {
+        let mut d = a[j * n + j];
+        for k in 0..j {
+            d -= a[j * n + k] * a[j * n + k];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[j * n + j] = d;
+        for i in j + 1..n {
+            let mut v = a[i * n + j];
+            for k in 0..j {
+                v -= a[i * n + k] * a[j * n + k];
+            }
+            a[i * n + j] = v / d;
+        }
+    }
+    // L y = b, then Lᵀ x = y.
+    for i in 0..n {
+        let mut v = b[i];
+        for k in 0..i {
+            v -= a[i * n + k] * b[k];
+        }
+        b[i] = v / a[i * n + i];
+    }
+    for i in (0..n).rev() {
+        let mut v = b[i];
+        for k in i + 1..n {
+            v -= a[k * n + i] * b[k];
+        }
+        b[i] = v / a[i * n + i];
+    }
+    true
+}
+
+/// A matrix as [`LeastSquares::jacobian_into`] writes it (column-major).
+pub fn write_matrix(m: &DMatrix<f64>, j: &mut Vec<f64>) {
+    j.clear();
+    j.extend(m.iter());
 }
 
 #[cfg(test)]

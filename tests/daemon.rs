@@ -181,6 +181,11 @@ fn the_daemon_publishes_drift_corrected_poses_of_every_frame_to_rust_and_python_
         String::from_utf8_lossy(&out.stderr)
     );
     eprintln!("daemon ran {:.1} s", start.elapsed().as_secs_f64());
+    for line in String::from_utf8_lossy(&out.stderr).lines() {
+        if line.contains("pipeline counters") {
+            eprintln!("{line}");
+        }
+    }
 
     let truth: Vec<Isometry3<f64>> = sweep
         .read_truth_frames()

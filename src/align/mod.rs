@@ -5,9 +5,10 @@
 //! timestamps, DESIGN.md) and kept in a ring of fixed capacity. At a frame's time the aligner
 //! interpolates between the two samples around it (SLERP for rotations). When the sample after
 //! the frame has not arrived yet, the caller may wait for it — but only until a deadline
-//! (`max_wait` after the frame's time): then the last sample is extrapolated and flagged, so the
-//! frame path never stalls on a late or unplugged sensor. A stream silent for longer than
-//! `missing_after` is missing: no value, flagged.
+//! (`max_wait` after the frame's time): then the newest samples are extrapolated and flagged, so
+//! the frame path never stalls on a late or unplugged sensor. A stream silent for longer than
+//! `missing_after` is missing: no value, flagged. An extrapolated frame is looked up again once
+//! its window has come ([`Aligner::refined`]): its later revisions use the interpolated value.
 //!
 //! Sans-IO and allocation-free after construction: the caller pushes samples and asks for frames
 //! with the current time; it decides how to wait.
@@ -201,42 +202,72 @@ impl<T: Interpolate> Aligner<T> {
             after.checked_sub(1).map(|i| self.samples[i]),
             self.samples.get(after),
         ) {
-            (Some((ta, a)), Some(&(tb, b))) => {
-                let h = smoothing.as_nanos() as i64;
-                let window = self
-                    .samples
-                    .iter()
-                    .filter(|(t, _)| t.signed_nanos_since(frame).abs() <= h)
-                    .map(|&(t, v)| (t.signed_nanos_since(frame) as f64 * 1e-9, v));
-                let fitted = (h > 0 && window.clone().nth(1).is_some())
-                    .then(|| T::local_fit(window, 0.0))
-                    .flatten();
-                let value = fitted.unwrap_or_else(|| {
-                    let u = frame.signed_nanos_since(ta) as f64 / tb.signed_nanos_since(ta) as f64;
-                    a.interpolate(&b, u)
-                });
-                Decision::Ready(Aligned::Interpolated(value))
-            }
+            (Some(_), Some(_)) => Decision::Ready(Aligned::Interpolated(self.around(frame, after))),
             (Some((ta, a)), None) => {
                 if frame.signed_nanos_since(ta) > missing_after {
                     return Decision::Ready(Aligned::Missing);
                 }
-                // Along the last two samples' motion, when there are two.
-                let value = match after.checked_sub(2).map(|i| self.samples[i]) {
-                    Some((tp, p)) if ta > tp => {
-                        let u =
-                            frame.signed_nanos_since(tp) as f64 / ta.signed_nanos_since(tp) as f64;
-                        p.interpolate(&a, u)
-                    }
-                    _ => a,
-                };
-                Decision::Ready(Aligned::Extrapolated(value))
+                Decision::Ready(Aligned::Extrapolated(self.beyond(frame, after, a)))
             }
             (None, Some(&(tb, b))) if tb.signed_nanos_since(frame) <= missing_after => {
                 Decision::Ready(Aligned::Extrapolated(b))
             }
             (None, _) => Decision::Ready(Aligned::Missing),
         }
+    }
+
+    /// The stream at `frame` as it will stay: the fit over the whole window around it, once its
+    /// last sample has come (`None` before, and for a frame outside the samples). A frame whose
+    /// orientation was extrapolated gets this later, for its revisions.
+    pub fn refined(&self, frame: HostTime) -> Option<T> {
+        let after = self.samples.partition_point(|&(t, _)| t <= frame);
+        let complete = self
+            .samples
+            .back()
+            .is_some_and(|&(t, _)| t >= frame + self.config.smoothing);
+        (after > 0 && after < self.samples.len() && complete).then(|| self.around(frame, after))
+    }
+
+    /// Between samples `after − 1` and `after`: the local fit over the window, or SLERP.
+    fn around(&self, frame: HostTime, after: usize) -> T {
+        let h = self.config.smoothing.as_nanos() as i64;
+        let window = self
+            .samples
+            .iter()
+            .filter(|(t, _)| t.signed_nanos_since(frame).abs() <= h)
+            .map(|&(t, v)| (t.signed_nanos_since(frame) as f64 * 1e-9, v));
+        let fitted = (h > 0 && window.clone().nth(1).is_some())
+            .then(|| T::local_fit(window, 0.0))
+            .flatten();
+        fitted.unwrap_or_else(|| {
+            let (ta, a) = self.samples[after - 1];
+            let (tb, b) = self.samples[after];
+            let u = frame.signed_nanos_since(ta) as f64 / tb.signed_nanos_since(ta) as f64;
+            a.interpolate(&b, u)
+        })
+    }
+
+    /// Past the newest sample `last` (index `after − 1`): the fit over the newest window's
+    /// samples (its noise averaged, as between samples), or along the last two samples' motion.
+    fn beyond(&self, frame: HostTime, after: usize, last: T) -> T {
+        let newest = self.samples[after - 1].0;
+        let h = 2 * self.config.smoothing.as_nanos() as i64;
+        let window = self
+            .samples
+            .iter()
+            .rev()
+            .take_while(|(t, _)| newest.signed_nanos_since(*t) <= h)
+            .map(|&(t, v)| (t.signed_nanos_since(frame) as f64 * 1e-9, v));
+        let fitted = (h > 0 && window.clone().nth(2).is_some())
+            .then(|| T::local_fit(window, 0.0))
+            .flatten();
+        fitted.unwrap_or_else(|| match after.checked_sub(2).map(|i| self.samples[i]) {
+            Some((tp, p)) if newest > tp => {
+                let u = frame.signed_nanos_since(tp) as f64 / newest.signed_nanos_since(tp) as f64;
+                p.interpolate(&last, u)
+            }
+            _ => last,
+        })
     }
 }
 
@@ -338,11 +369,6 @@ mod tests {
         config.smoothing = Duration::from_millis(33);
         let mut smooth = Aligner::new(config);
         let mut plain = aligner(0.0);
-        // ±0.3° of alternating noise about the 10°/s rotation.
-        let noisy = |k: i32| {
-            let e = if k % 2 == 0 { 0.3f64 } else { -0.3 }.to_radians();
-            q(10.0 * k as f64) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), e)
-        };
         for k in 0..10 {
             smooth.push(at_ms(10.0 * k as f64), noisy(k));
             plain.push(at_ms(10.0 * k as f64), noisy(k));
@@ -364,6 +390,41 @@ mod tests {
             angle_deg(fitted, q(45.0))
         );
         assert!(angle_deg(interpolated, q(40.0)) > 0.29);
+    }
+
+    /// ±0.3° of alternating noise about the 10°/s rotation.
+    fn noisy(k: i32) -> UnitQuaternion<f64> {
+        let e = if k % 2 == 0 { 0.3f64 } else { -0.3 }.to_radians();
+        q(10.0 * k as f64) * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), e)
+    }
+
+    #[test]
+    fn a_frame_extrapolated_at_once_is_refined_when_its_window_has_come() {
+        let mut config = AlignConfig::new(0.0, Duration::ZERO, Duration::from_millis(200));
+        config.smoothing = Duration::from_millis(33);
+        let mut a = Aligner::new(config);
+        for k in 0..10 {
+            a.push(at_ms(10.0 * k as f64), noisy(k));
+        }
+        let frame = at_ms(100.0);
+        // Never waits: extrapolated by the fit over the newest samples, the noise averaged (the
+        // last two samples' motion would give 6.3°/s of tilt: 0.9° off here).
+        let Decision::Ready(Aligned::Extrapolated(v)) = a.align(frame, at_ms(100.0)) else {
+            panic!("expected an extrapolation");
+        };
+        assert!(angle_deg(v, q(100.0)) < 0.25, "{}", angle_deg(v, q(100.0)));
+        assert_eq!(a.refined(frame), None, "its window is not complete");
+        for k in 10..14 {
+            a.push(at_ms(10.0 * k as f64), noisy(k));
+            assert_eq!(a.refined(frame), None);
+        }
+        a.push(at_ms(140.0), noisy(14));
+        let refined = a.refined(frame).expect("the window has come");
+        assert!(
+            angle_deg(refined, q(100.0)) < 0.1,
+            "{}",
+            angle_deg(refined, q(100.0))
+        );
     }
 
     #[test]

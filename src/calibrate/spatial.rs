@@ -150,8 +150,8 @@ impl LeastSquares for Problem<'_> {
         e.moved(step)
     }
 
-    fn jacobian(&self, e: &Estimate) -> DMatrix<f64> {
-        jacobian(e, self.0)
+    fn jacobian_into(&self, e: &Estimate, _: &mut crate::optimize::Scratch, j: &mut Vec<f64>) {
+        crate::optimize::write_matrix(&jacobian(e, self.0), j);
     }
 }
 

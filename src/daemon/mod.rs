@@ -8,6 +8,7 @@
 //!   counters;
 //! - [`run`]: the daemon itself, until its [`Shutdown`] is triggered.
 
+mod instrument;
 pub mod pipeline;
 pub mod rf_stage;
 
@@ -135,6 +136,7 @@ pub fn pipeline_config(config: &Config) -> Result<PipelineConfig, DaemonError> {
         tracking: config.tracking.clone(),
         names: ServiceNames::new(&config.publish.prefix),
         publish_envelopes: config.publish.envelopes,
+        instrument: None,
     })
 }
 
@@ -176,6 +178,8 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
                         checksum_errors = s.session.decoder.checksum_errors, gaps = s.session.gaps,
                         link_losses = s.link_losses, rf_frames = n(&c.rf_frames), rf_lost = n(&c.rf_lost),
                         rf_dropped = n(&c.rf_dropped), tracked = n(&c.tracked),
+                        orientation_extrapolated = n(&c.orientation_extrapolated),
+                        orientation_refined = n(&c.orientation_refined),
                         orientation_missing = n(&c.orientation_missing),
                         poses = n(&c.poses_published), "status");
                 }
@@ -185,6 +189,11 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
             }
         }
         sensor.task.await?;
+        let c = &pipeline.counters;
+        let n = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
+        tracing::info!(tracked = n(&c.tracked), extrapolated = n(&c.orientation_extrapolated),
+            refined = n(&c.orientation_refined), sweeps_finished_inline = n(&c.sweeps_finished_inline),
+            poses = n(&c.poses_published), "pipeline counters");
         let result = pipeline.finish();
         tracing::info!("freehand daemon stopped");
         Ok(result?)

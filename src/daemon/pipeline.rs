@@ -4,9 +4,17 @@
 //! ring ──rf thread: read, envelope, frame clock──► frames (pool of slots) ──► track thread
 //! MT9-B driver (tokio) ──samples──────────────────────────────────────────►   aligner,
 //!                                                                             hybrid tracker
-//! publish thread ◄──poses───────────────────────────────────────────────────┘
-//!   pose + status publishers, control listener ──requests──► track thread
+//! publish thread ◄──poses (revision 0, frames between sweeps)───────────────┤
+//!   pose + status publishers,                                                │ closed sweeps
+//!   control listener ──requests──► track thread                              ▼   ▲ recycled
+//!                  ◄──poses (a sweep's final revision)────────────────── finish thread
 //! ```
+//!
+//! A frame is tracked as soon as it is there: its orientation is the aligner's at once
+//! (extrapolated unless `align.max_wait_ms` lets it wait), and when the sensor's samples after
+//! it have come, the interpolated value refines it ([`HybridTracker::refine`]) before its sweep's
+//! final revision. The final fit over a finished sweep runs on the finish thread, never on the
+//! frame path; the sweep's buffers come back to the tracking stage for the next one.
 //!
 //! Queues are `rtrb` single-producer single-consumer rings (wait-free push and pop). Envelope
 //! frames travel in boxed slots that go round a pool: the RF stage swaps its freshly made envelope
@@ -14,11 +22,14 @@
 //! on a consumer: a full queue drops the newest sample or pose and counts it; a tracking stage that
 //! falls behind skips to the newest frames, returning the oldest to the pool, counted. Threads
 //! sleep by parking and are woken by their producers. A stage that fails or panics triggers the
-//! shutdown, and the daemon ends with its error.
+//! shutdown, and the daemon ends with its error. After warm-up no stage allocates (tested with
+//! an [`Instrument`] over the running pipeline, `tests/no_allocation.rs`).
 
+use super::instrument::instrumented;
+pub use super::instrument::Instrument;
 use super::rf_stage::{run_rf_stage, RfStageError};
 use crate::align::{Aligned, Aligner, Decision};
-use crate::hybrid::{FrameInput, HybridConfig, HybridTracker, PoseUpdate};
+use crate::hybrid::{ClosedSweep, FrameInput, HybridConfig, HybridTracker, Output, PoseUpdate};
 use crate::publish::payload::to_wire;
 use crate::publish::{
     self, control, state, ControlListener, EnvelopeHeader, EnvelopePublisher, PosePublisher,
@@ -30,6 +41,7 @@ use crate::signal::{EnvelopeConfig, EnvelopeFrame};
 use freehand_clock::HostTime;
 use freehand_xbus::DriverStats;
 use nalgebra::{UnitQuaternion, Vector3};
+use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -49,6 +61,11 @@ const SAMPLE_QUEUE: usize = 256;
 const POSE_QUEUE: usize = 4096;
 /// How long an idle thread sleeps before it looks at its stop flag again.
 const IDLE: Duration = Duration::from_millis(20);
+/// Closed sweeps queued for the finish thread (a sweep is seconds long, its fit a fraction of
+/// a second: more means the finish thread cannot keep up, and the tracking stage finishes it).
+const CLOSED_QUEUE: usize = 4;
+/// Frames whose orientation waits for its refinement (2 s at 30 frames/s).
+const REFINE_QUEUE: usize = 64;
 
 /// Why a stage stopped.
 #[derive(Debug, thiserror::Error)]
@@ -78,12 +95,19 @@ pub struct Counters {
     pub poses_published: AtomicU64,
     pub poses_dropped: AtomicU64,
     pub envelopes_published: AtomicU64,
+    pub statuses_published: AtomicU64,
+    /// Frames whose orientation was refined after their first pose.
+    pub orientation_refined: AtomicU64,
+    /// Sweeps the finish thread could not take (finished on the tracking stage).
+    pub sweeps_finished_inline: AtomicU64,
     pub digitiser_state: AtomicU32,
     pub sensor_state: AtomicU32,
     pub sweep: AtomicU32,
     pub in_sweep: AtomicU32,
-    /// Set when the tracking stage has ended (its last poses are queued).
+    /// Set when the tracking stage has ended (its last poses and sweeps are queued).
     pub tracking_finished: std::sync::atomic::AtomicBool,
+    /// Set when the finish thread has ended too (every pose is queued).
+    pub finishing_finished: std::sync::atomic::AtomicBool,
 }
 
 fn add(counter: &AtomicU64) {
@@ -132,6 +156,8 @@ pub struct PipelineConfig {
     pub tracking: crate::config::TrackingConfig,
     pub names: ServiceNames,
     pub publish_envelopes: bool,
+    /// A test's probe around each stage's work (`None` in the daemon).
+    pub instrument: Option<Instrument>,
 }
 
 /// An MT9-B sample for the aligner.
@@ -183,12 +209,16 @@ impl Pipeline {
         let (poses_tx, poses_rx) = rtrb::RingBuffer::new(POSE_QUEUE);
         let (requests_tx, requests_rx) = rtrb::RingBuffer::new(16);
 
+        let (finals_tx, finals_rx) = rtrb::RingBuffer::new(POSE_QUEUE);
+        let (closed_tx, closed_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE);
+        let (recycled_tx, recycled_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE + 2);
+
         let publish = {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
             stage("publish", shutdown.clone(), move || {
                 publish_stage(
                     &config,
-                    poses_rx,
+                    [poses_rx, finals_rx],
                     requests_tx,
                     sensor_stats,
                     &counters,
@@ -196,17 +226,30 @@ impl Pipeline {
                 )
             })?
         };
+        let finish = {
+            let (counters, shutdown) = (counters.clone(), shutdown.clone());
+            let publisher = publish.thread().clone();
+            let instrument = config.instrument;
+            stage("finish", shutdown.clone(), move || {
+                let _finished = SetOnDrop(&counters.finishing_finished);
+                finish_stage(
+                    closed_rx,
+                    recycled_tx,
+                    finals_tx,
+                    publisher,
+                    instrument,
+                    &counters,
+                    &shutdown,
+                );
+                Ok(())
+            })?
+        };
         let track = {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
             let publisher = publish.thread().clone();
+            let finisher = finish.thread().clone();
             stage("track", shutdown.clone(), move || {
-                struct Finished<'a>(&'a Counters);
-                impl Drop for Finished<'_> {
-                    fn drop(&mut self) {
-                        self.0.tracking_finished.store(true, Ordering::Release);
-                    }
-                }
-                let _finished = Finished(&counters);
+                let _finished = SetOnDrop(&counters.tracking_finished);
                 track_stage(
                     &config,
                     TrackQueues {
@@ -215,7 +258,10 @@ impl Pipeline {
                         samples: samples_rx,
                         poses: poses_tx,
                         requests: requests_rx,
+                        closed: closed_tx,
+                        recycled: recycled_rx,
                         publisher,
+                        finisher,
                     },
                     &counters,
                     &shutdown,
@@ -238,7 +284,12 @@ impl Pipeline {
         Ok((
             Pipeline {
                 counters,
-                threads: vec![("rf", rf), ("track", track), ("publish", publish)],
+                threads: vec![
+                    ("rf", rf),
+                    ("track", track),
+                    ("finish", finish),
+                    ("publish", publish),
+                ],
             },
             sink,
         ))
@@ -257,6 +308,15 @@ impl Pipeline {
             }
         }
         result
+    }
+}
+
+/// Sets its flag when dropped (a stage's end, however it ends).
+struct SetOnDrop<'a>(&'a std::sync::atomic::AtomicBool);
+
+impl Drop for SetOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
     }
 }
 
@@ -298,6 +358,7 @@ fn rf_stage_thread(
         &config.ring,
         &config.envelope,
         shutdown.flag(),
+        config.instrument,
         |envelope, acquired, stats| {
             counters.rf_frames.store(stats.frames, Ordering::Relaxed);
             counters.rf_lost.store(stats.lost, Ordering::Relaxed);
@@ -391,10 +452,53 @@ struct TrackQueues {
     samples: rtrb::Consumer<OrientationSample>,
     poses: rtrb::Producer<PoseSample>,
     requests: rtrb::Consumer<Request>,
+    closed: rtrb::Producer<ClosedSweep>,
+    recycled: rtrb::Consumer<ClosedSweep>,
     publisher: Thread,
+    finisher: Thread,
 }
 
-/// The tracking stage: align, track, correct; poses to the publisher.
+/// Where the tracker's output goes: poses to the publisher, closed sweeps held until their
+/// frames' orientations are refined.
+struct Emitter<'a> {
+    poses: &'a mut rtrb::Producer<PoseSample>,
+    publisher: &'a Thread,
+    counters: &'a Counters,
+    closing: VecDeque<ClosedSweep>,
+    lost: bool,
+}
+
+impl Emitter<'_> {
+    fn sink(&mut self) -> impl FnMut(Output<'_>) + '_ {
+        |o| match o {
+            Output::Pose(u) => {
+                self.lost |= u.revision == 0 && u.flags & publish::flags::SENSORLESS_LOST != 0;
+                if self.poses.push(pose_sample(u)).is_err() {
+                    add(&self.counters.poses_dropped);
+                }
+                self.publisher.unpark();
+            }
+            Output::SweepEnded(closed) => {
+                if self.closing.len() == self.closing.capacity() {
+                    // Cannot happen (sweeps go on as their frames are refined), but never grow.
+                    let mut oldest = self.closing.pop_front().expect("full");
+                    let (poses, publisher, counters) =
+                        (&mut *self.poses, self.publisher, self.counters);
+                    oldest.finish(&mut |u| {
+                        if poses.push(pose_sample(u)).is_err() {
+                            add(&counters.poses_dropped);
+                        }
+                    });
+                    publisher.unpark();
+                }
+                self.closing.push_back(closed);
+            }
+        }
+    }
+}
+
+/// The tracking stage: align, track, correct; poses to the publisher, closed sweeps to the
+/// finish thread once their frames' orientations are refined.
 fn track_stage(
     config: &PipelineConfig,
     mut q: TrackQueues,
@@ -403,120 +507,205 @@ fn track_stage(
 ) {
     let mut aligner: Aligner<UnitQuaternion<f64>> = Aligner::new(config.align);
     let mut hybrid: Option<HybridTracker> = None;
-    let poses = &mut q.poses;
-    let publisher = &q.publisher;
-    let mut emit = |u: &PoseUpdate| {
-        if poses.push(pose_sample(u)).is_err() {
-            add(&counters.poses_dropped);
-        }
-        publisher.unpark();
+    let mut out = Emitter {
+        poses: &mut q.poses,
+        publisher: &q.publisher,
+        counters,
+        closing: VecDeque::with_capacity(CLOSED_QUEUE),
+        lost: false,
     };
+    // Frames published with an extrapolated orientation: (frame number, acquisition time).
+    let mut to_refine: VecDeque<(u64, HostTime)> = VecDeque::with_capacity(REFINE_QUEUE);
+    // A frame's refinement is given up when the sensor has said nothing about it by then.
+    let give_up = config.align.missing_after + config.align.smoothing + config.align.offset;
     let mut skipped = false;
     let mut early_start = false;
     while !shutdown.is_triggered() {
-        while let Ok(request) = q.requests.pop() {
-            tracing::info!(?request, "control request");
-            match hybrid.as_mut() {
-                Some(h) => match request {
-                    Request::StartSweep => h.request_start(&mut emit),
-                    Request::EndSweep => h.request_end(&mut emit),
-                    Request::Reset => h.reset(&mut emit),
-                },
-                // Before the first frame: a start waits for it; an end or a reset undoes it.
-                None => early_start = request == Request::StartSweep,
-            }
-            if request == Request::Reset {
-                aligner.clear();
-            }
-        }
-        while let Ok(s) = q.samples.pop() {
-            aligner.push(s.acquired, s.q_gs);
-        }
-        // Behind: the oldest frames go back to the pool.
-        while q.frames.slots() > MAX_FRAME_BACKLOG {
-            match q.frames.pop() {
-                Ok(slot) => {
-                    add(&counters.rf_dropped);
-                    skipped = true;
-                    let _ = q.free.push(slot);
+        instrumented(config.instrument, "track", || {
+            while let Ok(request) = q.requests.pop() {
+                tracing::info!(?request, "control request");
+                match hybrid.as_mut() {
+                    Some(h) => match request {
+                        Request::StartSweep => h.request_start(&mut out.sink()),
+                        Request::EndSweep => h.request_end(&mut out.sink()),
+                        Request::Reset => h.reset(&mut out.sink()),
+                    },
+                    // Before the first frame: a start waits for it; an end or a reset undoes it.
+                    None => early_start = request == Request::StartSweep,
                 }
-                Err(_) => break,
+                if request == Request::Reset {
+                    aligner.clear();
+                    to_refine.clear();
+                }
             }
-        }
-        let Ok(slot) = q.frames.peek() else {
-            std::thread::park_timeout(IDLE);
-            continue;
-        };
-        let aligned = match aligner.align(slot.acquired, HostTime::now()) {
-            Decision::Ready(a) => a,
-            Decision::WaitUntil(deadline) => {
-                let wait = deadline.saturating_duration_since(HostTime::now());
-                std::thread::park_timeout(wait.min(IDLE));
-                continue;
+            while let Ok(s) = q.samples.pop() {
+                aligner.push(s.acquired, s.q_gs);
             }
-        };
-        let slot = q.frames.pop().expect("peeked");
-        tracing::debug!(
-            frame = slot.envelope.frame_number,
-            ?aligned,
-            newest_sample_ms = aligner
-                .newest()
-                .map(|t| t.signed_nanos_since(slot.acquired) as f64 * 1e-6),
-            lag_ms = HostTime::now().signed_nanos_since(slot.acquired) as f64 * 1e-6,
-            "frame aligned"
-        );
-        match aligned {
-            Aligned::Interpolated(_) => add(&counters.orientation_interpolated),
-            Aligned::Extrapolated(_) => add(&counters.orientation_extrapolated),
-            Aligned::Missing => add(&counters.orientation_missing),
-        }
-        let h = hybrid.get_or_insert_with(|| {
-            let g = slot.envelope.geometry;
-            let centre = Vector3::new(
-                (g.vectors - 1) as f64 * g.vector_pitch_mm / 2.0,
-                (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
-                0.0,
-            );
-            HybridTracker::new(
-                HybridConfig {
-                    centre,
-                    r_sb: config.r_sb,
-                    sweep: config.tracking.sweep(),
-                    max_segment_frames: config.tracking.max_sweep_frames,
-                    references: config.tracking.references.clone(),
-                    grid: Default::default(),
+            let now = HostTime::now();
+            while let Some(&(frame, acquired)) = to_refine.front() {
+                match aligner.refined(acquired) {
+                    Some(q_gs) => {
+                        let refined = hybrid.as_mut().is_some_and(|h| h.refine(frame, q_gs))
+                            || out.closing.iter_mut().any(|c| c.refine(frame, q_gs));
+                        if refined {
+                            add(&counters.orientation_refined);
+                        }
+                    }
+                    None if now.saturating_duration_since(acquired) > give_up => {}
+                    None => break,
+                }
+                to_refine.pop_front();
+            }
+            // A closed sweep whose frames are all refined goes to the finish thread.
+            while let Some(c) = out.closing.front() {
+                let waiting = to_refine
+                    .front()
+                    .is_some_and(|&(f, _)| c.last_frame().is_some_and(|last| f <= last));
+                if waiting {
+                    break;
+                }
+                let c = out.closing.pop_front().expect("a front");
+                if let Err(rtrb::PushError::Full(mut c)) = q.closed.push(c) {
+                    add(&counters.sweeps_finished_inline);
+                    c.finish(&mut |u| {
+                        if out.poses.push(pose_sample(u)).is_err() {
+                            add(&counters.poses_dropped);
+                        }
+                    });
+                    if let Some(h) = hybrid.as_mut() {
+                        h.recycle(c);
+                    }
+                }
+                q.finisher.unpark();
+            }
+            while let Ok(c) = q.recycled.pop() {
+                if let Some(h) = hybrid.as_mut() {
+                    h.recycle(c);
+                }
+            }
+            // Behind: the oldest frames go back to the pool.
+            while q.frames.slots() > MAX_FRAME_BACKLOG {
+                match q.frames.pop() {
+                    Ok(slot) => {
+                        add(&counters.rf_dropped);
+                        skipped = true;
+                        let _ = q.free.push(slot);
+                    }
+                    Err(_) => break,
+                }
+            }
+            let Ok(slot) = q.frames.peek() else {
+                std::thread::park_timeout(IDLE);
+                return;
+            };
+            let aligned = match aligner.align(slot.acquired, now) {
+                Decision::Ready(a) => a,
+                Decision::WaitUntil(deadline) => {
+                    let wait = deadline.saturating_duration_since(HostTime::now());
+                    std::thread::park_timeout(wait.min(IDLE));
+                    return;
+                }
+            };
+            let slot = q.frames.pop().expect("peeked");
+            match aligned {
+                Aligned::Interpolated(_) => add(&counters.orientation_interpolated),
+                Aligned::Extrapolated(_) => add(&counters.orientation_extrapolated),
+                Aligned::Missing => add(&counters.orientation_missing),
+            }
+            let h = hybrid.get_or_insert_with(|| {
+                let g = slot.envelope.geometry;
+                let centre = Vector3::new(
+                    (g.vectors - 1) as f64 * g.vector_pitch_mm / 2.0,
+                    (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
+                    0.0,
+                );
+                HybridTracker::new(
+                    HybridConfig {
+                        centre,
+                        r_sb: config.r_sb,
+                        sweep: config.tracking.sweep(),
+                        max_segment_frames: config.tracking.max_sweep_frames,
+                        references: config.tracking.references.clone(),
+                        grid: Default::default(),
+                    },
+                    config.curves.clone(),
+                )
+            });
+            if std::mem::take(&mut early_start) {
+                h.request_start(&mut out.sink());
+            }
+            out.lost = false;
+            h.push(
+                FrameInput {
+                    envelope: &slot.envelope,
+                    acquired: slot.acquired,
+                    orientation: aligned,
+                    dropped_before: slot.dropped_before || std::mem::take(&mut skipped),
                 },
-                config.curves.clone(),
-            )
+                &mut out.sink(),
+            );
+            if matches!(aligned, Aligned::Extrapolated(_)) {
+                if to_refine.len() == to_refine.capacity() {
+                    to_refine.pop_front();
+                }
+                to_refine.push_back((slot.envelope.frame_number, slot.acquired));
+            }
+            if out.lost {
+                add(&counters.sensorless_lost);
+            }
+            let (sweep, on) = h.sweep();
+            counters.sweep.store(sweep, Ordering::Relaxed);
+            counters.in_sweep.store(on as u32, Ordering::Relaxed);
+            add(&counters.tracked);
+            let _ = q.free.push(slot);
         });
-        if std::mem::take(&mut early_start) {
-            h.request_start(&mut emit);
-        }
-        let mut lost = false;
-        h.push(
-            FrameInput {
-                envelope: &slot.envelope,
-                acquired: slot.acquired,
-                orientation: aligned,
-                dropped_before: slot.dropped_before || std::mem::take(&mut skipped),
-            },
-            &mut |u: &PoseUpdate| {
-                lost |= u.revision == 0 && u.flags & publish::flags::SENSORLESS_LOST != 0;
-                emit(u)
-            },
-        );
-        if lost {
-            add(&counters.sensorless_lost);
-        }
-        let (sweep, on) = h.sweep();
-        counters.sweep.store(sweep, Ordering::Relaxed);
-        counters.in_sweep.store(on as u32, Ordering::Relaxed);
-        add(&counters.tracked);
-        let _ = q.free.push(slot);
     }
+    // Before the daemon stops: the frames not yet final get their final revision, here.
     if let Some(h) = hybrid.as_mut() {
-        // The frames not yet final get their final revision before the daemon stops.
-        h.reset(&mut emit);
+        h.reset(&mut out.sink());
+    }
+    while let Some(mut c) = out.closing.pop_front() {
+        c.finish(&mut |u| {
+            if out.poses.push(pose_sample(u)).is_err() {
+                add(&counters.poses_dropped);
+            }
+        });
+    }
+    q.publisher.unpark();
+}
+
+/// The finish thread: the final revision of each closed sweep (the fit over all of it) to the
+/// publisher, waiting for room rather than dropping (it is off the frame path); the sweep's
+/// buffers back to the tracking stage.
+fn finish_stage(
+    mut closed: rtrb::Consumer<ClosedSweep>,
+    mut recycled: rtrb::Producer<ClosedSweep>,
+    mut poses: rtrb::Producer<PoseSample>,
+    publisher: Thread,
+    instrument: Option<Instrument>,
+    counters: &Counters,
+    shutdown: &Shutdown,
+) {
+    loop {
+        let done = shutdown.is_triggered() && counters.tracking_finished.load(Ordering::Acquire);
+        instrumented(instrument, "finish", || {
+            while let Ok(mut c) = closed.pop() {
+                c.finish(&mut |u| {
+                    let mut sample = pose_sample(u);
+                    while let Err(rtrb::PushError::Full(back)) = poses.push(sample) {
+                        sample = back;
+                        publisher.unpark();
+                        std::thread::park_timeout(Duration::from_millis(1));
+                    }
+                });
+                publisher.unpark();
+                let _ = recycled.push(c);
+            }
+        });
+        if done && closed.is_empty() {
+            break;
+        }
+        std::thread::park_timeout(IDLE);
     }
 }
 
@@ -546,7 +735,7 @@ fn pose_sample(u: &PoseUpdate) -> PoseSample {
 /// control requests to the tracking stage.
 fn publish_stage(
     config: &PipelineConfig,
-    mut poses: rtrb::Consumer<PoseSample>,
+    mut poses: [rtrb::Consumer<PoseSample>; 2],
     mut requests: rtrb::Producer<Request>,
     sensor_stats: watch::Receiver<DriverStats>,
     counters: &Counters,
@@ -559,37 +748,51 @@ fn publish_stage(
     let started = HostTime::now();
     let mut last_status: Option<(HostTime, (u32, u32, u32, u32))> = None;
     loop {
-        // Stop once the tracking stage has queued its last poses.
+        // Stop once the tracking and finish stages have queued their last poses.
         let stopping =
-            shutdown.is_triggered() && counters.tracking_finished.load(Ordering::Acquire);
-        while let Ok(mut p) = poses.pop() {
-            p.published_ns = HostTime::now().as_nanos();
-            pose_publisher.send(&p)?;
-            add(&counters.poses_published);
-        }
+            shutdown.is_triggered() && counters.finishing_finished.load(Ordering::Acquire);
+        let result = instrumented(
+            config.instrument,
+            "publish",
+            || -> Result<(), StageError> {
+                for queue in &mut poses {
+                    while let Ok(mut p) = queue.pop() {
+                        p.published_ns = HostTime::now().as_nanos();
+                        pose_publisher.send(&p)?;
+                        add(&counters.poses_published);
+                    }
+                }
+                if stopping {
+                    return Ok(());
+                }
+                control.poll(|id| match Request::from_event_id(id) {
+                    Some(r) => {
+                        let _ = requests.push(r);
+                    }
+                    None => tracing::warn!(event_id = id, "unknown control request"),
+                })?;
+                let now = HostTime::now();
+                let states = (
+                    counters.digitiser_state.load(Ordering::Relaxed),
+                    counters.sensor_state.load(Ordering::Relaxed),
+                    counters.sweep.load(Ordering::Relaxed),
+                    counters.in_sweep.load(Ordering::Relaxed),
+                );
+                let due = last_status.is_none_or(|(at, s)| {
+                    s != states || now.saturating_duration_since(at) >= Duration::from_secs(1)
+                });
+                if due {
+                    let s = *sensor_stats.borrow();
+                    status_publisher.send(&status(config, counters, &s, started, now))?;
+                    add(&counters.statuses_published);
+                    last_status = Some((now, states));
+                }
+                Ok(())
+            },
+        );
+        result?;
         if stopping {
             break;
-        }
-        control.poll(|id| match Request::from_event_id(id) {
-            Some(r) => {
-                let _ = requests.push(r);
-            }
-            None => tracing::warn!(event_id = id, "unknown control request"),
-        })?;
-        let now = HostTime::now();
-        let states = (
-            counters.digitiser_state.load(Ordering::Relaxed),
-            counters.sensor_state.load(Ordering::Relaxed),
-            counters.sweep.load(Ordering::Relaxed),
-            counters.in_sweep.load(Ordering::Relaxed),
-        );
-        let due = last_status.is_none_or(|(at, s)| {
-            s != states || now.saturating_duration_since(at) >= Duration::from_secs(1)
-        });
-        if due {
-            let s = *sensor_stats.borrow();
-            status_publisher.send(&status(config, counters, &s, started, now))?;
-            last_status = Some((now, states));
         }
         std::thread::park_timeout(Duration::from_millis(5));
     }

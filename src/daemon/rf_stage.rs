@@ -5,6 +5,7 @@
 //! hand it on, and count what went wrong (lost and torn frames, producer restarts). Buffers are
 //! remade only when a restarted producer changes the geometry.
 
+use super::instrument::{instrumented, Instrument};
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
 use freehand_clock::{ClockModel, HostTime};
 use freehand_digitiser::{ReadEvent, RfFrame, RingError, RingReader};
@@ -48,6 +49,7 @@ pub fn run_rf_stage(
     ring: &Path,
     config: &EnvelopeConfig,
     stop: &AtomicBool,
+    instrument: Option<Instrument>,
     mut on_frame: impl FnMut(&mut EnvelopeFrame, HostTime, &RfStageStats),
 ) -> Result<RfStageStats, RfStageError> {
     let mut stats = RfStageStats::default();
@@ -82,34 +84,38 @@ pub fn run_rf_stage(
     let mut clock = frame_clock(&reader);
     let mut envelope_time = Duration::ZERO;
     while !stop.load(Ordering::Relaxed) {
-        match reader.read(&mut rf, Duration::from_millis(100))? {
-            ReadEvent::Frame { lost } => {
-                if let Some(lost) = lost {
-                    tracing::warn!(first = lost.first, count = lost.count, "RF frames lost");
+        instrumented(instrument, "rf", || -> Result<(), RfStageError> {
+            match reader.read(&mut rf, Duration::from_millis(100))? {
+                ReadEvent::Frame { lost } => {
+                    if let Some(lost) = lost {
+                        tracing::warn!(first = lost.first, count = lost.count, "RF frames lost");
+                    }
+                    let t = Instant::now();
+                    detector.process(&rf, &mut envelope);
+                    envelope_time += t.elapsed();
+                    let r = reader.stats();
+                    stats.frames += 1;
+                    stats.lost = r.lost;
+                    stats.torn = r.torn;
+                    stats.latency_us =
+                        HostTime::now().signed_nanos_since(rf.committed) as f64 / 1e3;
+                    stats.latency_max_us = stats.latency_max_us.max(stats.latency_us);
+                    stats.envelope_ms = envelope_time.as_secs_f64() * 1e3 / stats.frames as f64;
+                    let acquired = clock.push(rf.digitiser_ticks, rf.committed);
+                    on_frame(&mut envelope, acquired, &stats);
                 }
-                let t = Instant::now();
-                detector.process(&rf, &mut envelope);
-                envelope_time += t.elapsed();
-                let r = reader.stats();
-                stats.frames += 1;
-                stats.lost = r.lost;
-                stats.torn = r.torn;
-                stats.latency_us = HostTime::now().signed_nanos_since(rf.committed) as f64 / 1e3;
-                stats.latency_max_us = stats.latency_max_us.max(stats.latency_us);
-                stats.envelope_ms = envelope_time.as_secs_f64() * 1e3 / stats.frames as f64;
-                let acquired = clock.push(rf.digitiser_ticks, rf.committed);
-                on_frame(&mut envelope, acquired, &stats);
-            }
-            ReadEvent::TimedOut => {}
-            ReadEvent::Reattached { epoch } => {
-                stats.reattached += 1;
-                tracing::info!(epoch, "RF producer restarted");
-                clock = frame_clock(&reader);
-                if detector.rf_geometry() != reader.geometry() {
-                    (detector, rf, envelope) = make(&reader)?;
+                ReadEvent::TimedOut => {}
+                ReadEvent::Reattached { epoch } => {
+                    stats.reattached += 1;
+                    tracing::info!(epoch, "RF producer restarted");
+                    clock = frame_clock(&reader);
+                    if detector.rf_geometry() != reader.geometry() {
+                        (detector, rf, envelope) = make(&reader)?;
+                    }
                 }
             }
-        }
+            Ok(())
+        })?;
     }
     Ok(stats)
 }

@@ -57,15 +57,25 @@ fn compose(
     relative: &[Isometry3<f64>],
     correction: impl Fn(usize) -> Isometry3<f64>,
 ) -> Vec<Isometry3<f64>> {
-    let mut q = offset;
     let mut out = Vec::with_capacity(relative.len());
+    compose_each(offset, relative, correction, |_, q| out.push(*q));
+    out
+}
+
+/// Q_f of every frame in turn, to `visit` (nothing stored).
+fn compose_each(
+    offset: Isometry3<f64>,
+    relative: &[Isometry3<f64>],
+    correction: impl Fn(usize) -> Isometry3<f64>,
+    mut visit: impl FnMut(usize, &Isometry3<f64>),
+) {
+    let mut q = offset;
     for (f, r) in relative.iter().enumerate() {
         if f > 0 {
             q = q * r * correction(f);
         }
-        out.push(q);
+        visit(f, &q);
     }
-    out
 }
 
 /// A corrected sweep.
@@ -88,9 +98,17 @@ pub(super) struct OrientationProblem<'a> {
     pub(super) centre: Vector3<f64>,
 }
 
+/// The orientation fit's parameters: 12 cubic coefficients (tilt, yaw, roll), then O as a
+/// rotation vector.
+pub(super) type OrientationParameters = [f64; 15];
+
 impl OrientationProblem<'_> {
-    /// Parameters: 12 cubic coefficients (tilt, yaw, roll), then O as a rotation vector.
-    pub(super) fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
+    /// Q_f of every frame in turn, to `visit`.
+    pub(super) fn each_pose(
+        &self,
+        p: &OrientationParameters,
+        visit: impl FnMut(usize, &Isometry3<f64>),
+    ) {
         let n = self.relative.len();
         let about_centre = |f: usize| {
             let t = t_of(f, n);
@@ -99,36 +117,55 @@ impl OrientationProblem<'_> {
                 * Isometry3::translation(-self.centre.x, -self.centre.y, -self.centre.z)
         };
         let offset = UnitQuaternion::from_scaled_axis(Vector3::new(p[12], p[13], p[14]));
-        compose(
+        compose_each(
             Isometry3::from_parts(Translation3::identity(), offset),
             self.relative,
             about_centre,
-        )
+            visit,
+        );
+    }
+
+    pub(super) fn poses(&self, p: &OrientationParameters) -> Vec<Isometry3<f64>> {
+        let mut out = Vec::with_capacity(self.relative.len());
+        self.poses_into(p, &mut out);
+        out
+    }
+
+    /// The poses into `out` (its old contents replaced; no allocation within its capacity).
+    pub(super) fn poses_into(&self, p: &OrientationParameters, out: &mut Vec<Isometry3<f64>>) {
+        out.clear();
+        self.each_pose(p, |_, q| out.push(*q));
     }
 }
 
 impl LeastSquares for OrientationProblem<'_> {
-    type Point = Vec<f64>;
+    type Point = OrientationParameters;
 
     fn dimension(&self) -> usize {
         15
     }
 
-    fn residuals(&self, p: &Vec<f64>) -> DVector<f64> {
-        let poses = self.poses(p);
-        let mut r = DVector::zeros(3 * poses.len());
-        for (f, (q, m)) in poses.iter().zip(self.measured).enumerate() {
-            let Some(m) = m else { continue };
-            let [t, y, roll] = tilt_yaw_roll(&(m.inverse() * q.rotation));
-            r[3 * f] = t;
-            r[3 * f + 1] = y;
-            r[3 * f + 2] = roll;
-        }
-        r
+    fn residuals(&self, p: &OrientationParameters) -> DVector<f64> {
+        let mut r = Vec::new();
+        self.residuals_into(p, &mut r);
+        DVector::from_vec(r)
     }
 
-    fn moved(&self, p: &Vec<f64>, step: &[f64]) -> Vec<f64> {
-        added(p, step)
+    fn residuals_into(&self, p: &OrientationParameters, out: &mut Vec<f64>) {
+        out.clear();
+        out.resize(3 * self.relative.len(), 0.0);
+        self.each_pose(p, |f, q| {
+            if let Some(m) = self.measured[f] {
+                let [t, y, roll] = tilt_yaw_roll(&(m.inverse() * q.rotation));
+                out[3 * f] = t;
+                out[3 * f + 1] = y;
+                out[3 * f + 2] = roll;
+            }
+        });
+    }
+
+    fn moved(&self, p: &OrientationParameters, step: &[f64]) -> OrientationParameters {
+        std::array::from_fn(|k| p[k] + step[k])
     }
 }
 
@@ -138,8 +175,8 @@ pub(super) fn orientation_start(
     s0: &Isometry3<f64>,
     sk: &Isometry3<f64>,
     mk: &UnitQuaternion<f64>,
-) -> Vec<f64> {
-    let mut start = vec![0.0; 15];
+) -> OrientationParameters {
+    let mut start = [0.0; 15];
     let o = mk * (s0.inverse() * sk).rotation.inverse();
     start[12..15].copy_from_slice(o.scaled_axis().as_slice());
     start
@@ -170,7 +207,7 @@ pub fn correct_orientation(
     Ok(CorrectedSweep {
         poses: problem.poses(&p),
         residual_rms: (cost / (3 * sensorless.len()) as f64).sqrt(),
-        parameters: p,
+        parameters: p.to_vec(),
     })
 }
 

@@ -10,13 +10,19 @@
 //! Each push re-normalises the cubics to the grown sweep (t = f / (F − 1): a coefficient of tᵏ
 //! scales by ((F' − 1) / (F − 1))ᵏ, so the curves keep their shape in frames) and warm-starts a
 //! few Levenberg–Marquardt steps from the previous solution.
+//!
+//! Real-time clean: built [`IncrementalOrientation::with_capacity`] for the longest sweep, a
+//! push and the final fit allocate nothing, and [`IncrementalOrientation::restart`] makes it
+//! ready for the next sweep with its buffers kept.
 
-use super::correction::{orientation_start, CorrectedSweep, CorrectionError, OrientationProblem};
-use crate::optimize::levenberg_marquardt;
+use super::correction::{
+    orientation_start, CorrectionError, OrientationParameters, OrientationProblem,
+};
+use crate::optimize::{levenberg_marquardt_in, Workspace};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 /// Fewer frames than this: no fit yet (the poses are the sensorless ones in G).
-const MIN_FRAMES: usize = 4;
+pub const MIN_FRAMES: usize = 4;
 /// Levenberg–Marquardt steps per pushed frame (warm start).
 const STEPS_PER_FRAME: usize = 3;
 /// Frames the live fit spans once the sweep is longer (5 s at 30 frames/s): the cost of a push
@@ -26,7 +32,7 @@ pub const LIVE_WINDOW: usize = 150;
 /// The live fit over the last [`LIVE_WINDOW`] frames: where it starts, its parameters, its poses.
 struct Window {
     start: usize,
-    parameters: Vec<f64>,
+    parameters: OrientationParameters,
     poses: Vec<Isometry3<f64>>,
 }
 
@@ -40,23 +46,50 @@ pub struct IncrementalOrientation {
     measured: Vec<Option<UnitQuaternion<f64>>>,
     /// The sweep's first sensorless pose.
     first: Option<Isometry3<f64>>,
-    parameters: Vec<f64>,
+    parameters: OrientationParameters,
     /// Once the sweep is longer than the live window.
     window: Option<Window>,
+    /// The window's buffers while no window is live.
+    spare_poses: Vec<Isometry3<f64>>,
+    /// The final revision, once finished.
+    finished: Vec<Isometry3<f64>>,
+    workspace: Workspace,
 }
 
 impl IncrementalOrientation {
     /// A new sweep of frames whose centre is `centre` (B-scan mm).
     pub fn new(centre: Vector3<f64>) -> IncrementalOrientation {
+        IncrementalOrientation::with_capacity(centre, 0)
+    }
+
+    /// As [`IncrementalOrientation::new`], with room for `frames` frames: up to that, nothing
+    /// allocates.
+    pub fn with_capacity(centre: Vector3<f64>, frames: usize) -> IncrementalOrientation {
         IncrementalOrientation {
             centre,
             last: None,
-            relative: Vec::new(),
-            measured: Vec::new(),
+            relative: Vec::with_capacity(frames),
+            measured: Vec::with_capacity(frames),
             first: None,
-            parameters: Vec::new(),
+            parameters: [0.0; 15],
             window: None,
+            spare_poses: Vec::with_capacity(LIVE_WINDOW),
+            finished: Vec::with_capacity(frames),
+            workspace: Workspace::with_capacity(3 * frames.max(LIVE_WINDOW), 15),
         }
+    }
+
+    /// Ready for a new sweep, its buffers kept.
+    pub fn restart(&mut self) {
+        self.last = None;
+        self.relative.clear();
+        self.measured.clear();
+        self.first = None;
+        self.parameters = [0.0; 15];
+        if let Some(w) = self.window.take() {
+            self.spare_poses = w.poses;
+        }
+        self.finished.clear();
     }
 
     /// Frames so far.
@@ -115,11 +148,31 @@ impl IncrementalOrientation {
                     curve[2] *= scale;
                 }
             }
-            let problem = self.problem();
-            let (p, _) = levenberg_marquardt(&problem, self.parameters.clone(), STEPS_PER_FRAME);
+            let problem = OrientationProblem {
+                relative: &self.relative,
+                measured: &self.measured,
+                centre: self.centre,
+            };
+            let (p, _) = levenberg_marquardt_in(
+                &problem,
+                self.parameters,
+                STEPS_PER_FRAME,
+                &mut self.workspace,
+            );
             self.parameters = p;
         }
-        *self.poses().last().expect("a frame")
+        self.full_fit_pose(n)
+    }
+
+    /// Frame f's pose in the fit over all frames with the current parameters.
+    fn full_fit_pose(&self, f: usize) -> Isometry3<f64> {
+        let mut pose = Isometry3::identity();
+        self.problem().each_pose(&self.parameters, |k, q| {
+            if k == f {
+                pose = *q;
+            }
+        });
+        pose
     }
 
     /// The live fit once the sweep is longer than the window: the window moves on by one frame,
@@ -127,10 +180,14 @@ impl IncrementalOrientation {
     /// rotation), the curves are warm-started.
     fn push_windowed(&mut self, frames: usize) -> Isometry3<f64> {
         let start = frames - LIVE_WINDOW;
-        let (anchor, mut parameters) = match self.window.take() {
-            Some(w) => (w.poses[start - w.start], w.parameters),
+        let (anchor, mut parameters, mut poses) = match self.window.take() {
+            Some(w) => (w.poses[start - w.start], w.parameters, w.poses),
             // Leaving the growing fit: its pose of the new first frame.
-            None => (self.poses()[start], self.parameters.clone()),
+            None => (
+                self.full_fit_pose(start),
+                self.parameters,
+                std::mem::take(&mut self.spare_poses),
+            ),
         };
         parameters[12..15].copy_from_slice(anchor.rotation.scaled_axis().as_slice());
         let problem = OrientationProblem {
@@ -138,9 +195,11 @@ impl IncrementalOrientation {
             measured: &self.measured[start..],
             centre: self.centre,
         };
-        let (p, _) = levenberg_marquardt(&problem, parameters, STEPS_PER_FRAME);
+        let (p, _) =
+            levenberg_marquardt_in(&problem, parameters, STEPS_PER_FRAME, &mut self.workspace);
         let shift = Translation3::from(anchor.translation.vector);
-        let poses: Vec<Isometry3<f64>> = problem.poses(&p).into_iter().map(|q| shift * q).collect();
+        poses.clear();
+        problem.each_pose(&p, |_, q| poses.push(shift * q));
         let last = *poses.last().expect("a window");
         self.window = Some(Window {
             start,
@@ -158,26 +217,51 @@ impl IncrementalOrientation {
         }
     }
 
-    /// The current revision of every frame's corrected pose (before the live window: the last
-    /// full fit's).
-    pub fn poses(&self) -> Vec<Isometry3<f64>> {
-        let mut poses = self.problem().poses(&self.parameters);
+    /// The current revision of every frame's corrected pose into `out` (before the live window:
+    /// the last full fit's).
+    pub fn poses_into(&self, out: &mut Vec<Isometry3<f64>>) {
+        self.problem().poses_into(&self.parameters, out);
         if let Some(w) = &self.window {
-            poses.truncate(w.start);
-            poses.extend_from_slice(&w.poses);
+            out.truncate(w.start);
+            out.extend_from_slice(&w.poses);
         }
-        poses
     }
 
-    /// Ends the sweep: the fit to convergence over all of it (the batch result).
-    pub fn finish(&mut self) -> Result<CorrectedSweep, CorrectionError> {
+    /// The current revision of every frame's corrected pose.
+    pub fn poses(&self) -> Vec<Isometry3<f64>> {
+        let mut out = Vec::with_capacity(self.len());
+        self.poses_into(&mut out);
+        out
+    }
+
+    /// Frame f's measurement arrived late (or was refined): the next fits and the final revision
+    /// use it. Frames before the live window are not refitted until the final revision.
+    pub fn set_measured(&mut self, f: usize, measured: UnitQuaternion<f64>) {
+        if let Some(m) = self.measured.get_mut(f) {
+            *m = Some(measured);
+        }
+    }
+
+    /// The final revision: [`IncrementalOrientation::finish`]'s, or for a sweep too short to
+    /// fit, the poses as they are.
+    pub fn final_revision(&mut self) -> &[Isometry3<f64>] {
+        if self.finish().is_err() {
+            let mut finished = std::mem::take(&mut self.finished);
+            self.poses_into(&mut finished);
+            self.finished = finished;
+        }
+        &self.finished
+    }
+
+    /// Ends the sweep: the fit to convergence over all of it (the batch result); the final
+    /// revision of every frame.
+    pub fn finish(&mut self) -> Result<&[Isometry3<f64>], CorrectionError> {
         if self.len() < MIN_FRAMES {
             return Err(CorrectionError::TooFewFrames {
                 frames: self.len(),
                 needed: MIN_FRAMES,
             });
         }
-        let problem = self.problem();
         // After a live window the full fit's parameters are stale: start as the batch does.
         let start = match (&self.window, self.first) {
             (Some(_), Some(first)) => match self.measured.iter().position(Option::is_some) {
@@ -188,18 +272,24 @@ impl IncrementalOrientation {
                             .fold(Isometry3::identity(), |a, r| a * r);
                     orientation_start(&first, &sk, &self.measured[k].expect("measured"))
                 }
-                None => self.parameters.clone(),
+                None => self.parameters,
             },
-            _ => self.parameters.clone(),
+            _ => self.parameters,
         };
-        let (p, cost) = levenberg_marquardt(&problem, start, 100);
-        self.window = None;
+        let problem = OrientationProblem {
+            relative: &self.relative,
+            measured: &self.measured,
+            centre: self.centre,
+        };
+        let (p, _) = levenberg_marquardt_in(&problem, start, 100, &mut self.workspace);
+        if let Some(w) = self.window.take() {
+            self.spare_poses = w.poses;
+        }
         self.parameters = p;
-        Ok(CorrectedSweep {
-            poses: self.poses(),
-            residual_rms: (cost / (3 * self.len()) as f64).sqrt(),
-            parameters: self.parameters.clone(),
-        })
+        let mut finished = std::mem::take(&mut self.finished);
+        self.poses_into(&mut finished);
+        self.finished = finished;
+        Ok(&self.finished)
     }
 }
 
@@ -273,7 +363,7 @@ mod tests {
             .map(|(s, t)| s.rotation.angle_to(&t.rotation).to_degrees())
             .fold(0.0, f64::max);
         let batch = correct_orientation(&sensorless, &measured, centre).unwrap();
-        let final_revision = inc.finish().unwrap();
+        let final_revision = inc.finish().unwrap().to_vec();
         // As first published: early frames have only the measurements so far, so they carry the
         // sensor's noise (0.17° per axis here); once the sweep has grown, within 1.5× the
         // batch's error (or 0.1°).
@@ -294,7 +384,6 @@ mod tests {
         );
         // The final revision equals the batch result.
         let worst = final_revision
-            .poses
             .iter()
             .zip(&batch.poses)
             .map(|(a, b)| a.rotation.angle_to(&b.rotation).to_degrees())

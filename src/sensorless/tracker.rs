@@ -29,7 +29,7 @@
 //! tables, and the last frame's diagnostics in reused buffers (tested with a counting allocator).
 
 use super::curves::DecorrelationCurves;
-use crate::drift::ransac::{filter, DistanceEstimate};
+use crate::drift::ransac::{filter, DistanceEstimate, MeasuredSlopes};
 use crate::orientation::tilt_yaw_roll;
 use crate::signal::EnvelopeFrame;
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
@@ -590,7 +590,13 @@ impl SensorlessTracker {
                         sd_mm: p.sigma_mm,
                     }),
             );
-            let Some(plane) = filter(&self.estimates, b, c, &mut self.inliers) else {
+            let slopes = MeasuredSlopes {
+                b,
+                c,
+                b_sd: MEASURED_ANGLE_SIGMA,
+                c_sd: MEASURED_ANGLE_SIGMA,
+            };
+            let Some(plane) = filter(&self.estimates, slopes, &mut self.inliers) else {
                 return false;
             };
             fit.offset_mm = plane.a;
