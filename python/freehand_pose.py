@@ -36,6 +36,8 @@ MAGNETIC_DISTURBANCE = 1 << 4
 SWEEP_START = 1 << 5
 SWEEP_END = 1 << 6
 FRAMES_DROPPED_BEFORE = 1 << 7
+SPEED_BELOW_RANGE = 1 << 8
+SPEED_ABOVE_RANGE = 1 << 9
 
 # Control requests (event ids on <prefix>/control)
 START_SWEEP = 1

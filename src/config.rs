@@ -44,6 +44,9 @@ pub struct TrackingConfig {
     pub still_for_s: f64,
     /// A sweep longer than this many frames is ended.
     pub max_sweep_frames: usize,
+    /// The elevational speeds the tracker is trusted at (mm/s): a sweep's frames outside are
+    /// flagged `SPEED_BELOW_RANGE` / `SPEED_ABOVE_RANGE`.
+    pub speed_range_mm_s: [f64; 2],
 }
 
 impl Default for TrackingConfig {
@@ -56,6 +59,7 @@ impl Default for TrackingConfig {
             window_s: sweep.window_s,
             still_for_s: sweep.still_for_s,
             max_sweep_frames: 1800,
+            speed_range_mm_s: [1.0, 10.0],
         }
     }
 }
@@ -74,9 +78,9 @@ impl TrackingConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AlignSection {
-    /// How long past a frame's smoothing window (and the sensor's lag) the sample after it is
+    /// How long past a frame's smoothing window (and the sensor's lag) the samples after it are
     /// waited for before its first pose, ms; then the orientation is extrapolated (and refined
-    /// for the final revision when the samples come). 0, the default: never wait.
+    /// for the final revision when the samples come). 0: never wait.
     pub max_wait_ms: f64,
     /// A sensor silent for longer than this is missing (sensorless-only poses), ms.
     pub missing_after_ms: f64,
@@ -88,7 +92,7 @@ pub struct AlignSection {
 impl Default for AlignSection {
     fn default() -> Self {
         AlignSection {
-            max_wait_ms: 0.0,
+            max_wait_ms: 30.0,
             missing_after_ms: 250.0,
             smoothing_ms: 33.0,
         }
@@ -352,6 +356,13 @@ impl Config {
             return Err(invalid(
                 "align.smoothing_ms",
                 format!("expected 0 to 500 ms, found {}", self.align.smoothing_ms),
+            ));
+        }
+        let [low, high] = t.speed_range_mm_s;
+        if !(low.is_finite() && high.is_finite() && 0.0 <= low && low < high) {
+            return Err(invalid(
+                "tracking.speed_range_mm_s",
+                format!("expected [low, high] with 0 <= low < high mm/s, found [{low}, {high}]"),
             ));
         }
         if t.max_sweep_frames < 8 {

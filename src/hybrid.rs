@@ -15,9 +15,9 @@
 //!    sweep never holds up the next frame.
 //!
 //! A frame's orientation may be refined after its first pose ([`HybridTracker::refine`],
-//! [`ClosedSweep::refine`]): the daemon publishes a frame at once with the orientation
-//! extrapolated, and the interpolated value, once the sensor's samples after the frame have
-//! come, goes into the fit and the final revision.
+//! [`ClosedSweep::refine`]): when the daemon publishes a frame with the orientation
+//! extrapolated (the sensor's samples after it late, or `align.max_wait_ms = 0`), the
+//! interpolated value, once they have come, goes into the fit and the final revision.
 //!
 //! Poses are `recon_from_bscan`: the reconstruction frame has the MT9-B's global axes; each
 //! segment's corrected poses start where the live path (revision 0) was when it began. Without a
@@ -54,6 +54,8 @@ pub struct HybridConfig {
     /// The tracker's references (frames back).
     pub references: Vec<usize>,
     pub grid: PatchGrid,
+    /// The elevational speeds the tracker is trusted at (mm/s), for the speed flags.
+    pub speed_range_mm_s: [f64; 2],
 }
 
 /// One frame's input.
@@ -122,13 +124,35 @@ struct Segment {
 
 impl Segment {
     fn new(config: &HybridConfig) -> Box<Segment> {
+        let mut records = Vec::with_capacity(config.max_segment_frames);
+        let blank = PoseUpdate {
+            frame: 0,
+            acquired: HostTime::from_nanos(0),
+            revision: 0,
+            sweep: 0,
+            flags: 0,
+            sensorless: Isometry3::identity(),
+            corrected: Isometry3::identity(),
+            elevation_sd_mm: 0.0,
+            tilt_sd_rad: 0.0,
+            yaw_sd_rad: 0.0,
+            quality: 0.0,
+        };
+        crate::memory::prefault(
+            &mut records,
+            Record {
+                update: blank,
+                measured: None,
+                time_s: 0.0,
+            },
+        );
         Box::new(Segment {
             corrector: IncrementalOrientation::with_capacity(
                 config.centre,
                 config.max_segment_frames,
             ),
             origin: Translation3::identity(),
-            records: Vec::with_capacity(config.max_segment_frames),
+            records,
             sweep_end: None,
         })
     }
@@ -351,6 +375,14 @@ impl HybridTracker {
             self.flush_pending(time_s - self.config.sweep.window_s, out);
             self.begin_sweep();
             flag |= flags::SWEEP_START;
+        }
+        if let (Some(_), Some(speed)) = (&self.segment, self.boundaries.speed_mm_s()) {
+            let [low, high] = self.config.speed_range_mm_s;
+            if speed < low {
+                flag |= flags::SPEED_BELOW_RANGE;
+            } else if speed > high {
+                flag |= flags::SPEED_ABOVE_RANGE;
+            }
         }
         let mut update = PoseUpdate {
             frame: input.envelope.frame_number,

@@ -28,6 +28,7 @@ pub mod drift;
 pub mod evaluate;
 pub mod hybrid;
 pub mod logging;
+pub mod memory;
 pub mod optimize;
 pub mod orientation;
 pub mod publish;

@@ -75,6 +75,35 @@ pub fn central_differences<P: LeastSquares + ?Sized>(
     }
 }
 
+/// ∂r/∂step at `x` by forward differences, into `j` (column-major): n + 1 evaluations of the
+/// residuals instead of 2n, for problems whose residuals are smooth (no wrapped angles) and
+/// costly (the drift correction's, a pass over the sweep each).
+pub fn forward_differences<P: LeastSquares + ?Sized>(
+    problem: &P,
+    x: &P::Point,
+    scratch: &mut Scratch,
+    j: &mut Vec<f64>,
+) {
+    const H: f64 = 1e-7;
+    let n = problem.dimension();
+    scratch.step.clear();
+    scratch.step.resize(n, 0.0);
+    problem.residuals_into(x, &mut scratch.minus);
+    j.clear();
+    for k in 0..n {
+        scratch.step[k] = H;
+        problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.plus);
+        scratch.step[k] = 0.0;
+        j.extend(
+            scratch
+                .plus
+                .iter()
+                .zip(&scratch.minus)
+                .map(|(p, m)| (p - m) / H),
+        );
+    }
+}
+
 /// The buffers of a fit, kept between fits so that a warm one allocates nothing.
 #[derive(Default)]
 pub struct Workspace {
@@ -90,8 +119,13 @@ pub struct Workspace {
 
 impl Workspace {
     /// A workspace already grown for `residuals` residuals of `dimension` parameters.
+    /// Its buffers are resident from the start ([`crate::memory::prefault`]).
     pub fn with_capacity(residuals: usize, dimension: usize) -> Workspace {
-        let v = |n: usize| Vec::with_capacity(n);
+        let v = |n: usize| {
+            let mut v = Vec::with_capacity(n);
+            crate::memory::prefault(&mut v, 0.0);
+            v
+        };
         Workspace {
             r: v(residuals),
             candidate_r: v(residuals),

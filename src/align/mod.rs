@@ -247,8 +247,11 @@ impl<T: Interpolate> Aligner<T> {
         })
     }
 
-    /// Past the newest sample `last` (index `after − 1`): the fit over the newest window's
-    /// samples (its noise averaged, as between samples), or along the last two samples' motion.
+    /// Past the newest sample `last` (index `after − 1`): the fit over the newest 2 × smoothing of
+    /// samples (their noise averaged, as between samples), or along the last two samples' motion.
+    /// (A longer span, 4 × smoothing, averages more noise but lags a rotation whose rate
+    /// changes: measured on tests/daemon.rs, the live tilt error went from −0.17° to −0.25° and,
+    /// through the RANSAC filter's slopes, the final one from +0.03° to −0.22°.)
     fn beyond(&self, frame: HostTime, after: usize, last: T) -> T {
         let newest = self.samples[after - 1].0;
         let h = 2 * self.config.smoothing.as_nanos() as i64;

@@ -294,5 +294,12 @@ pub fn run(config: &Config, args: DemoArgs) -> anyhow::Result<()> {
     println!("\n{}", evaluation.table());
     println!("  tracked: the images' track (the MT9-B fixing the plane fits' tilt and yaw, the RANSAC filter);");
     println!("  orientation_incremental: the corrected poses as first published, live; orientation: the sweep's final revision");
+    let figure = work.join(format!("figure6-{}.svg", scenario.name));
+    std::fs::write(&figure, evaluation.figure_svg())
+        .with_context(|| format!("writing the figure {}", figure.display()))?;
+    println!(
+        "\n  Figure 6 (accumulated elevation and tilt, each method against the truth): {}",
+        figure.display()
+    );
     Ok(())
 }

@@ -71,6 +71,10 @@ pub struct DriftArgs {
     session: PathBuf,
     #[command(flatten)]
     options: DriftOptions,
+    /// Write the paper's Figure 6 for the sweep: accumulated elevation and tilt of every method
+    /// against the truth (SVG).
+    #[arg(long)]
+    plot: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -158,6 +162,10 @@ fn drift_of(
 
 fn drift(a: DriftArgs) -> anyhow::Result<()> {
     let e = drift_of(&SessionDir::new(&a.session), &a.options)?;
+    if let Some(path) = &a.plot {
+        std::fs::write(path, e.figure_svg())
+            .with_context(|| format!("writing the figure {}", path.display()))?;
+    }
     if a.options.json {
         println!("{}", serde_json::to_string(&e)?);
     } else {
@@ -168,10 +176,17 @@ fn drift(a: DriftArgs) -> anyhow::Result<()> {
 
 fn drift_table(a: DriftTableArgs) -> anyhow::Result<()> {
     let (work, _keep) = work_dir(a.work)?;
-    let evaluations = sessions(&a.inputs, 1, &work)?
+    let dirs = sessions(&a.inputs, 1, &work)?;
+    let bar = super::progress(dirs.len(), "sessions", "tracking and correcting".into());
+    let evaluations = dirs
         .iter()
-        .map(|dir| drift_of(dir, &a.options))
+        .map(|dir| {
+            let e = drift_of(dir, &a.options);
+            bar.inc(1);
+            e
+        })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    bar.finish_and_clear();
     let summary = freehand::evaluate::drift::summary(&evaluations);
     if a.options.json {
         let v = serde_json::json!({ "sessions": evaluations, "summary": summary });
@@ -301,7 +316,9 @@ fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
     let dirs = sessions(&a.inputs, a.repeats, &work)?;
     let mut r_sb = Vec::new();
     let mut runs = Vec::new();
+    let bar = super::progress(dirs.len(), "sessions", "calibrating".into());
     for (k, dir) in dirs.iter().enumerate() {
+        bar.set_position(k as u64);
         let lines = cal::session_lines(dir)?;
         let track = inputs::session_sensor(dir)?;
         let c = cal::spatial_calibration(&lines, &track, a.sensor_offset_ms * 1e-3)
@@ -318,6 +335,7 @@ fn precision(a: PrecisionArgs) -> anyhow::Result<()> {
         r_sb.push(c.r_sb);
         runs.push(c);
     }
+    bar.finish_and_clear();
     let truth = true_r_sb(&dirs[0]);
     let report = calibration_precision(&r_sb, truth).ok_or_else(|| anyhow!("no calibrations"))?;
     if a.json {

@@ -104,20 +104,30 @@ impl Command {
     }
 }
 
+/// A progress bar of `len` steps of `unit` on stderr when it is a terminal (hidden otherwise).
+pub fn progress(len: usize, unit: &str, message: String) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len as u64).with_style(
+        indicatif::ProgressStyle::with_template(&format!(
+            "  {{msg}} [{{bar:30}}] {{pos}}/{{len}} {unit}, {{eta}} left"
+        ))
+        .expect("a valid template")
+        .progress_chars("=> "),
+    );
+    bar.set_message(message);
+    bar
+}
+
 /// Renders a scenario into `dir` with a progress bar on a terminal (nothing when stderr is not
 /// one).
 pub fn render_session(
     scenario: &freehand::sim::Scenario,
     dir: &std::path::Path,
 ) -> anyhow::Result<freehand::session_dir::SessionSummary> {
-    let bar = indicatif::ProgressBar::new(scenario.frames() as u64).with_style(
-        indicatif::ProgressStyle::with_template(
-            "  {msg} [{bar:30}] {pos}/{len} frames, {eta} left",
-        )
-        .expect("a valid template")
-        .progress_chars("=> "),
+    let bar = progress(
+        scenario.frames(),
+        "frames",
+        format!("rendering {}", scenario.name),
     );
-    bar.set_message(format!("rendering {}", scenario.name));
     let summary = freehand::sim::session::run_with_progress(scenario, dir, &mut |done, _| {
         bar.set_position(done as u64)
     })?;

@@ -10,10 +10,9 @@
 //!                  ◄──poses (a sweep's final revision)────────────────── finish thread
 //! ```
 //!
-//! A frame is tracked as soon as it is there: its orientation is the aligner's at once
-//! (extrapolated unless `align.max_wait_ms` lets it wait), and when the sensor's samples after
-//! it have come, the interpolated value refines it ([`HybridTracker::refine`]) before its sweep's
-//! final revision. The final fit over a finished sweep runs on the finish thread, never on the
+//! A frame waits for the sensor's samples after it at most `align.max_wait_ms` (0: not at all);
+//! then its orientation is extrapolated, and when the samples have come, the interpolated value
+//! refines it ([`HybridTracker::refine`]) before its sweep's final revision. The final fit over a finished sweep runs on the finish thread, never on the
 //! frame path; the sweep's buffers come back to the tracking stage for the next one.
 //!
 //! Queues are `rtrb` single-producer single-consumer rings (wait-free push and pop). Envelope
@@ -64,6 +63,9 @@ const IDLE: Duration = Duration::from_millis(20);
 /// Closed sweeps queued for the finish thread (a sweep is seconds long, its fit a fraction of
 /// a second: more means the finish thread cannot keep up, and the tracking stage finishes it).
 const CLOSED_QUEUE: usize = 4;
+/// Final revisions the publisher sends between two looks at the first poses' queue (a send
+/// takes tens of microseconds; a sweep's final revisions come 1800 at once).
+const FINALS_PER_TURN: usize = 16;
 /// Frames whose orientation waits for its refinement (2 s at 30 frames/s).
 const REFINE_QUEUE: usize = 64;
 
@@ -205,11 +207,17 @@ impl Pipeline {
         let counters = Arc::new(Counters::default());
         let (frames_tx, frames_rx) = rtrb::RingBuffer::<Box<FrameSlot>>::new(FRAME_SLOTS);
         let (free_tx, free_rx) = rtrb::RingBuffer::<Box<FrameSlot>>::new(FRAME_SLOTS);
-        let (samples_tx, samples_rx) = rtrb::RingBuffer::new(SAMPLE_QUEUE);
-        let (poses_tx, poses_rx) = rtrb::RingBuffer::new(POSE_QUEUE);
+        let (samples_tx, samples_rx) = resident_queue(
+            SAMPLE_QUEUE,
+            OrientationSample {
+                acquired: HostTime::from_nanos(0),
+                q_gs: UnitQuaternion::identity(),
+            },
+        );
+        let (poses_tx, poses_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
         let (requests_tx, requests_rx) = rtrb::RingBuffer::new(16);
 
-        let (finals_tx, finals_rx) = rtrb::RingBuffer::new(POSE_QUEUE);
+        let (finals_tx, finals_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
         let (closed_tx, closed_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE);
         let (recycled_tx, recycled_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE + 2);
 
@@ -311,6 +319,16 @@ impl Pipeline {
     }
 }
 
+/// A queue of `capacity` whose every slot has been written once (a burst that fills it further
+/// than before touches no new page: the pose queues are 750 kB each, and a sweep's final
+/// revisions come at once).
+fn resident_queue<T: Copy>(capacity: usize, fill: T) -> (rtrb::Producer<T>, rtrb::Consumer<T>) {
+    let (mut tx, mut rx) = rtrb::RingBuffer::new(capacity);
+    while tx.push(fill).is_ok() {}
+    while rx.pop().is_ok() {}
+    (tx, rx)
+}
+
 /// Sets its flag when dropped (a stage's end, however it ends).
 struct SetOnDrop<'a>(&'a std::sync::atomic::AtomicBool);
 
@@ -351,7 +369,9 @@ fn rf_stage_thread(
 ) -> Result<(), StageError> {
     let node = publish::node("freehand-rf")?;
     let mut envelope_publisher: Option<EnvelopePublisher> = None;
-    let mut pool: usize = 0;
+    // The envelope length the pool was made for, and its slots not in the queues.
+    let mut pool_for: Option<usize> = None;
+    let mut spare: Vec<Box<FrameSlot>> = Vec::with_capacity(FRAME_SLOTS);
     let mut dropped_before = false;
     let mut publish_error = None;
     let stats = run_rf_stage(
@@ -394,16 +414,19 @@ fn rf_stage_thread(
                     }
                 }
             }
-            // A free slot of this geometry, or a new one while the pool fills (and after a
-            // geometry change).
+            // The pool is made whole at the first frame of a geometry (resident from then on:
+            // a backlog later touches no new memory).
+            if pool_for != Some(envelope.data.len()) {
+                spare.clear();
+                spare.extend((0..FRAME_SLOTS).map(|_| new_slot(envelope)));
+                pool_for = Some(envelope.data.len());
+            }
+            // A free slot of this geometry (one of another comes back after a geometry change:
+            // it is replaced).
             let slot = match free.pop() {
                 Ok(slot) if slot.envelope.data.len() == envelope.data.len() => Some(slot),
                 Ok(_) => Some(new_slot(envelope)),
-                Err(_) if pool < FRAME_SLOTS => {
-                    pool += 1;
-                    Some(new_slot(envelope))
-                }
-                Err(_) => None,
+                Err(_) => spare.pop(),
             };
             match slot {
                 Some(mut slot) => {
@@ -412,8 +435,7 @@ fn rf_stage_thread(
                     slot.dropped_before = std::mem::take(&mut dropped_before);
                     if let Err(rtrb::PushError::Full(slot)) = frames.push(slot) {
                         // Cannot happen (the pool is the queue's size), but never block.
-                        drop(slot);
-                        pool -= 1;
+                        spare.push(slot);
                         add(&counters.rf_dropped);
                         dropped_before = true;
                     }
@@ -627,6 +649,7 @@ fn track_stage(
                         max_segment_frames: config.tracking.max_sweep_frames,
                         references: config.tracking.references.clone(),
                         grid: Default::default(),
+                        speed_range_mm_s: config.tracking.speed_range_mm_s,
                     },
                     config.curves.clone(),
                 )
@@ -686,6 +709,19 @@ fn finish_stage(
     counters: &Counters,
     shutdown: &Shutdown,
 ) {
+    // Background work: it runs only when no frame-path thread wants the CPU (SCHED_IDLE), so a
+    // sweep's final fit never delays a frame on a busy machine.
+    use thread_priority::unix::{
+        set_thread_priority_and_policy, thread_native_id, NormalThreadSchedulePolicy,
+        ThreadSchedulePolicy,
+    };
+    if let Err(e) = set_thread_priority_and_policy(
+        thread_native_id(),
+        thread_priority::ThreadPriority::Min,
+        ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Idle),
+    ) {
+        tracing::warn!(error = ?e, "the finish thread keeps the normal scheduling policy");
+    }
     loop {
         let done = shutdown.is_triggered() && counters.tracking_finished.load(Ordering::Acquire);
         instrumented(instrument, "finish", || {
@@ -755,11 +791,27 @@ fn publish_stage(
             config.instrument,
             "publish",
             || -> Result<(), StageError> {
-                for queue in &mut poses {
-                    while let Ok(mut p) = queue.pop() {
-                        p.published_ns = HostTime::now().as_nanos();
-                        pose_publisher.send(&p)?;
-                        add(&counters.poses_published);
+                // Every first pose at once; a sweep's final revisions (up to 1800 at a time) a
+                // few between looks at them, so that no frame waits for the whole burst.
+                let [live, finals] = &mut poses;
+                let send = |mut p: PoseSample| -> Result<(), StageError> {
+                    p.published_ns = HostTime::now().as_nanos();
+                    pose_publisher.send(&p)?;
+                    add(&counters.poses_published);
+                    Ok(())
+                };
+                loop {
+                    while let Ok(p) = live.pop() {
+                        send(p)?;
+                    }
+                    for _ in 0..FINALS_PER_TURN {
+                        match finals.pop() {
+                            Ok(p) => send(p)?,
+                            Err(_) => break,
+                        }
+                    }
+                    if finals.is_empty() {
+                        break;
                     }
                 }
                 if stopping {

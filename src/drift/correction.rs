@@ -167,6 +167,17 @@ impl LeastSquares for OrientationProblem<'_> {
     fn moved(&self, p: &OrientationParameters, step: &[f64]) -> OrientationParameters {
         std::array::from_fn(|k| p[k] + step[k])
     }
+
+    /// Forward differences: each evaluation is a pass over the sweep (16 instead of 30; the
+    /// daemon fits three steps per frame).
+    fn jacobian_into(
+        &self,
+        p: &OrientationParameters,
+        scratch: &mut crate::optimize::Scratch,
+        j: &mut Vec<f64>,
+    ) {
+        crate::optimize::forward_differences(self, p, scratch, j);
+    }
 }
 
 /// The orientation fit's start: no correction, O from the first measured frame k

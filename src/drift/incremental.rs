@@ -65,7 +65,7 @@ impl IncrementalOrientation {
     /// As [`IncrementalOrientation::new`], with room for `frames` frames: up to that, nothing
     /// allocates.
     pub fn with_capacity(centre: Vector3<f64>, frames: usize) -> IncrementalOrientation {
-        IncrementalOrientation {
+        let mut corrector = IncrementalOrientation {
             centre,
             last: None,
             relative: Vec::with_capacity(frames),
@@ -76,7 +76,14 @@ impl IncrementalOrientation {
             spare_poses: Vec::with_capacity(LIVE_WINDOW),
             finished: Vec::with_capacity(frames),
             workspace: Workspace::with_capacity(3 * frames.max(LIVE_WINDOW), 15),
-        }
+        };
+        // Resident from the start: a long sweep touches no new page.
+        use crate::memory::prefault;
+        prefault(&mut corrector.relative, Isometry3::identity());
+        prefault(&mut corrector.measured, None);
+        prefault(&mut corrector.spare_poses, Isometry3::identity());
+        prefault(&mut corrector.finished, Isometry3::identity());
+        corrector
     }
 
     /// Ready for a new sweep, its buffers kept.

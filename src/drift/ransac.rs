@@ -84,19 +84,21 @@ pub fn filter(
     let MeasuredSlopes { b, c, b_sd, c_sd } = slopes;
     // Offsets and tolerances at the centroid.
     let offset = |e: &DistanceEstimate| e.distance_mm - b * (e.x_mm - x0) - c * (e.y_mm - y0);
-    let tolerance = |e: &DistanceEstimate| {
-        (e.sd_mm.powi(2) + (b_sd * (e.x_mm - x0)).powi(2) + (c_sd * (e.y_mm - y0)).powi(2)).sqrt()
+    // Squared (no square root in the O(n²) search).
+    let tolerance2 = |e: &DistanceEstimate| {
+        e.sd_mm.powi(2) + (b_sd * (e.x_mm - x0)).powi(2) + (c_sd * (e.y_mm - y0)).powi(2)
     };
-    let supports = |a: f64, e: &DistanceEstimate| (offset(e) - a).abs() <= tolerance(e);
+    let supports = |a: f64, e: &DistanceEstimate| (offset(e) - a).powi(2) <= tolerance2(e);
     // The candidate with most supporters; among equals, the one whose supporters sit closest.
     let mut best: Option<(usize, f64, f64)> = None;
     for candidate in estimates {
         let a = offset(candidate);
         let (mut count, mut spread) = (0usize, 0.0);
         for e in estimates {
-            if supports(a, e) {
+            let (r2, t2) = ((offset(e) - a).powi(2), tolerance2(e));
+            if r2 <= t2 {
                 count += 1;
-                spread += ((offset(e) - a) / tolerance(e)).powi(2);
+                spread += r2 / t2;
             }
         }
         let better = match best {

@@ -56,6 +56,7 @@ pub struct SweepBoundaries {
     window: VecDeque<(f64, f64)>,
     state: State,
     frame: u64,
+    speed_mm_s: Option<f64>,
 }
 
 impl SweepBoundaries {
@@ -66,7 +67,14 @@ impl SweepBoundaries {
             window: VecDeque::with_capacity((config.window_s * 1000.0).ceil() as usize + 2),
             state: State::Idle,
             frame: 0,
+            speed_mm_s: None,
         }
+    }
+
+    /// The elevational speed over the window at the last frame (mm/s, unsigned); `None` until
+    /// the window spans half its length.
+    pub fn speed_mm_s(&self) -> Option<f64> {
+        self.speed_mm_s
     }
 
     /// Frames pushed so far (the next frame's number in [`SweepEvent::Ended`]).
@@ -97,8 +105,9 @@ impl SweepBoundaries {
         let (t0, z0) = *self.window.front().expect("just pushed");
         // Until the window spans half its length, jitter over a frame or two would read as speed.
         let span = time_s - t0;
-        let moving = span >= 0.5 * self.config.window_s
-            && ((elevation_mm - z0) / span).abs() > self.config.moving_mm_s;
+        self.speed_mm_s =
+            (span >= 0.5 * self.config.window_s).then(|| ((elevation_mm - z0) / span).abs());
+        let moving = self.speed_mm_s.is_some_and(|v| v > self.config.moving_mm_s);
         match self.state {
             State::Requested => None,
             State::Idle if moving => {

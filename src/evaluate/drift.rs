@@ -68,6 +68,18 @@ pub struct DriftPart {
 pub struct DriftEvaluation {
     pub session: String,
     pub parts: Vec<DriftPart>,
+    /// Per frame, the truth's and every method's accumulated elevation at the frame centre (mm)
+    /// and tilt (degrees): the figure's traces ([`DriftEvaluation::figure_svg`]).
+    #[serde(skip)]
+    pub series: Vec<Series>,
+}
+
+/// One reconstruction's per-frame series.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Series {
+    pub name: &'static str,
+    pub elevation_mm: Vec<f64>,
+    pub tilt_deg: Vec<f64>,
 }
 
 /// The MT9-B's B-scan orientation M_f at every frame: the track at the frame's commit time minus
@@ -261,13 +273,37 @@ pub fn compare(
             }
         })
         .collect();
+    let series = std::iter::once(("truth", &truth))
+        .chain(methods.iter().map(|(name, s)| (*name, s)))
+        .map(|(name, (e, t))| Series {
+            name,
+            elevation_mm: e.clone(),
+            tilt_deg: t.clone(),
+        })
+        .collect();
     DriftEvaluation {
         session: session.to_string(),
         parts,
+        series,
     }
 }
 
 impl DriftEvaluation {
+    /// The paper's Figure 6 for this sweep (SVG): accumulated elevation and tilt, every method
+    /// against the truth.
+    pub fn figure_svg(&self) -> String {
+        let traces: Vec<super::figure::Trace<'_>> = self
+            .series
+            .iter()
+            .map(|s| super::figure::Trace {
+                name: s.name,
+                elevation_mm: &s.elevation_mm,
+                tilt_deg: &s.tilt_deg,
+            })
+            .collect();
+        super::figure::elevation_tilt_svg(&self.session, &traces)
+    }
+
     /// The paper's table form: one row per part and method.
     pub fn table(&self) -> String {
         let mut s = format!("{}\n", self.session);
@@ -400,6 +436,7 @@ mod tests {
                 part(&[("a", 2.0, -0.2), ("b", -3.0, 0.05)]),
                 part(&[("a", 4.0, 0.1), ("b", 0.5, 0.0)]),
             ],
+            series: Vec::new(),
         };
         let s = summary(&[e]);
         assert_eq!(s.len(), 2);

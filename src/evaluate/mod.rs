@@ -9,4 +9,5 @@
 
 pub mod calibration;
 pub mod drift;
+pub mod figure;
 pub mod sensorless;

@@ -239,74 +239,21 @@ pub fn evaluate(
 
 /// Accumulated elevational offset and tilt against frame number, truth and reconstruction.
 pub fn plot_svg(e: &Evaluation) -> String {
-    let (w, h, pad) = (720.0, 260.0, 40.0);
-    let mut svg = format!(
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{}" font-family="sans-serif" font-size="12">"#,
-        2.0 * h
-    );
-    svg += r#"<rect width="100%" height="100%" fill="white"/>"#;
-    for (panel, (title, truth, recon)) in [
-        (
-            "elevational offset (mm)",
-            &e.true_elevation_mm,
-            &e.elevation_mm,
-        ),
-        ("tilt (degrees)", &e.true_tilt_deg, &e.tilt_deg),
-    ]
-    .into_iter()
-    .enumerate()
-    {
-        let top = panel as f64 * h;
-        let all = truth.iter().chain(recon.iter());
-        let (lo, hi) = all.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, u), &v| {
-            (l.min(v), u.max(v))
-        });
-        let (lo, hi) = if hi - lo < 1e-9 {
-            (lo - 1.0, hi + 1.0)
-        } else {
-            (lo, hi)
-        };
-        let n = truth.len().max(2) as f64 - 1.0;
-        let xy = |i: usize, v: f64| {
-            (
-                pad + (w - 2.0 * pad) * i as f64 / n,
-                top + h - pad - (h - 2.0 * pad) * (v - lo) / (hi - lo),
-            )
-        };
-        let line = |vals: &[f64], colour: &str| {
-            let pts: Vec<String> = vals
-                .iter()
-                .enumerate()
-                .map(|(i, &v)| {
-                    let (x, y) = xy(i, v);
-                    format!("{x:.1},{y:.1}")
-                })
-                .collect();
-            format!(
-                r#"<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{}"/>"#,
-                pts.join(" ")
-            )
-        };
-        svg += &format!(
-            r#"<text x="{pad}" y="{}">{title} — {}: truth (black), sensorless (red)</text>"#,
-            top + 20.0,
-            e.session
-        );
-        svg += &format!(
-            r#"<text x="4" y="{:.1}">{hi:.2}</text><text x="4" y="{:.1}">{lo:.2}</text>"#,
-            top + pad,
-            top + h - pad
-        );
-        svg += &format!(
-            r#"<text x="{:.1}" y="{:.1}">frame</text>"#,
-            w / 2.0,
-            top + h - 8.0
-        );
-        svg += &line(truth, "black");
-        svg += &line(recon, "red");
-    }
-    svg += "</svg>\n";
-    svg
+    super::figure::elevation_tilt_svg(
+        &e.session,
+        &[
+            super::figure::Trace {
+                name: "truth",
+                elevation_mm: &e.true_elevation_mm,
+                tilt_deg: &e.true_tilt_deg,
+            },
+            super::figure::Trace {
+                name: "sensorless",
+                elevation_mm: &e.elevation_mm,
+                tilt_deg: &e.tilt_deg,
+            },
+        ],
+    )
 }
 
 impl Evaluation {

@@ -25,6 +25,10 @@ pub mod flags {
     pub const SWEEP_END: u32 = 1 << 6;
     /// Frames dropped before this one (a lagging stage): its relative motion spans them.
     pub const FRAMES_DROPPED_BEFORE: u32 = 1 << 7;
+    /// In a sweep, slower than `tracking.speed_range_mm_s` (over the sweep window).
+    pub const SPEED_BELOW_RANGE: u32 = 1 << 8;
+    /// In a sweep, faster than `tracking.speed_range_mm_s`.
+    pub const SPEED_ABOVE_RANGE: u32 = 1 << 9;
 }
 
 /// One frame's pose: published once when the frame is tracked (revision 0) and again when the

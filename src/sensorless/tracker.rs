@@ -774,6 +774,27 @@ impl PrefixSums {
     }
 }
 
+/// Σ aᵢbᵢ in f64 over eight independent partial sums: the patch correlations' inner loop (most of
+/// the tracker's time), which a single running sum would serialise on the adder's latency
+/// (measured: the daemon's tracking step at full geometry, p50 7.7 ms with one sum).
+fn dot(a: &[f32], b: &[f32]) -> f64 {
+    const LANES: usize = 8;
+    let mut partial = [0.0f64; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(&x, &y)| x as f64 * y as f64)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..LANES {
+            partial[i] += x[i] as f64 * y[i] as f64;
+        }
+    }
+    partial.iter().sum::<f64>() + tail
+}
+
 /// Correlation peak of the patch at (v0, s0) of `cur` against `reference` over the search
 /// window, refined by parabolas; with the displacement (vectors, samples) of the peak.
 fn patch(
@@ -806,11 +827,7 @@ fn patch(
             for k in 0..pv {
                 let a = &cur[(v0 + k) * ns + s0..(v0 + k) * ns + s0 + ps];
                 let b = &reference[(rv + k) * ns + rs..(rv + k) * ns + rs + ps];
-                cross += a
-                    .iter()
-                    .zip(b)
-                    .map(|(&x, &y)| x as f64 * y as f64)
-                    .sum::<f64>();
+                cross += dot(a, b);
             }
             let n = (pv * ps) as f64;
             let rho = (cross / n - m1 * m2) / (s1 * s2);
