@@ -54,25 +54,7 @@ pub fn central_differences<P: LeastSquares + ?Sized>(
     scratch: &mut Scratch,
     j: &mut Vec<f64>,
 ) {
-    const H: f64 = 1e-6;
-    let n = problem.dimension();
-    scratch.step.clear();
-    scratch.step.resize(n, 0.0);
-    j.clear();
-    for k in 0..n {
-        scratch.step[k] = H;
-        problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.plus);
-        scratch.step[k] = -H;
-        problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.minus);
-        scratch.step[k] = 0.0;
-        j.extend(
-            scratch
-                .plus
-                .iter()
-                .zip(&scratch.minus)
-                .map(|(p, m)| (p - m) / (2.0 * H)),
-        );
-    }
+    differences(problem, x, scratch, j, true);
 }
 
 /// ∂r/∂step at `x` by forward differences, into `j` (column-major): n + 1 evaluations of the
@@ -84,22 +66,39 @@ pub fn forward_differences<P: LeastSquares + ?Sized>(
     scratch: &mut Scratch,
     j: &mut Vec<f64>,
 ) {
-    const H: f64 = 1e-7;
+    differences(problem, x, scratch, j, false);
+}
+
+fn differences<P: LeastSquares + ?Sized>(
+    problem: &P,
+    x: &P::Point,
+    scratch: &mut Scratch,
+    j: &mut Vec<f64>,
+    central: bool,
+) {
+    let h = if central { 1e-6 } else { 1e-7 };
     let n = problem.dimension();
     scratch.step.clear();
     scratch.step.resize(n, 0.0);
-    problem.residuals_into(x, &mut scratch.minus);
+    if !central {
+        problem.residuals_into(x, &mut scratch.minus);
+    }
     j.clear();
     for k in 0..n {
-        scratch.step[k] = H;
+        scratch.step[k] = h;
         problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.plus);
+        if central {
+            scratch.step[k] = -h;
+            problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.minus);
+        }
         scratch.step[k] = 0.0;
+        let span = if central { 2.0 * h } else { h };
         j.extend(
             scratch
                 .plus
                 .iter()
                 .zip(&scratch.minus)
-                .map(|(p, m)| (p - m) / H),
+                .map(|(p, m)| (p - m) / span),
         );
     }
 }
