@@ -481,3 +481,166 @@ impl HybridTracker {
         }));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::signal::EnvelopeGeometry;
+    use std::collections::BTreeMap;
+
+    /// A tracker without curves (the images are not tracked: sweeps come by request only), the
+    /// sensor measuring a slow tilt; frames every 33 ms.
+    fn tracker() -> HybridTracker {
+        HybridTracker::new(
+            HybridConfig {
+                centre: Vector3::new(10.0, 20.0, 0.0),
+                r_sb: Some(UnitQuaternion::identity()),
+                sweep: SweepConfig::default(),
+                max_segment_frames: 40,
+                references: vec![1, 2],
+                grid: PatchGrid::default(),
+                speed_range_mm_s: [1.0, 10.0],
+            },
+            None,
+        )
+    }
+
+    fn q(f: u64) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.001 * f as f64)
+    }
+
+    /// Every frame's first pose and final revision, and the closed sweeps finished at once.
+    #[derive(Default)]
+    struct Seen {
+        first: BTreeMap<u64, PoseUpdate>,
+        last: BTreeMap<u64, PoseUpdate>,
+        closed: Vec<ClosedSweep>,
+    }
+
+    impl Seen {
+        fn take(&mut self, o: Output<'_>) {
+            match o {
+                Output::Pose(u) if u.revision == 0 => {
+                    assert!(
+                        self.first.insert(u.frame, *u).is_none(),
+                        "frame {}",
+                        u.frame
+                    );
+                }
+                Output::Pose(u) => {
+                    assert!(self.last.insert(u.frame, *u).is_none(), "frame {}", u.frame);
+                }
+                Output::SweepEnded(c) => self.closed.push(c),
+            }
+        }
+
+        fn finish_closed(&mut self, h: &mut HybridTracker) {
+            for mut c in std::mem::take(&mut self.closed) {
+                let last = &mut self.last;
+                c.finish(&mut |u| {
+                    assert!(last.insert(u.frame, *u).is_none(), "frame {}", u.frame);
+                });
+                h.recycle(c);
+            }
+        }
+    }
+
+    #[test]
+    fn every_frame_gets_one_first_pose_and_one_final_revision_with_refined_orientations() {
+        let geometry = EnvelopeGeometry {
+            vectors: 8,
+            samples: 16,
+            vector_pitch_mm: 0.3,
+            axial_spacing_mm: 0.1,
+            decimation: 1,
+            log_compressed: false,
+        };
+        let mut envelope = EnvelopeFrame {
+            geometry,
+            ring_index: 0,
+            frame_number: 0,
+            digitiser_ticks: 0,
+            committed: HostTime::from_nanos(0),
+            data: vec![1.0; 128],
+            noise: vec![0.0; 128],
+        };
+        let mut h = tracker();
+        let mut seen = Seen::default();
+        let at = |f: u64| HostTime::from_nanos(1_000_000_000 + f * 33_000_000);
+        // Frames 0–9 between sweeps; a sweep requested at 10, ended by its length (40 frames:
+        // 10–49); frames between sweeps; one requested at 60 and ended by request at 100.
+        for f in 0..110u64 {
+            if f == 10 || f == 60 {
+                h.request_start(&mut |o| seen.take(o));
+            }
+            if f == 100 {
+                h.request_end(&mut |o| seen.take(o));
+            }
+            envelope.frame_number = f;
+            // Every other frame's orientation extrapolated, refined two frames later.
+            let orientation = if f % 2 == 0 {
+                Aligned::Extrapolated(
+                    q(f) * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.01),
+                )
+            } else {
+                Aligned::Interpolated(q(f))
+            };
+            h.push(
+                FrameInput {
+                    envelope: &envelope,
+                    acquired: at(f),
+                    orientation,
+                    dropped_before: false,
+                },
+                &mut |o| seen.take(o),
+            );
+            if f >= 2 && f % 2 == 0 {
+                let refined = h.refine(f - 2, q(f - 2))
+                    || seen.closed.iter_mut().any(|c| c.refine(f - 2, q(f - 2)));
+                assert!(
+                    refined || seen.last.contains_key(&(f - 2)),
+                    "frame {}",
+                    f - 2
+                );
+            }
+            seen.finish_closed(&mut h);
+        }
+        h.reset(&mut |o| seen.take(o));
+        seen.finish_closed(&mut h);
+        assert_eq!(seen.first.len(), 110);
+        assert_eq!(seen.last.len(), 110, "every frame finally revised, once");
+        // Two sweeps, each flagged at its last frame.
+        let ends: Vec<u64> = seen
+            .last
+            .values()
+            .filter(|u| u.flags & flags::SWEEP_END != 0)
+            .map(|u| u.frame)
+            .collect();
+        assert_eq!(ends, [49, 99]);
+        assert_eq!(seen.last.values().filter(|u| u.sweep > 0).count(), 80);
+        // A refined frame's final revision carries the interpolated flag and the refined
+        // orientation (the extrapolation's 0.01 rad about y gone), in a sweep (30, 80: fitted)
+        // and between sweeps (4, 54: the measured rotation itself).
+        for (f, tolerance) in [(30, 2e-3), (80, 2e-3), (4, 1e-9), (54, 1e-9)] {
+            let (first, last) = (&seen.first[&f], &seen.last[&f]);
+            assert_ne!(
+                first.flags & flags::ORIENTATION_EXTRAPOLATED,
+                0,
+                "frame {f}"
+            );
+            assert_eq!(last.flags & flags::ORIENTATION_EXTRAPOLATED, 0, "frame {f}");
+            assert_ne!(last.flags & flags::ORIENTATION_INTERPOLATED, 0, "frame {f}");
+            let error = last.corrected.rotation.angle_to(&q(f));
+            assert!(
+                error < tolerance,
+                "frame {f}: {error} rad from the refined orientation"
+            );
+        }
+        // Without images every frame is flagged lost; the tracker's segments were recycled.
+        assert!(seen
+            .first
+            .values()
+            .all(|u| u.flags & flags::SENSORLESS_LOST != 0));
+        assert!(h.spare.len() >= SEGMENTS - 1);
+    }
+}
