@@ -490,8 +490,20 @@ struct Emitter<'a> {
     lost: bool,
 }
 
-impl Emitter<'_> {
-    fn sink(&mut self) -> impl FnMut(Output<'_>) + '_ {
+impl<'a> Emitter<'a> {
+    /// A closed sweep's final revision computed on this thread, to the publisher (a full queue
+    /// drops and counts, as for first poses).
+    fn finish_here(&mut self, closed: &mut ClosedSweep) {
+        let (poses, counters) = (&mut *self.poses, self.counters);
+        closed.finish(&mut |u| {
+            if poses.push(pose_sample(u)).is_err() {
+                add(&counters.poses_dropped);
+            }
+        });
+        self.publisher.unpark();
+    }
+
+    fn sink<'s>(&'s mut self) -> impl FnMut(Output<'_>) + use<'s, 'a> {
         |o| match o {
             Output::Pose(u) => {
                 self.lost |= u.revision == 0 && u.flags & publish::flags::SENSORLESS_LOST != 0;
@@ -504,14 +516,7 @@ impl Emitter<'_> {
                 if self.closing.len() == self.closing.capacity() {
                     // Cannot happen (sweeps go on as their frames are refined), but never grow.
                     let mut oldest = self.closing.pop_front().expect("full");
-                    let (poses, publisher, counters) =
-                        (&mut *self.poses, self.publisher, self.counters);
-                    oldest.finish(&mut |u| {
-                        if poses.push(pose_sample(u)).is_err() {
-                            add(&counters.poses_dropped);
-                        }
-                    });
-                    publisher.unpark();
+                    self.finish_here(&mut oldest);
                 }
                 self.closing.push_back(closed);
             }
@@ -589,11 +594,7 @@ fn track_stage(
                 let c = out.closing.pop_front().expect("a front");
                 if let Err(rtrb::PushError::Full(mut c)) = q.closed.push(c) {
                     add(&counters.sweeps_finished_inline);
-                    c.finish(&mut |u| {
-                        if out.poses.push(pose_sample(u)).is_err() {
-                            add(&counters.poses_dropped);
-                        }
-                    });
+                    out.finish_here(&mut c);
                     if let Some(h) = hybrid.as_mut() {
                         h.recycle(c);
                     }
@@ -688,11 +689,7 @@ fn track_stage(
         h.reset(&mut out.sink());
     }
     while let Some(mut c) = out.closing.pop_front() {
-        c.finish(&mut |u| {
-            if out.poses.push(pose_sample(u)).is_err() {
-                add(&counters.poses_dropped);
-            }
-        });
+        out.finish_here(&mut c);
     }
     q.publisher.unpark();
 }
