@@ -234,13 +234,6 @@ impl IncrementalOrientation {
         }
     }
 
-    /// The current revision of every frame's corrected pose.
-    pub fn poses(&self) -> Vec<Isometry3<f64>> {
-        let mut out = Vec::with_capacity(self.len());
-        self.poses_into(&mut out);
-        out
-    }
-
     /// Frame f's measurement arrived late (or was refined): the next fits and the final revision
     /// use it. Frames before the live window are not refitted until the final revision.
     pub fn set_measured(&mut self, f: usize, measured: UnitQuaternion<f64>) {
