@@ -92,7 +92,7 @@ pub struct AlignSection {
 impl Default for AlignSection {
     fn default() -> Self {
         AlignSection {
-            max_wait_ms: 30.0,
+            max_wait_ms: 0.0,
             missing_after_ms: 250.0,
             smoothing_ms: 33.0,
         }

@@ -14,8 +14,7 @@
 //!    the caller's thread or another (the daemon's finishing thread), so that the fit over a long
 //!    sweep never holds up the next frame.
 //!
-//! A frame's orientation may be refined after its first pose ([`HybridTracker::refine`],
-//! [`ClosedSweep::refine`]): when the daemon publishes a frame with the orientation
+//! A frame's orientation may be refined after its first pose ([`HybridTracker::refine`]): when the daemon publishes a frame with the orientation
 //! extrapolated (the sensor's samples after it late, or `align.max_wait_ms = 0`), the
 //! interpolated value, once they have come, goes into the fit and the final revision.
 //!
@@ -94,12 +93,14 @@ pub enum Output<'a> {
     SweepEnded(ClosedSweep),
 }
 
-/// A frame not yet final: its first update, its measured (or predicted) orientation, its time.
+/// A frame not yet final: its first update, its measured (or predicted) orientation, its time,
+/// its index in the sensorless tracker (when the images are tracked).
 #[derive(Clone, Copy)]
 struct Record {
     update: PoseUpdate,
     measured: Option<UnitQuaternion<f64>>,
     time_s: f64,
+    tracked: Option<usize>,
 }
 
 impl Record {
@@ -144,6 +145,7 @@ impl Segment {
                 update: blank,
                 measured: None,
                 time_s: 0.0,
+                tracked: None,
             },
         );
         Box::new(Segment {
@@ -157,36 +159,52 @@ impl Segment {
         })
     }
 
-    /// Frame `frame`'s refined orientation; false when the frame is not here.
-    fn refine(&mut self, frame: u64, q_gs: UnitQuaternion<f64>, r_sb: UnitQuaternion<f64>) -> bool {
-        let Some(k) = self.records.iter().rposition(|r| r.update.frame == frame) else {
-            return false;
-        };
+    /// Frame `frame`'s refined orientation: its tracker index, or `None` when the frame is not
+    /// here (`Some(None)`: here, its images not tracked).
+    fn refine(
+        &mut self,
+        frame: u64,
+        q_gs: UnitQuaternion<f64>,
+        r_sb: UnitQuaternion<f64>,
+    ) -> Option<Option<usize>> {
+        let k = self.records.iter().rposition(|r| r.update.frame == frame)?;
         self.records[k].refine(q_gs, r_sb);
         self.corrector
             .set_measured(k, self.records[k].measured.expect("refined"));
-        true
+        Some(self.records[k].tracked)
+    }
+
+    /// The images' track re-integrated from tracker index `from` on: the frames' sensorless
+    /// poses as they now stand, into the records and the corrector's relative motions.
+    fn revise(&mut self, from: usize, tracker: &SensorlessTracker, centre: Vector3<f64>) {
+        let Some(first) = self
+            .records
+            .iter()
+            .position(|r| r.tracked.is_some_and(|i| i >= from))
+        else {
+            return;
+        };
+        for k in first..self.records.len() {
+            let Some(state) = self.records[k].tracked.and_then(|i| tracker.state(i)) else {
+                continue;
+            };
+            let pose = SensorlessTracker::pose(&state, centre);
+            self.records[k].update.sensorless = pose;
+            let previous = k.checked_sub(1).map(|j| self.records[j].update.sensorless);
+            self.corrector.revise_sensorless(k, previous, pose);
+        }
     }
 }
 
 /// A sweep that has ended, its final revision still to compute. See [`Output::SweepEnded`].
 pub struct ClosedSweep {
     segment: Box<Segment>,
-    r_sb: Option<UnitQuaternion<f64>>,
 }
 
 impl ClosedSweep {
     /// The frame number of its last frame.
     pub fn last_frame(&self) -> Option<u64> {
         self.segment.records.last().map(|r| r.update.frame)
-    }
-
-    /// As [`HybridTracker::refine`], for the frames of this sweep.
-    pub fn refine(&mut self, frame: u64, q_gs: UnitQuaternion<f64>) -> bool {
-        match self.r_sb {
-            Some(r_sb) => self.segment.refine(frame, q_gs, r_sb),
-            None => false,
-        }
     }
 
     /// The final correction of the sweep (the fit to convergence over all of it): revision 1 of
@@ -292,30 +310,93 @@ impl HybridTracker {
     }
 
     /// Frame `frame`'s orientation (the MT9-B's q_GS) as it will stay, come after its first
-    /// pose: the correction's next fits and the final revision use it. False when the frame is
-    /// already final (or was never seen), or there is no calibration.
-    pub fn refine(&mut self, frame: u64, q_gs: UnitQuaternion<f64>) -> bool {
+    /// pose (it was extrapolated): the images' track is re-integrated from the frame on with it
+    /// (its pairs filtered anew: [`SensorlessTracker::refine`]), and the correction's next fits
+    /// and the final revision use both. The frame may be in the sweep on, between sweeps, or in
+    /// one of the `closing` sweeps (ended, not yet finished); the frames after it are revised
+    /// wherever they are. False when the frame is already final (or was never seen), or there
+    /// is no calibration.
+    pub fn refine(
+        &mut self,
+        frame: u64,
+        q_gs: UnitQuaternion<f64>,
+        closing: &mut [ClosedSweep],
+    ) -> bool {
         let Some(r_sb) = self.config.r_sb else {
             return false;
         };
-        if let Some(segment) = self.segment.as_mut() {
-            if segment.refine(frame, q_gs, r_sb) {
-                return true;
-            }
-        }
-        match self
-            .pending
-            .iter_mut()
-            .rev()
-            .find(|r| r.update.frame == frame)
-        {
-            Some(r) => {
+        let found = self
+            .segment
+            .as_mut()
+            .and_then(|s| s.refine(frame, q_gs, r_sb))
+            .or_else(|| {
+                let r = self
+                    .pending
+                    .iter_mut()
+                    .rev()
+                    .find(|r| r.update.frame == frame)?;
                 r.refine(q_gs, r_sb);
                 // Between sweeps the corrected rotation is the measured one.
                 r.update.corrected.rotation = r.measured.expect("refined");
-                true
+                Some(r.tracked)
+            })
+            .or_else(|| {
+                closing
+                    .iter_mut()
+                    .find_map(|c| c.segment.refine(frame, q_gs, r_sb))
+            });
+        let Some(tracked) = found else {
+            return false;
+        };
+        if let (Some(index), Some(tracker)) = (tracked, self.tracker.as_mut()) {
+            if tracker.refine(index, q_gs * r_sb) {
+                if let Some(from) = tracker.reintegrate() {
+                    self.revise(from, closing);
+                }
             }
-            None => false,
+        }
+        true
+    }
+
+    /// The images' track was re-integrated from tracker index `from` on: every frame not yet
+    /// final from there takes its revised sensorless pose, and the live path moves with the
+    /// newest frame.
+    fn revise(&mut self, from: usize, closing: &mut [ClosedSweep]) {
+        let Some(tracker) = self.tracker.as_ref() else {
+            return;
+        };
+        let centre = self.config.centre;
+        for c in closing.iter_mut() {
+            c.segment.revise(from, tracker, centre);
+        }
+        if let Some(segment) = self.segment.as_mut() {
+            segment.revise(from, tracker, centre);
+        }
+        // Between sweeps the corrected translation follows the images' motion: it moves by
+        // the revision.
+        let moved = |old: &Isometry3<f64>, new: &Isometry3<f64>, corrected: &mut Isometry3<f64>| {
+            corrected.translation = (*corrected * (old.inverse() * new)).translation;
+        };
+        for r in self.pending.iter_mut() {
+            let Some(state) = r
+                .tracked
+                .filter(|&i| i >= from)
+                .and_then(|i| tracker.state(i))
+            else {
+                continue;
+            };
+            let pose = SensorlessTracker::pose(&state, centre);
+            moved(&r.update.sensorless, &pose, &mut r.update.corrected);
+            r.update.sensorless = pose;
+        }
+        if let Some(state) = tracker
+            .frames()
+            .checked_sub(1)
+            .and_then(|i| tracker.state(i))
+        {
+            let pose = SensorlessTracker::pose(&state, centre);
+            moved(&self.last_sensorless, &pose, &mut self.last_corrected);
+            self.last_sensorless = pose;
         }
     }
 
@@ -338,6 +419,7 @@ impl HybridTracker {
         if input.dropped_before {
             flag |= flags::FRAMES_DROPPED_BEFORE;
         }
+        let index = self.tracker.as_ref().map(SensorlessTracker::frames);
         let (sensorless, tracked, quality) = match self.tracker.as_mut() {
             Some(tracker) => {
                 let tracked = match measured {
@@ -409,6 +491,7 @@ impl HybridTracker {
             update,
             measured,
             time_s,
+            tracked: index,
         };
         out(Output::Pose(&update));
         match self.segment.as_mut() {
@@ -475,10 +558,7 @@ impl HybridTracker {
             return;
         };
         segment.sweep_end = sweep_end;
-        out(Output::SweepEnded(ClosedSweep {
-            segment,
-            r_sb: self.config.r_sb,
-        }));
+        out(Output::SweepEnded(ClosedSweep { segment }));
     }
 }
 
@@ -595,8 +675,7 @@ mod tests {
                 &mut |o| seen.take(o),
             );
             if f >= 2 && f % 2 == 0 {
-                let refined = h.refine(f - 2, q(f - 2))
-                    || seen.closed.iter_mut().any(|c| c.refine(f - 2, q(f - 2)));
+                let refined = h.refine(f - 2, q(f - 2), &mut seen.closed);
                 assert!(
                     refined || seen.last.contains_key(&(f - 2)),
                     "frame {}",

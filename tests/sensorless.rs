@@ -248,3 +248,69 @@ fn bias_reductions_on_the_shipped_sessions() {
         "length {len}% (plain {plain_len}%)"
     );
 }
+
+/// A frame tracked with an orientation extrapolated past the sensor's newest sample, then
+/// refined: the recent frames re-integrated with the refined orientations come out exactly as
+/// if those had been there from the start (every pair's filter and direction redone), and
+/// re-integration allocates nothing.
+#[test]
+fn refined_orientations_re_integrate_the_recent_frames_exactly() {
+    use nalgebra::Vector3;
+    let mut scanner = Scanner::new(33);
+    let curves = scanner.calibrated_curves();
+    // 3 mm out and 1.2 mm back, the sensor measuring a slow tilt.
+    let mut zs: Vec<f64> = (0..=20).map(|k| 40.0 + k as f64 * 0.15).collect();
+    zs.extend((1..=8).map(|k| 43.0 - k as f64 * 0.15));
+    let frames: Vec<EnvelopeFrame> = zs
+        .iter()
+        .enumerate()
+        .map(|(k, &z)| scanner.frame(z, 3000 + k as u64))
+        .collect();
+    let truth = |k: usize| UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.0005 * k as f64);
+    // An extrapolation's error: 0.4° about a wandering axis.
+    let extrapolated = |k: usize| {
+        let axis = Vector3::new((k as f64).sin(), (k as f64).cos(), 0.3);
+        truth(k) * UnitQuaternion::from_scaled_axis(axis.normalize() * 0.4f64.to_radians())
+    };
+    let new = || SensorlessTracker::new(curves.clone(), grid(), vec![1, 2, 3, 4]);
+    let (mut right, mut wrong, mut refined) = (new(), new(), new());
+    for (k, f) in frames.iter().enumerate() {
+        right.push_oriented(f, truth(k));
+        wrong.push_oriented(f, extrapolated(k));
+        refined.push_oriented(f, extrapolated(k));
+        // Each orientation refined two frames later (as the sensor's samples come).
+        if k >= 2 {
+            assert!(refined.refine(k - 2, truth(k - 2)));
+            let info = allocation_counter::measure(|| {
+                assert_eq!(refined.reintegrate(), Some(k - 2));
+            });
+            assert_eq!(info.count_total, 0, "re-integration allocated");
+        }
+    }
+    let n = frames.len();
+    assert!(refined.refine(n - 2, truth(n - 2)) && refined.refine(n - 1, truth(n - 1)));
+    assert_eq!(refined.reintegrate(), Some(n - 2));
+    assert_eq!(refined.reintegrate(), None, "nothing left to re-integrate");
+    let elevation = |t: &SensorlessTracker, k| t.state(k).unwrap().elevation_mm;
+    for k in 0..n {
+        let (a, b) = (right.state(k).unwrap(), refined.state(k).unwrap());
+        assert!(
+            (a.elevation_mm - b.elevation_mm).abs() < 1e-12
+                && (a.tilt - b.tilt).abs() < 1e-12
+                && (a.yaw - b.yaw).abs() < 1e-12
+                && a.direction == b.direction,
+            "frame {k}: {a:?} vs {b:?}"
+        );
+    }
+    let length = |t: &SensorlessTracker| elevation(t, 20) - elevation(t, 0);
+    eprintln!(
+        "out 3 mm: with the true orientations {:.3} mm, extrapolated {:.3} mm, refined {:.3} mm",
+        length(&right),
+        length(&wrong),
+        length(&refined)
+    );
+    // Not vacuous: the extrapolated orientations alone track differently.
+    assert!((length(&wrong) - length(&right)).abs() > 1e-3);
+    // Beyond the kept history a frame cannot be refined.
+    assert!(!refined.refine(n + 5, truth(0)));
+}

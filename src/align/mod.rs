@@ -60,6 +60,10 @@ impl Interpolate for Isometry3<f64> {
     }
 }
 
+/// Past the newest sample, the samples this far back from it are fitted and extrapolated
+/// (see `Aligner::beyond`).
+pub const EXTRAPOLATION_SPAN: Duration = Duration::from_millis(250);
+
 /// How the aligner waits and when a stream counts as missing.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct AlignConfig {
@@ -247,23 +251,30 @@ impl<T: Interpolate> Aligner<T> {
         })
     }
 
-    /// Past the newest sample `last` (index `after − 1`): the fit over the newest 2 × smoothing of
-    /// samples (their noise averaged, as between samples), or along the last two samples' motion.
-    /// (A longer span, 4 × smoothing, averages more noise but lags a rotation whose rate
-    /// changes: measured on tests/daemon.rs, the live tilt error went from −0.17° to −0.25° and,
-    /// through the RANSAC filter's slopes, the final one from +0.03° to −0.22°.)
+    /// Past the newest sample `last` (index `after − 1`): the local linear fit over the newest
+    /// [`EXTRAPOLATION_SPAN`] of samples, evaluated at the frame's time, or along the last two
+    /// samples' motion. The span is long because the line is extrapolated by its own length's
+    /// order (the frame's time is ~40 ms past the newest sample in the daemon: the sensor's lag,
+    /// the USB-serial latency timer): over 66 ms its slope's noise, carried that far, is 1.5× a
+    /// sample's; over 250 ms, 0.5×. A hand sweep's rotation rate changes over seconds, so the
+    /// line's lag at a turn stays smaller than that noise. Measured with `align.max_wait_ms = 0`
+    /// (first poses' tilt error, live): tests/daemon.rs −0.07/−0.10° over 66 ms, −0.15/−0.16°
+    /// over 132 ms, −0.02/−0.02° over 264 ms; the demo's direction change (its worst frame, a
+    /// turn) +0.25 to +0.48° and −0.50 to −0.53° over 66 ms, −0.23 to −0.31° and +0.14 to
+    /// +0.22° over 264 ms, four runs each.
     fn beyond(&self, frame: HostTime, after: usize, last: T) -> T {
         let newest = self.samples[after - 1].0;
-        let h = 2 * self.config.smoothing.as_nanos() as i64;
+        let span = EXTRAPOLATION_SPAN.as_nanos() as i64;
         let window = self
             .samples
             .iter()
             .rev()
-            .take_while(|(t, _)| newest.signed_nanos_since(*t) <= h)
+            .take_while(|(t, _)| newest.signed_nanos_since(*t) <= span)
             .map(|&(t, v)| (t.signed_nanos_since(frame) as f64 * 1e-9, v));
-        let fitted = (h > 0 && window.clone().nth(2).is_some())
-            .then(|| T::local_fit(window, 0.0))
-            .flatten();
+        let fitted = window
+            .clone()
+            .nth(2)
+            .and_then(|_| T::local_fit(window, 0.0));
         fitted.unwrap_or_else(|| match after.checked_sub(2).map(|i| self.samples[i]) {
             Some((tp, p)) if newest > tp => {
                 let u = frame.signed_nanos_since(tp) as f64 / newest.signed_nanos_since(tp) as f64;

@@ -572,8 +572,10 @@ fn track_stage(
             while let Some(&(frame, acquired)) = to_refine.front() {
                 match aligner.refined(acquired) {
                     Some(q_gs) => {
-                        let refined = hybrid.as_mut().is_some_and(|h| h.refine(frame, q_gs))
-                            || out.closing.iter_mut().any(|c| c.refine(frame, q_gs));
+                        let closing = out.closing.make_contiguous();
+                        let refined = hybrid
+                            .as_mut()
+                            .is_some_and(|h| h.refine(frame, q_gs, closing));
                         if refined {
                             add(&counters.orientation_refined);
                         }

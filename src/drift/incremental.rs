@@ -242,6 +242,28 @@ impl IncrementalOrientation {
         }
     }
 
+    /// Frame f's sensorless pose revised (the images' track re-integrated from some frame on):
+    /// its relative motion is recomputed from `previous`, frame f − 1's pose as it now stands
+    /// (`None` for the first frame). Revise a run of frames in order, up to the last pushed,
+    /// so that each relative motion is recomputed; the next fits and the final revision use them.
+    pub fn revise_sensorless(
+        &mut self,
+        f: usize,
+        previous: Option<Isometry3<f64>>,
+        sensorless: Isometry3<f64>,
+    ) {
+        let Some(relative) = self.relative.get_mut(f) else {
+            return;
+        };
+        match previous {
+            Some(previous) if f > 0 => *relative = previous.inverse() * sensorless,
+            _ => self.first = Some(sensorless),
+        }
+        if f + 1 == self.relative.len() {
+            self.last = Some(sensorless);
+        }
+    }
+
     /// The final revision: [`IncrementalOrientation::finish`]'s, or for a sweep too short to
     /// fit, the poses as they are.
     pub fn final_revision(&mut self) -> &[Isometry3<f64>] {

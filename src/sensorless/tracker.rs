@@ -114,15 +114,41 @@ pub struct TrackedFrame {
     pub yaw_var: f64,
 }
 
-/// A frame kept for use as a reference.
+/// A frame's image kept for use as a reference.
 struct Slot {
     index: usize,
     intensity: Vec<f32>,
     sums: PrefixSums,
     /// Summed-area tables of the frame's noise estimate (noise compensation only).
     noise: PrefixSums,
+}
+
+/// Frames whose making is kept (see [`SensorlessTracker::refine`]): a refined orientation
+/// re-integrates from its frame on, if it comes within this many frames.
+pub const HISTORY: usize = 64;
+
+/// The plane a frame pair's distances give on their own (the images' slopes).
+#[derive(Clone, Copy, Debug, Default)]
+struct OwnPlane {
+    offset_mm: f64,
+    offset_sigma_mm: f64,
+    yaw: f64,
+    tilt: f64,
+    yaw_sigma: f64,
+    tilt_sigma: f64,
+}
+
+/// What a frame's state was made of: its fits against its references (patches, the images' own
+/// planes, the planes resolved with the measured orientations), its measured orientation, the
+/// state. Kept for [`HISTORY`] frames, so that the state of recent frames can be re-integrated.
+struct Made {
+    index: usize,
     /// The B-scan's orientation the sensor measured at this frame, when there is one.
     measured: Option<UnitQuaternion<f64>>,
+    /// One per reference; the first `used` are valid.
+    fits: Vec<ReferenceFit>,
+    own: Vec<OwnPlane>,
+    used: usize,
     state: TrackedFrame,
 }
 
@@ -143,17 +169,17 @@ pub struct SensorlessTracker {
     curves: DecorrelationCurves,
     grid: PatchGrid,
     references: Vec<usize>,
-    /// Ring of the last `max reference + 1` frames.
+    /// Ring of the last `max reference + 1` frames' images.
     slots: Vec<Slot>,
+    /// Ring of the last [`HISTORY`] frames' making (buffers reused).
+    made: Vec<Made>,
+    /// The earliest frame whose orientation was refined since the last re-integration.
+    refined_from: Option<usize>,
     frames: usize,
     vectors: usize,
     samples: usize,
     pitch_mm: f64,
     spacing_mm: f64,
-    direction: f64,
-    /// The last frame's fits, one per reference (buffers reused); the first `used` are valid.
-    fits: Vec<ReferenceFit>,
-    used: usize,
     matches: Vec<PatchMatch>,
     scratch: (Vec<f64>, Vec<f64>),
     /// The RANSAC filter's inputs and inlier flags (reused: no allocation per frame).
@@ -224,33 +250,18 @@ impl SensorlessTracker {
     ) -> SensorlessTracker {
         grid.search_vectors = grid.search_vectors.min(MAX_SEARCH_VECTORS);
         grid.search_samples = grid.search_samples.min(MAX_SEARCH_SAMPLES);
-        let fits = references
-            .iter()
-            .map(|&back| ReferenceFit {
-                back,
-                offset_mm: 0.0,
-                offset_sigma_mm: 0.0,
-                yaw: 0.0,
-                tilt: 0.0,
-                yaw_sigma: 0.0,
-                tilt_sigma: 0.0,
-                outliers: 0,
-                patches: Vec::new(),
-            })
-            .collect();
         SensorlessTracker {
             curves,
             grid,
             references,
             slots: Vec::new(),
+            made: Vec::new(),
+            refined_from: None,
             frames: 0,
             vectors: 0,
             samples: 0,
             pitch_mm: 0.3,
             spacing_mm: 0.1,
-            direction: 1.0,
-            fits,
-            used: 0,
             matches: Vec::new(),
             scratch: (Vec::new(), Vec::new()),
             estimates: Vec::new(),
@@ -263,7 +274,52 @@ impl SensorlessTracker {
 
     /// The fits of the last frame pushed, one per reference that was available.
     pub fn references(&self) -> &[ReferenceFit] {
-        &self.fits[..self.used]
+        match self.frames.checked_sub(1) {
+            Some(last) => {
+                let m = &self.made[last % HISTORY];
+                &m.fits[..m.used]
+            }
+            None => &[],
+        }
+    }
+
+    /// Frames pushed so far (the next frame's index).
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// Frame `index`'s state as it stands now (revised by re-integration), while it is among
+    /// the last [`HISTORY`] frames.
+    pub fn state(&self, index: usize) -> Option<TrackedFrame> {
+        let m = self.made.get(index % HISTORY)?;
+        (m.index == index && index < self.frames).then_some(m.state)
+    }
+
+    /// Frame `index`'s measured orientation as it will stay (its first was extrapolated past
+    /// the sensor's newest sample): the filter of its pairs is redone and the states from it on
+    /// re-integrated by the next [`SensorlessTracker::reintegrate`]. False when the frame is no
+    /// longer among the last [`HISTORY`].
+    pub fn refine(&mut self, index: usize, measured: UnitQuaternion<f64>) -> bool {
+        if self.state(index).is_none() {
+            return false;
+        }
+        self.made[index % HISTORY].measured = Some(measured);
+        self.refined_from = Some(self.refined_from.map_or(index, |f| f.min(index)));
+        true
+    }
+
+    /// Re-integrates the states from the earliest refined frame on (see
+    /// [`SensorlessTracker::refine`]): each frame's pairs filtered anew, its direction decided
+    /// anew, its state re-accumulated. Returns that frame's index; `None` when nothing was
+    /// refined. Allocation-free.
+    pub fn reintegrate(&mut self) -> Option<usize> {
+        let from = self.refined_from.take()?;
+        for index in from..self.frames {
+            self.resolve(index);
+            let state = self.combine(index);
+            self.made[index % HISTORY].state = state;
+        }
+        Some(from)
     }
 
     /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
@@ -315,15 +371,35 @@ impl SensorlessTracker {
                     intensity: vec![0.0; nv * ns],
                     sums: PrefixSums::zeroed(nv, ns),
                     noise: PrefixSums::zeroed(nv, ns),
-                    measured: None,
-                    state: TrackedFrame::default(),
                 })
                 .collect();
             let patches = patch_count(&self.grid, nv, ns, g.axial_spacing_mm);
             self.matches = Vec::with_capacity(patches);
-            for f in &mut self.fits {
-                f.patches = Vec::with_capacity(patches);
-            }
+            let references = &self.references;
+            self.made = (0..HISTORY)
+                .map(|_| Made {
+                    index: usize::MAX,
+                    measured: None,
+                    fits: references
+                        .iter()
+                        .map(|&back| ReferenceFit {
+                            back,
+                            offset_mm: 0.0,
+                            offset_sigma_mm: 0.0,
+                            yaw: 0.0,
+                            tilt: 0.0,
+                            yaw_sigma: 0.0,
+                            tilt_sigma: 0.0,
+                            outliers: 0,
+                            patches: Vec::with_capacity(patches),
+                        })
+                        .collect(),
+                    own: vec![OwnPlane::default(); references.len()],
+                    used: 0,
+                    state: TrackedFrame::default(),
+                })
+                .collect();
+            self.refined_from = None;
             self.scratch = (Vec::with_capacity(patches), Vec::with_capacity(patches));
             self.estimates = Vec::with_capacity(patches);
             self.inliers = Vec::with_capacity(patches);
@@ -342,39 +418,121 @@ impl SensorlessTracker {
                 s.noise.fill(&frame.noise, nv, ns);
             }
             s.index = index;
-            s.measured = measured;
         }
-        self.used = 0;
+        let h = index % HISTORY;
+        self.made[h].index = index;
+        self.made[h].measured = measured;
+        self.made[h].used = 0;
         for r in 0..self.references.len() {
             let k = self.references[r];
             if k <= index
                 && self.slots[(index - k) % depth].index == index - k
-                && self.fit(slot, (index - k) % depth, r)
+                && self.fit(slot, (index - k) % depth, h, r)
             {
-                self.fits.swap(self.used, r);
-                self.used += 1;
+                let m = &mut self.made[h];
+                m.fits.swap(m.used, r);
+                m.own.swap(m.used, r);
+                m.used += 1;
             }
         }
-        let tracked = self.combine(index);
-        self.slots[slot].state = tracked;
         self.frames += 1;
+        self.resolve(index);
+        let tracked = self.combine(index);
+        self.made[h].state = tracked;
         tracked
     }
 
     fn state_of(&self, index: usize) -> TrackedFrame {
-        self.slots[index % self.slots.len()].state
+        self.made[index % HISTORY].state
+    }
+
+    /// The direction of motion believed before frame `index` (forward at the start).
+    fn direction_before(&self, index: usize) -> f64 {
+        match index.checked_sub(1) {
+            Some(prev) => self.state_of(prev).direction,
+            None => 1.0,
+        }
+    }
+
+    /// Frame `index`'s planes against its references: where both frames have a measured
+    /// orientation, the sensor's relative tilt and yaw fix the slopes and the distances go
+    /// through the RANSAC filter; elsewhere the images' own plane.
+    fn resolve(&mut self, index: usize) {
+        let h = index % HISTORY;
+        let s = self.direction_before(index);
+        let current = self.made[h].measured;
+        for i in 0..self.made[h].used {
+            let back = self.made[h].fits[i].back;
+            let reference = &self.made[(index - back) % HISTORY];
+            let relative = match (current, reference.measured) {
+                (Some(c), Some(r)) if reference.index == index - back => Some(r.inverse() * c),
+                _ => None,
+            };
+            let own = self.made[h].own[i];
+            let fit = &mut self.made[h].fits[i];
+            let plane = relative.and_then(|relative| {
+                // The sensor's relative tilt and yaw fix the slopes; distances are magnitudes,
+                // so the slopes take the current direction of motion's sign (see `combine`).
+                let [tilt, yaw, _] = tilt_yaw_roll(&relative);
+                let (b, c) = crate::drift::ransac::slopes(s * tilt, s * yaw);
+                self.estimates.clear();
+                self.estimates.extend(
+                    fit.patches
+                        .iter()
+                        .filter(|p| p.sigma_mm < EXCLUDED_SIGMA_MM)
+                        .map(|p| DistanceEstimate {
+                            x_mm: p.x_mm,
+                            y_mm: p.y_mm,
+                            distance_mm: p.distance_mm,
+                            sd_mm: p.sigma_mm,
+                        }),
+                );
+                let slopes = MeasuredSlopes {
+                    b,
+                    c,
+                    b_sd: MEASURED_ANGLE_SIGMA,
+                    c_sd: MEASURED_ANGLE_SIGMA,
+                };
+                filter(&self.estimates, slopes, &mut self.inliers)
+                    .map(|plane| (plane, s * tilt, s * yaw))
+            });
+            match plane {
+                Some((plane, tilt, yaw)) => {
+                    fit.offset_mm = plane.a;
+                    fit.offset_sigma_mm = plane.a_sd;
+                    fit.tilt = tilt;
+                    fit.yaw = yaw;
+                    fit.tilt_sigma = MEASURED_ANGLE_SIGMA;
+                    fit.yaw_sigma = MEASURED_ANGLE_SIGMA;
+                    fit.outliers = plane.outliers;
+                }
+                // No estimate to filter (every patch left out): the images' plane, which
+                // weighs as little.
+                None => {
+                    fit.offset_mm = own.offset_mm;
+                    fit.offset_sigma_mm = own.offset_sigma_mm;
+                    fit.tilt = own.tilt;
+                    fit.yaw = own.yaw;
+                    fit.tilt_sigma = own.tilt_sigma;
+                    fit.yaw_sigma = own.yaw_sigma;
+                    fit.outliers = 0;
+                }
+            }
+        }
     }
 
     fn combine(&mut self, index: usize) -> TrackedFrame {
+        let mut direction = self.direction_before(index);
         let mut t = TrackedFrame {
             index,
-            direction: self.direction,
+            direction,
             ..TrackedFrame::default()
         };
         if index == 0 {
             return t;
         }
-        let fits = &self.fits[..self.used];
+        let made = &self.made[index % HISTORY];
+        let fits = &made.fits[..made.used];
         let prev = self.state_of(index - 1);
         // Direction from the pattern of distances (see the module documentation): each sign of
         // the step to f − 1 places f; the distances to the older references, with their
@@ -394,11 +552,11 @@ impl SensorlessTracker {
                     .sum::<f64>()
             };
             let moving = f1.offset_mm > 2.0 * f1.offset_sigma_mm;
-            if moving && chi2(-self.direction) + REVERSAL_EVIDENCE < chi2(self.direction) {
-                self.direction = -self.direction;
+            if moving && chi2(-direction) + REVERSAL_EVIDENCE < chi2(direction) {
+                direction = -direction;
             }
         }
-        let s = self.direction;
+        let s = direction;
         // Each reference proposes base + step, with the base's accumulated variance plus the
         // step's; inverse-variance fusion then favours long baselines for slowly changing
         // quantities (tilt and yaw), where short ones add up their errors frame after frame.
@@ -434,7 +592,7 @@ impl SensorlessTracker {
         }
         // In-plane motion against the previous frame: median displacement, roll by least squares.
         (t.lateral_mm, t.axial_mm, t.roll) = (prev.lateral_mm, prev.axial_mm, prev.roll);
-        if let Some(f1) = self.fits[..self.used].iter().find(|f| f.back == 1) {
+        if let Some(f1) = fits.iter().find(|f| f.back == 1) {
             let (dx, dy) = &mut self.scratch;
             dx.clear();
             dy.clear();
@@ -459,9 +617,9 @@ impl SensorlessTracker {
         t
     }
 
-    /// The plane fit of slot `cur` against slot `reference` into `fits[r]`; false when the
-    /// patches do not determine a plane.
-    fn fit(&mut self, cur: usize, reference: usize, r: usize) -> bool {
+    /// The images' plane fit of slot `cur` against slot `reference` into the patches of
+    /// `made[h].fits[r]` and `made[h].own[r]`; false when the patches do not determine a plane.
+    fn fit(&mut self, cur: usize, reference: usize, h: usize, r: usize) -> bool {
         let (nv, ns) = (self.vectors, self.samples);
         let (cx, cy) = (
             (nv - 1) as f64 * self.pitch_mm / 2.0,
@@ -478,7 +636,7 @@ impl SensorlessTracker {
             &mut self.matches,
         );
         let g = &self.grid;
-        let fit = &mut self.fits[r];
+        let fit = &mut self.made[h].fits[r];
         fit.back = self.references[r];
         // Rotational decorrelation: a relative tilt Δθ turns the beam, so scatterers across the
         // elevational beam (σ_el) shift axially by z·sinΔθ and the intensity correlation falls by
@@ -568,56 +726,17 @@ impl SensorlessTracker {
             tilt = sol[2].atan();
             solution = Some((inv, sol));
         }
-        let measured = match (self.slots[cur].measured, self.slots[reference].measured) {
-            (Some(c), Some(r)) => Some(r.inverse() * c),
-            _ => None,
-        };
-        if let Some(relative) = measured {
-            // The sensor's relative tilt and yaw fix the slopes; distances are magnitudes, so
-            // the slopes take the current direction of motion's sign (see `combine`).
-            let [tilt, yaw, _] = tilt_yaw_roll(&relative);
-            let s = self.direction;
-            let (b, c) = crate::drift::ransac::slopes(s * tilt, s * yaw);
-            self.estimates.clear();
-            self.estimates.extend(
-                fit.patches
-                    .iter()
-                    .filter(|p| p.sigma_mm < EXCLUDED_SIGMA_MM)
-                    .map(|p| DistanceEstimate {
-                        x_mm: p.x_mm,
-                        y_mm: p.y_mm,
-                        distance_mm: p.distance_mm,
-                        sd_mm: p.sigma_mm,
-                    }),
-            );
-            let slopes = MeasuredSlopes {
-                b,
-                c,
-                b_sd: MEASURED_ANGLE_SIGMA,
-                c_sd: MEASURED_ANGLE_SIGMA,
-            };
-            let Some(plane) = filter(&self.estimates, slopes, &mut self.inliers) else {
-                return false;
-            };
-            fit.offset_mm = plane.a;
-            fit.offset_sigma_mm = plane.a_sd;
-            fit.tilt = s * tilt;
-            fit.yaw = s * yaw;
-            fit.tilt_sigma = MEASURED_ANGLE_SIGMA;
-            fit.yaw_sigma = MEASURED_ANGLE_SIGMA;
-            fit.outliers = plane.outliers;
-            return true;
-        }
         let Some((inv, sol)) = solution else {
             return false;
         };
-        fit.offset_mm = sol[0];
-        fit.offset_sigma_mm = inv[(0, 0)].max(0.0).sqrt();
-        fit.yaw_sigma = inv[(1, 1)].max(0.0).sqrt();
-        fit.tilt_sigma = inv[(2, 2)].max(0.0).sqrt();
-        fit.yaw = -sol[1].atan();
-        fit.tilt = sol[2].atan();
-        fit.outliers = 0;
+        self.made[h].own[r] = OwnPlane {
+            offset_mm: sol[0],
+            offset_sigma_mm: inv[(0, 0)].max(0.0).sqrt(),
+            yaw_sigma: inv[(1, 1)].max(0.0).sqrt(),
+            tilt_sigma: inv[(2, 2)].max(0.0).sqrt(),
+            yaw: -sol[1].atan(),
+            tilt: sol[2].atan(),
+        };
         true
     }
 }
