@@ -25,6 +25,16 @@ pub struct Config {
     pub tracking: TrackingConfig,
     pub align: AlignSection,
     pub publish: PublishConfig,
+    pub realtime: RealtimeConfig,
+}
+
+/// Real-time scheduling of the frame path (off by default).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RealtimeConfig {
+    /// `SCHED_FIFO` priority (1–99) of the frame path's threads (ring → envelope, tracking,
+    /// publishing); 0: the normal policy. Needs `CAP_SYS_NICE` (or root).
+    pub priority: u8,
 }
 
 /// Sensorless tracking and sweeps.
@@ -343,6 +353,15 @@ impl Config {
                 ));
             }
         }
+        if self.realtime.priority > 99 {
+            return Err(invalid(
+                "realtime.priority",
+                format!(
+                    "expected 0 (off) or a SCHED_FIFO priority 1 to 99, found {}",
+                    self.realtime.priority
+                ),
+            ));
+        }
         if !(self.align.max_wait_ms.is_finite() && (0.0..=1000.0).contains(&self.align.max_wait_ms))
         {
             return Err(invalid(
@@ -471,6 +490,10 @@ mod tests {
             err("[sensor\n")
         );
         assert!(err("[sensor]\nstall_timeout_ms = 20\n").contains("shorter than 5 sample periods"));
+        assert_eq!(
+            err("[realtime]\npriority = 120\n"),
+            "cart.toml: key `realtime.priority`: expected 0 (off) or a SCHED_FIFO priority 1 to 99, found 120"
+        );
         assert!(err("[envelope]\ndecimation = 12\n")
             .starts_with("cart.toml: key `envelope.decimation`: decimation 12 leaves"));
         assert!(err("[envelope]\nband_mhz = [5.0, 40.0]\n")

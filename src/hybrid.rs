@@ -14,9 +14,11 @@
 //!    the caller's thread or another (the daemon's finishing thread), so that the fit over a long
 //!    sweep never holds up the next frame.
 //!
-//! A frame's orientation may be refined after its first pose ([`HybridTracker::refine`]): when the daemon publishes a frame with the orientation
-//! extrapolated (the sensor's samples after it late, or `align.max_wait_ms = 0`), the
-//! interpolated value, once they have come, goes into the fit and the final revision.
+//! A frame's orientation may be refined after its first pose ([`HybridTracker::refine`]): when
+//! the daemon publishes a frame with the orientation extrapolated (the sensor's samples after
+//! it not come yet: `align.max_wait_ms = 0`, or late), the interpolated value, once they have
+//! come, re-integrates the images' track from that frame on (the sensorless tracker filters its
+//! pairs anew: [`SensorlessTracker::refine`]), and goes into the fit and the final revision.
 //!
 //! Poses are `recon_from_bscan`: the reconstruction frame has the MT9-B's global axes; each
 //! segment's corrected poses start where the live path (revision 0) was when it began. Without a
@@ -227,7 +229,6 @@ impl ClosedSweep {
 /// The tracking stage's state. See the module documentation.
 pub struct HybridTracker {
     config: HybridConfig,
-    curves: Option<DecorrelationCurves>,
     tracker: Option<SensorlessTracker>,
     boundaries: SweepBoundaries,
     /// The sweep being corrected, if one is on.
@@ -248,9 +249,8 @@ impl HybridTracker {
     /// `curves`: the probe's decorrelation curves; without them the images are not tracked
     /// (every frame flagged [`flags::SENSORLESS_LOST`]; the poses carry the orientation only).
     pub fn new(config: HybridConfig, curves: Option<DecorrelationCurves>) -> HybridTracker {
-        let tracker = curves.as_ref().map(|c| {
-            SensorlessTracker::new(c.clone(), config.grid.clone(), config.references.clone())
-        });
+        let tracker = curves
+            .map(|c| SensorlessTracker::new(c, config.grid.clone(), config.references.clone()));
         let mut spare = Vec::with_capacity(2 * SEGMENTS);
         spare.extend((0..SEGMENTS).map(|_| Segment::new(&config)));
         HybridTracker {
@@ -259,7 +259,6 @@ impl HybridTracker {
             spare,
             pending: VecDeque::with_capacity(1024),
             config,
-            curves,
             tracker,
             sweeps: 0,
             first_time: None,
@@ -281,13 +280,17 @@ impl HybridTracker {
     }
 
     /// Forgets everything: the next frame starts a new track (the frames not yet final get
-    /// their final revision first, the sweep on ends).
+    /// their final revision first, the sweep on ends). The buffers are kept: nothing allocates.
     pub fn reset(&mut self, out: &mut impl FnMut(Output<'_>)) {
         self.end_sweep(None, out);
         self.flush_pending(f64::INFINITY, out);
-        let sweeps = self.sweeps;
-        *self = HybridTracker::new(self.config.clone(), self.curves.take());
-        self.sweeps = sweeps;
+        if let Some(tracker) = self.tracker.as_mut() {
+            tracker.restart();
+        }
+        self.boundaries.restart();
+        self.first_time = None;
+        self.last_sensorless = Isometry3::identity();
+        self.last_corrected = Isometry3::identity();
     }
 
     /// Starts a sweep at the next frame (ending the current one); only a request ends it.

@@ -236,9 +236,9 @@ fn the_daemon_publishes_drift_corrected_poses_of_every_frame_to_rust_and_python_
         let live = &part.methods["orientation_incremental"];
         // The sweep turns by 4°, which the images alone read with degrees of drift
         // (tests/drift.rs); the published poses are corrected to a tenth of a degree, live and
-        // final, and the filtered distances keep the length (seen with the defaults: −4.3 %,
-        // tilt errors −0.06 to −0.05°; tracking at once, `align.max_wait_ms = 0`: −3.2 to
-        // −4.1 %, −0.18 to +0.07°).
+        // final, and the filtered distances keep the length (seen with the defaults, tracking
+        // at once, four runs: −4.2 to −4.4 % final, −4.0 to −4.2 % live; tilt errors −0.02 to
+        // −0.05° final, −0.08° live).
         assert!(
             batch.tilt_error_deg.abs() < 0.2,
             "{}: final tilt error {}°",

@@ -1,7 +1,8 @@
 //! The daemon's pipeline allocates nothing after warm-up: every stage (RF, tracking, finishing,
 //! publishing) runs each turn of its loop through a probe that counts the allocations made on its
 //! thread, over a few hundred frames that include sweeps ending (their final fit on the finish
-//! thread, their buffers recycled) and the orientations refined after the first pose.
+//! thread, their buffers recycled), the orientations refined after the first pose (the images'
+//! track re-integrated), and control requests: a reset and a sweep started on request.
 //!
 //! The frames are the digitiser emulator's test pattern committed into a real ring, the MT9-B's
 //! samples are pushed as the sensor driver pushes them, and the poses, the status and the envelopes
@@ -86,6 +87,7 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
     let mut align =
         freehand::align::AlignConfig::new(0.0, Duration::ZERO, Duration::from_millis(250));
     align.smoothing = Duration::from_millis(33);
+    let names = ServiceNames::new(&format!("freehand-noalloc-{}", std::process::id()));
     let config = PipelineConfig {
         ring: ring.clone(),
         envelope: EnvelopeConfig::default(),
@@ -94,8 +96,9 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
         sensor_offset_s: 0.0,
         align,
         tracking,
-        names: ServiceNames::new(&format!("freehand-noalloc-{}", std::process::id())),
+        names: names.clone(),
         publish_envelopes: true,
+        realtime_priority: None,
         instrument: Some(probe),
     };
     let shutdown = Shutdown::new();
@@ -129,6 +132,14 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
     };
     let mut sent_before = (0, 0);
     let mut sweeps_before = 0;
+    // While measured: a reset, then a sweep started on request (the requests sent from this
+    // thread, which the probe does not count).
+    let mut requests = [
+        (WARM_UP + 80, freehand::publish::control::RESET),
+        (WARM_UP + 120, freehand::publish::control::START_SWEEP),
+    ]
+    .into_iter()
+    .peekable();
     // The MT9-B at 100 Hz, a slow rotation, pushed as the driver does.
     let begun = Instant::now();
     let mut k = 0u64;
@@ -144,6 +155,13 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
             q_gs: UnitQuaternion::from_axis_angle(&Vector3::x_axis(), angle),
         });
         k += 1;
+        let tracked = counters.tracked.load(Ordering::Relaxed);
+        if let Some(&(at, request)) = requests.peek() {
+            if MEASURING.load(Ordering::Relaxed) && tracked >= at {
+                freehand::publish::send_control(&names, request).unwrap();
+                requests.next();
+            }
+        }
         if !MEASURING.load(Ordering::Relaxed) && counters.tracked.load(Ordering::Relaxed) >= WARM_UP
         {
             sent_before = sent(&counters);
@@ -152,6 +170,7 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
         }
     }
     MEASURING.store(false, Ordering::Release);
+    assert!(requests.peek().is_none(), "the requests were not all sent");
     let sent_after = sent(&counters);
     let sweeps_at_end = counters.sweep.load(Ordering::Relaxed);
     stop.store(true, Ordering::Relaxed);
@@ -183,8 +202,10 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
         report.join("; ")
     );
     assert!(tracked >= FRAMES - 10, "tracked {tracked} of {FRAMES}");
+    // Every extrapolated orientation is refined, but for the last few frames before the stop
+    // and before the reset (which makes the frames on final as they are).
     assert!(
-        refined + 5 >= extrapolated && extrapolated > 0,
+        refined + 15 >= extrapolated && extrapolated > 0,
         "refined {refined} of {extrapolated} extrapolated"
     );
     assert!(

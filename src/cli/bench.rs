@@ -50,6 +50,9 @@ pub struct PipelineArgs {
     smoothing_ms: Option<f64>,
     #[arg(long)]
     max_wait_ms: Option<f64>,
+    /// The daemon's realtime.priority (SCHED_FIFO for the frame path; 0: off, the default).
+    #[arg(long, default_value_t = 0)]
+    realtime_priority: u8,
     /// Where the curves and the calibration are (made as the demo makes them when missing).
     #[arg(long)]
     work: Option<PathBuf>,
@@ -166,7 +169,8 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
     std::fs::write(
         &config,
         format!(
-            "[log]\nlevel = \"warn\"\n[sensor]\nport = {link:?}\ncalibration = {calibration:?}\n[digitiser]\nring = {ring:?}\n[tracking]\ncurves = {curves:?}\n[publish]\nprefix = {prefix:?}\n[align]\n{}{}",
+            "[log]\nlevel = \"warn\"\n[sensor]\nport = {link:?}\ncalibration = {calibration:?}\n[digitiser]\nring = {ring:?}\n[tracking]\ncurves = {curves:?}\n[publish]\nprefix = {prefix:?}\n[realtime]\npriority = {}\n[align]\n{}{}",
+            a.realtime_priority,
             a.smoothing_ms.map(|v| format!("smoothing_ms = {v:?}\n")).unwrap_or_default(),
             a.max_wait_ms.map(|v| format!("max_wait_ms = {v:?}\n")).unwrap_or_default(),
         ),
@@ -320,6 +324,7 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
         "usb_latency_ms": a.usb_latency_ms,
         "smoothing_ms": a.smoothing_ms,
         "max_wait_ms": a.max_wait_ms,
+        "realtime_priority": a.realtime_priority,
         "geometry": {"vectors": geometry.vectors, "samples": geometry.samples},
         "phases": phases,
         "cpu_percent_steady": cpu(warm, steady_end),

@@ -136,6 +136,7 @@ pub fn pipeline_config(config: &Config) -> Result<PipelineConfig, DaemonError> {
         tracking: config.tracking.clone(),
         names: ServiceNames::new(&config.publish.prefix),
         publish_envelopes: config.publish.envelopes,
+        realtime_priority: (config.realtime.priority > 0).then_some(config.realtime.priority),
         instrument: None,
     })
 }

@@ -10,10 +10,12 @@
 //!                  ◄──poses (a sweep's final revision)────────────────── finish thread
 //! ```
 //!
-//! A frame waits for the sensor's samples after it at most `align.max_wait_ms` (0: not at all);
-//! then its orientation is extrapolated, and when the samples have come, the interpolated value
-//! refines it ([`HybridTracker::refine`]) before its sweep's final revision. The final fit over a finished sweep runs on the finish thread, never on the
-//! frame path; the sweep's buffers come back to the tracking stage for the next one.
+//! A frame waits for the sensor's samples after it at most `align.max_wait_ms` (0, the default:
+//! not at all); then its orientation is extrapolated, and when the samples have come, the
+//! interpolated value refines it ([`HybridTracker::refine`]: the images' track re-integrated
+//! from it, the correction's next fits) before its sweep's final revision. The final fit over a
+//! finished sweep runs on the finish thread, never on the frame path; the sweep's buffers come
+//! back to the tracking stage for the next one.
 //!
 //! Queues are `rtrb` single-producer single-consumer rings (wait-free push and pop). Envelope
 //! frames travel in boxed slots that go round a pool: the RF stage swaps its freshly made envelope
@@ -158,6 +160,9 @@ pub struct PipelineConfig {
     pub tracking: crate::config::TrackingConfig,
     pub names: ServiceNames,
     pub publish_envelopes: bool,
+    /// `SCHED_FIFO` priority of the frame path's threads (rf, track, publish); `None`: the
+    /// normal policy. The finish thread stays at `SCHED_IDLE`.
+    pub realtime_priority: Option<u8>,
     /// A test's probe around each stage's work (`None` in the daemon).
     pub instrument: Option<Instrument>,
 }
@@ -223,22 +228,27 @@ impl Pipeline {
 
         let publish = {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
-            stage("publish", shutdown.clone(), move || {
-                publish_stage(
-                    &config,
-                    [poses_rx, finals_rx],
-                    requests_tx,
-                    sensor_stats,
-                    &counters,
-                    &shutdown,
-                )
-            })?
+            stage(
+                "publish",
+                config.realtime_priority,
+                shutdown.clone(),
+                move || {
+                    publish_stage(
+                        &config,
+                        [poses_rx, finals_rx],
+                        requests_tx,
+                        sensor_stats,
+                        &counters,
+                        &shutdown,
+                    )
+                },
+            )?
         };
         let finish = {
             let (counters, shutdown) = (counters.clone(), shutdown.clone());
             let publisher = publish.thread().clone();
             let instrument = config.instrument;
-            stage("finish", shutdown.clone(), move || {
+            stage("finish", None, shutdown.clone(), move || {
                 let _finished = SetOnDrop(&counters.finishing_finished);
                 finish_stage(
                     closed_rx,
@@ -256,33 +266,43 @@ impl Pipeline {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
             let publisher = publish.thread().clone();
             let finisher = finish.thread().clone();
-            stage("track", shutdown.clone(), move || {
-                let _finished = SetOnDrop(&counters.tracking_finished);
-                track_stage(
-                    &config,
-                    TrackQueues {
-                        frames: frames_rx,
-                        free: free_tx,
-                        samples: samples_rx,
-                        poses: poses_tx,
-                        requests: requests_rx,
-                        closed: closed_tx,
-                        recycled: recycled_rx,
-                        publisher,
-                        finisher,
-                    },
-                    &counters,
-                    &shutdown,
-                );
-                Ok(())
-            })?
+            stage(
+                "track",
+                config.realtime_priority,
+                shutdown.clone(),
+                move || {
+                    let _finished = SetOnDrop(&counters.tracking_finished);
+                    track_stage(
+                        &config,
+                        TrackQueues {
+                            frames: frames_rx,
+                            free: free_tx,
+                            samples: samples_rx,
+                            poses: poses_tx,
+                            requests: requests_rx,
+                            closed: closed_tx,
+                            recycled: recycled_rx,
+                            publisher,
+                            finisher,
+                        },
+                        &counters,
+                        &shutdown,
+                    );
+                    Ok(())
+                },
+            )?
         };
         let rf = {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
             let consumer = track.thread().clone();
-            stage("rf", shutdown.clone(), move || {
-                rf_stage_thread(&config, frames_tx, free_rx, consumer, &counters, &shutdown)
-            })?
+            stage(
+                "rf",
+                config.realtime_priority,
+                shutdown.clone(),
+                move || {
+                    rf_stage_thread(&config, frames_tx, free_rx, consumer, &counters, &shutdown)
+                },
+            )?
         };
         let sink = SampleSink {
             queue: samples_tx,
@@ -338,9 +358,12 @@ impl Drop for SetOnDrop<'_> {
     }
 }
 
-/// A stage on a named thread: its end — an error or a panic — triggers the shutdown.
+/// A stage on a named thread: its end — an error or a panic — triggers the shutdown. With a
+/// `realtime` priority the thread runs at `SCHED_FIFO` (a frame-path stage; see
+/// [`PipelineConfig::realtime_priority`]).
 fn stage(
     name: &'static str,
+    realtime: Option<u8>,
     shutdown: Shutdown,
     body: impl FnOnce() -> Result<(), StageError> + Send + 'static,
 ) -> std::io::Result<JoinHandle<Result<(), StageError>>> {
@@ -354,8 +377,40 @@ fn stage(
                 }
             }
             let _on_exit = OnExit(shutdown);
+            if let Some(priority) = realtime {
+                run_at_fifo(name, priority);
+            }
             body()
         })
+}
+
+/// This thread to `SCHED_FIFO` at `priority`; when the process may not (no `CAP_SYS_NICE`), a
+/// warning and the normal policy: the daemon works, with a longer latency tail.
+fn run_at_fifo(name: &str, priority: u8) {
+    use thread_priority::unix::{
+        set_thread_priority_and_policy, thread_native_id, RealtimeThreadSchedulePolicy,
+        ThreadSchedulePolicy,
+    };
+    use thread_priority::{ThreadPriority, ThreadPriorityValue};
+    let result = ThreadPriorityValue::try_from(priority)
+        .map_err(|e| e.to_string())
+        .and_then(|value| {
+            set_thread_priority_and_policy(
+                thread_native_id(),
+                ThreadPriority::Crossplatform(value),
+                ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
+            )
+            .map_err(|e| format!("{e:?}"))
+        });
+    match result {
+        Ok(()) => tracing::info!(thread = name, priority, "SCHED_FIFO"),
+        Err(error) => tracing::warn!(
+            thread = name,
+            priority,
+            error,
+            "realtime.priority: SCHED_FIFO refused (needs CAP_SYS_NICE); the normal policy kept"
+        ),
+    }
 }
 
 /// The RF stage: ring → envelope → a free slot → the tracking stage; envelopes published too.

@@ -71,6 +71,14 @@ impl SweepBoundaries {
         }
     }
 
+    /// As new (a reset), its buffer kept.
+    pub fn restart(&mut self) {
+        self.window.clear();
+        self.state = State::Idle;
+        self.frame = 0;
+        self.speed_mm_s = None;
+    }
+
     /// The elevational speed over the window at the last frame (mm/s, unsigned); `None` until
     /// the window spans half its length.
     pub fn speed_mm_s(&self) -> Option<f64> {

@@ -11,7 +11,12 @@
 //!
 //! With an orientation sensor ([`SensorlessTracker::push_oriented`]) the measured relative tilt
 //! and yaw replace the plane's slopes and the distance estimates go through the RANSAC filter of
-//! `crate::drift::ransac` before the offset is fitted.
+//! `crate::drift::ransac` before the offset is fitted. A measured orientation may come late and
+//! better (extrapolated first, interpolated once the sensor's samples after the frame came):
+//! the tracker keeps what its last [`HISTORY`] frames were made of (each pair's patches and the
+//! images' own plane), and [`SensorlessTracker::refine`] + [`SensorlessTracker::reintegrate`]
+//! redo the filter of every pair the frame is in and re-integrate the states from it on, the
+//! direction decided anew: the track is the one the refined orientations would have given.
 //!
 //! Bias reductions, each off by default: rotational-decorrelation compensation, speckle selection
 //! (patches that are not fully developed speckle left out) and noise compensation (per-patch
@@ -24,8 +29,8 @@
 //! above its noise (continuing motion gives a₂ ≈ a + a', a reversal a₂ ≈ |a − a'|).
 //! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
 //!
-//! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`]
-//! allocates nothing — frames live in a ring of preallocated slots with their summed-area
+//! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`] and
+//! re-integration allocate nothing — frames live in a ring of preallocated slots with their summed-area
 //! tables, and the last frame's diagnostics in reused buffers (tested with a counting allocator).
 
 use super::curves::DecorrelationCurves;
@@ -280,6 +285,18 @@ impl SensorlessTracker {
                 &m.fits[..m.used]
             }
             None => &[],
+        }
+    }
+
+    /// Forgets every frame (the next one starts a new track), the buffers kept.
+    pub fn restart(&mut self) {
+        self.frames = 0;
+        self.refined_from = None;
+        for s in &mut self.slots {
+            s.index = usize::MAX;
+        }
+        for m in &mut self.made {
+            m.index = usize::MAX;
         }
     }
 
