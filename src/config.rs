@@ -35,6 +35,9 @@ pub struct RealtimeConfig {
     /// `SCHED_FIFO` priority (1–99) of the frame path's threads (ring → envelope, tracking,
     /// publishing); 0: the normal policy. Needs `CAP_SYS_NICE` (or root).
     pub priority: u8,
+    /// Lock every page of the process in memory (`mlockall`), so that no frame waits for a
+    /// page-in. Needs `CAP_IPC_LOCK` or a high enough `LimitMEMLOCK`.
+    pub lock_memory: bool,
 }
 
 /// Sensorless tracking and sweeps.

@@ -6,11 +6,13 @@
 //!   iceoryx2;
 //! - [`SensorDriver`]: the MT9-B driver started on the tokio runtime, with its event stream and
 //!   counters;
+//! - [`service`]: readiness, status and the watchdog for systemd;
 //! - [`run`]: the daemon itself, until its [`Shutdown`] is triggered.
 
 mod instrument;
 pub mod pipeline;
 pub mod rf_stage;
+pub mod service;
 
 use crate::align::AlignConfig;
 use crate::calibrate::file::CalibrationFile;
@@ -141,16 +143,64 @@ pub fn pipeline_config(config: &Config) -> Result<PipelineConfig, DaemonError> {
     })
 }
 
+/// The state names of the status line.
+fn state_name(s: u32) -> &'static str {
+    match s {
+        state::RUNNING => "running",
+        state::LOST => "lost",
+        _ => "waiting",
+    }
+}
+
+/// The status line (systemd's STATUS=): the devices' states, frames tracked and lost, the sweep.
+fn status_line(pipeline: &Pipeline) -> String {
+    use std::sync::atomic::Ordering::Relaxed;
+    let c = &pipeline.counters;
+    let sweep = match (c.sweep.load(Relaxed), c.in_sweep.load(Relaxed)) {
+        (0, _) => "no sweep yet".to_string(),
+        (n, 1) => format!("sweep {n} on"),
+        (n, _) => format!("sweep {n} ended"),
+    };
+    format!(
+        "sensor {}, digitiser {}; {} frames tracked, {} lost, {} dropped; {sweep}",
+        state_name(c.sensor_state.load(Relaxed)),
+        state_name(c.digitiser_state.load(Relaxed)),
+        c.tracked.load(Relaxed),
+        c.rf_lost.load(Relaxed),
+        c.rf_dropped.load(Relaxed),
+    )
+}
+
+/// `[realtime] lock_memory`: every page of the process resident, now and later (`mlockall`); a
+/// refusal (no `CAP_IPC_LOCK`, or `LimitMEMLOCK` too low) is a warning.
+fn lock_memory() {
+    use nix::sys::mman::{mlockall, MlockAllFlags};
+    match mlockall(MlockAllFlags::MCL_CURRENT | MlockAllFlags::MCL_FUTURE) {
+        Ok(()) => tracing::info!("memory locked (mlockall)"),
+        Err(e) => {
+            tracing::warn!(error = %e, "realtime.lock_memory: mlockall refused (needs CAP_IPC_LOCK or LimitMEMLOCK=infinity); memory not locked")
+        }
+    }
+}
+
 /// Runs the daemon until `shutdown` is triggered or a stage fails: the MT9-B driver feeding the
-/// pipeline, counters logged every 10 s.
+/// pipeline, counters logged every 10 s; under systemd, READY=1 once the publishers are up, a
+/// STATUS= line every 10 s and on the devices' changes, and the watchdog fed from the
+/// pipeline's liveness ([`service`]).
 pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
     let pipeline_config = pipeline_config(config)?;
+    if config.realtime.lock_memory {
+        lock_memory();
+    }
     let rt = runtime()?;
     rt.block_on(async {
         tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), services = %config.publish.prefix, "freehand daemon starting");
+        let mut service = service::Service::from_environment();
         let mut sensor = SensorDriver::start(config, None, shutdown);
         let (pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), shutdown)?;
         let mut report = tokio::time::interval(Duration::from_secs(10));
+        let mut watchdog = tokio::time::interval(service.ping_interval().unwrap_or(Duration::from_secs(1)));
+        let mut ready = false;
         let mut stopping = shutdown.receiver();
         loop {
             tokio::select! {
@@ -160,10 +210,12 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
                     Some(Event::Measuring(c)) => {
                         sink.set_state(state::RUNNING);
                         tracing::info!(period = c.period, "sensor measuring");
+                        service.status(&status_line(&pipeline));
                     }
                     Some(Event::Failed(f)) => {
                         sink.set_state(state::LOST);
                         tracing::warn!(%f, "sensor connection lost");
+                        service.status(&status_line(&pipeline));
                     }
                     Some(other) => tracing::info!(event = ?other, "sensor"),
                     None => break,
@@ -171,7 +223,24 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
                 // A signal, or a stage that ended (it triggers the shutdown; its error comes
                 // from `finish`); the driver then ends and closes its events.
                 _ = stopping.changed() => {}
+                _ = watchdog.tick() => {
+                    use std::sync::atomic::Ordering::Acquire;
+                    if !ready && pipeline.counters.publishing.load(Acquire) {
+                        ready = true;
+                        service.ready(&status_line(&pipeline));
+                        tracing::info!("ready: publishers up");
+                    }
+                    if ready && !shutdown.is_triggered() {
+                        let stuck = service.check(pipeline.turns());
+                        if !stuck.is_empty() {
+                            tracing::error!(?stuck, "pipeline stages stuck: no watchdog ping");
+                        }
+                    }
+                }
                 _ = report.tick() => {
+                    if ready {
+                        service.status(&status_line(&pipeline));
+                    }
                     let s = *sensor.stats.borrow();
                     let c = &pipeline.counters;
                     let n = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);
@@ -189,6 +258,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
                 break;
             }
         }
+        service.stopping();
         sensor.task.await?;
         let c = &pipeline.counters;
         let n = |a: &std::sync::atomic::AtomicU64| a.load(std::sync::atomic::Ordering::Relaxed);

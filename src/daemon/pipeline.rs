@@ -112,6 +112,11 @@ pub struct Counters {
     pub tracking_finished: std::sync::atomic::AtomicBool,
     /// Set when the finish thread has ended too (every pose is queued).
     pub finishing_finished: std::sync::atomic::AtomicBool,
+    /// Set when the publishing stage's services are up.
+    pub publishing: std::sync::atomic::AtomicBool,
+    /// Turns of the frame-path stages' loops (rf, track, publish; each turns at least every
+    /// 100 ms): the daemon's liveness for the watchdog ([`Pipeline::turns`]).
+    pub turns: [AtomicU64; 3],
 }
 
 fn add(counter: &AtomicU64) {
@@ -202,6 +207,12 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
+    /// The frame-path stages' turn counts (rf, track, publish): a stage whose count stops is
+    /// stuck.
+    pub fn turns(&self) -> [u64; 3] {
+        self.counters.turns.each_ref().map(get)
+    }
+
     /// Starts the three stage threads; `sensor_stats` are the driver's counters for the status
     /// stream. Returns the pipeline and the sink for the MT9-B's samples.
     pub fn start(
@@ -433,6 +444,7 @@ fn rf_stage_thread(
         &config.ring,
         &config.envelope,
         shutdown.flag(),
+        &counters.turns[0],
         config.instrument,
         |envelope, acquired, stats| {
             counters.rf_frames.store(stats.frames, Ordering::Relaxed);
@@ -603,6 +615,7 @@ fn track_stage(
     let mut skipped = false;
     let mut early_start = false;
     while !shutdown.is_triggered() {
+        add(&counters.turns[1]);
         instrumented(config.instrument, "track", || {
             while let Ok(request) = q.requests.pop() {
                 tracing::info!(?request, "control request");
@@ -835,9 +848,11 @@ fn publish_stage(
     let pose_publisher = PosePublisher::create_pose(&node, &config.names)?;
     let status_publisher = StatusPublisher::create_status(&node, &config.names)?;
     let control = ControlListener::create(&node, &config.names)?;
+    counters.publishing.store(true, Ordering::Release);
     let started = HostTime::now();
     let mut last_status: Option<(HostTime, (u32, u32, u32, u32))> = None;
     loop {
+        add(&counters.turns[2]);
         // Stop once the tracking and finish stages have queued their last poses.
         let stopping =
             shutdown.is_triggered() && counters.finishing_finished.load(Ordering::Acquire);

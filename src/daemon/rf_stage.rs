@@ -11,7 +11,7 @@ use freehand_clock::{ClockModel, HostTime};
 use freehand_digitiser::{ReadEvent, RfFrame, RingError, RingReader};
 use serde::Serialize;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 /// Why the stage stopped.
@@ -44,16 +44,20 @@ const FRAME_CLOCK_WINDOW: usize = 300;
 
 /// Runs until `stop` is set; `on_frame` gets each envelope frame (it may swap the buffer out for
 /// one of the same geometry), its acquisition time on the host clock — the digitiser's ticks
-/// through a clock model fitted to the commit times — and the counters.
+/// through a clock model fitted to the commit times — and the counters. `turns` counts the
+/// loop's turns (at least one per 100 ms, waiting for a producer included): its liveness.
 pub fn run_rf_stage(
     ring: &Path,
     config: &EnvelopeConfig,
     stop: &AtomicBool,
+    turns: &AtomicU64,
     instrument: Option<Instrument>,
     mut on_frame: impl FnMut(&mut EnvelopeFrame, HostTime, &RfStageStats),
 ) -> Result<RfStageStats, RfStageError> {
     let mut stats = RfStageStats::default();
+    let turn = || turns.fetch_add(1, Ordering::Relaxed);
     let mut reader = loop {
+        turn();
         match RingReader::open(ring) {
             Ok(r) => break r,
             // No producer yet: wait for one (stopping while waiting is not an error).
@@ -84,6 +88,7 @@ pub fn run_rf_stage(
     let mut clock = frame_clock(&reader);
     let mut envelope_time = Duration::ZERO;
     while !stop.load(Ordering::Relaxed) {
+        turn();
         instrumented(instrument, "rf", || -> Result<(), RfStageError> {
             match reader.read(&mut rf, Duration::from_millis(100))? {
                 ReadEvent::Frame { lost } => {
