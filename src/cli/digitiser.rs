@@ -171,7 +171,15 @@ fn record(
                 recorded += 1;
             }
             ReadEvent::TimedOut => {}
-            ReadEvent::Reattached { epoch } => {
+            ReadEvent::Reattached { epoch, lost } => {
+                if let Some(lost) = lost {
+                    tracing::warn!(
+                        first = lost.first,
+                        count = lost.count,
+                        "frames of the old ring lost"
+                    );
+                    recorder.append_loss(frame.committed, lost)?;
+                }
                 if *reader.geometry() != geometry {
                     bail!(
                         "{}: the producer restarted with another geometry; recording stops",

@@ -148,6 +148,7 @@ fn state_name(s: u32) -> &'static str {
     match s {
         state::RUNNING => "running",
         state::LOST => "lost",
+        state::STALLED => "stalled",
         _ => "waiting",
     }
 }

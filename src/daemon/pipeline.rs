@@ -33,12 +33,12 @@ use crate::align::{Aligned, Aligner, Decision};
 use crate::hybrid::{ClosedSweep, FrameInput, HybridConfig, HybridTracker, Output, PoseUpdate};
 use crate::publish::payload::to_wire;
 use crate::publish::{
-    self, control, state, ControlListener, EnvelopeHeader, EnvelopePublisher, PosePublisher,
-    PoseSample, PublishError, ServiceNames, Status, StatusPublisher,
+    self, control, ControlListener, EnvelopeHeader, EnvelopePublisher, PosePublisher, PoseSample,
+    PublishError, ServiceNames, Status, StatusPublisher,
 };
 use crate::sensorless::DecorrelationCurves;
 use crate::shutdown::Shutdown;
-use crate::signal::{EnvelopeConfig, EnvelopeFrame};
+use crate::signal::{EnvelopeConfig, EnvelopeFrame, EnvelopeGeometry};
 use freehand_clock::HostTime;
 use freehand_xbus::DriverStats;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -435,8 +435,8 @@ fn rf_stage_thread(
 ) -> Result<(), StageError> {
     let node = publish::node("freehand-rf")?;
     let mut envelope_publisher: Option<EnvelopePublisher> = None;
-    // The envelope length the pool was made for, and its slots not in the queues.
-    let mut pool_for: Option<usize> = None;
+    // The envelope geometry the pool was made for, and its slots not in the queues.
+    let mut pool_for: Option<EnvelopeGeometry> = None;
     let mut spare: Vec<Box<FrameSlot>> = Vec::with_capacity(FRAME_SLOTS);
     let mut dropped_before = false;
     let mut publish_error = None;
@@ -445,6 +445,7 @@ fn rf_stage_thread(
         &config.envelope,
         shutdown.flag(),
         &counters.turns[0],
+        &counters.digitiser_state,
         config.instrument,
         |envelope, acquired, stats| {
             counters.rf_frames.store(stats.frames, Ordering::Relaxed);
@@ -453,9 +454,6 @@ fn rf_stage_thread(
             counters
                 .rf_reattached
                 .store(stats.reattached, Ordering::Relaxed);
-            counters
-                .digitiser_state
-                .store(state::RUNNING, Ordering::Relaxed);
             if config.publish_envelopes && publish_error.is_none() {
                 let len = envelope.data.len();
                 if envelope_publisher.as_ref().is_none_or(|p| p.len() != len) {
@@ -483,15 +481,15 @@ fn rf_stage_thread(
             }
             // The pool is made whole at the first frame of a geometry (resident from then on:
             // a backlog later touches no new memory).
-            if pool_for != Some(envelope.data.len()) {
+            if pool_for != Some(envelope.geometry) {
                 spare.clear();
                 spare.extend((0..FRAME_SLOTS).map(|_| new_slot(envelope)));
-                pool_for = Some(envelope.data.len());
+                pool_for = Some(envelope.geometry);
             }
             // A free slot of this geometry (one of another comes back after a geometry change:
             // it is replaced).
             let slot = match free.pop() {
-                Ok(slot) if slot.envelope.data.len() == envelope.data.len() => Some(slot),
+                Ok(slot) if slot.envelope.geometry == envelope.geometry => Some(slot),
                 Ok(_) => Some(new_slot(envelope)),
                 Err(_) => spare.pop(),
             };
@@ -601,6 +599,9 @@ fn track_stage(
 ) {
     let mut aligner: Aligner<UnitQuaternion<f64>> = Aligner::new(config.align);
     let mut hybrid: Option<HybridTracker> = None;
+    // The envelope geometry `hybrid` tracks: another (a restarted producer with another probe
+    // or depth) ends the sweep and starts tracking afresh.
+    let mut tracked_geometry: Option<EnvelopeGeometry> = None;
     let mut out = Emitter {
         poses: &mut q.poses,
         publisher: &q.publisher,
@@ -705,6 +706,13 @@ fn track_stage(
                 Aligned::Extrapolated(_) => add(&counters.orientation_extrapolated),
                 Aligned::Missing => add(&counters.orientation_missing),
             }
+            if tracked_geometry.is_some_and(|g| g != slot.envelope.geometry) {
+                if let Some(mut h) = hybrid.take() {
+                    tracing::info!(geometry = ?slot.envelope.geometry, "the frames' geometry changed: the sweep ends, tracking starts afresh");
+                    h.reset(&mut out.sink());
+                }
+            }
+            tracked_geometry = Some(slot.envelope.geometry);
             let h = hybrid.get_or_insert_with(|| {
                 let g = slot.envelope.geometry;
                 let centre = Vector3::new(

@@ -4,14 +4,20 @@
 //! (waiting for the producer), read every frame into a preallocated buffer, make its envelope,
 //! hand it on, and count what went wrong (lost and torn frames, producer restarts). Buffers are
 //! remade only when a restarted producer changes the geometry.
+//!
+//! It says what it waits for: a ring that cannot be attached is logged with the path and the
+//! reason (a refused permission with the mode needed) once, then once a minute while it lasts;
+//! a producer that commits nothing for [`STALL`] is reported stalled while its process runs and
+//! gone when it does not, in the log and in the digitiser's published state.
 
 use super::instrument::{instrumented, Instrument};
+use crate::publish::payload::state;
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
 use freehand_clock::{ClockModel, HostTime};
-use freehand_digitiser::{ReadEvent, RfFrame, RingError, RingReader};
+use freehand_digitiser::{Producer, ReadEvent, RfFrame, RingError, RingReader};
 use serde::Serialize;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 /// Why the stage stopped.
@@ -42,26 +48,81 @@ pub struct RfStageStats {
 /// Digitiser-tick pairs the frame clock is fitted over (10 s at 30 frames/s).
 const FRAME_CLOCK_WINDOW: usize = 300;
 
+/// No frame for this long: the digitiser is stalled (its producer runs) or gone (it does not).
+pub const STALL: Duration = Duration::from_secs(1);
+
+/// How often a lasting attach failure is logged again.
+const ATTACH_REMINDER: Duration = Duration::from_secs(60);
+
+/// The attach failures said so far: a new reason is logged at once, the same one once a minute.
+struct AttachLog {
+    said: Option<(String, Instant)>,
+}
+
+impl AttachLog {
+    fn failed(&mut self, ring: &Path, e: &RingError) {
+        let reason = e.to_string();
+        let repeat =
+            matches!(&self.said, Some((r, at)) if *r == reason && at.elapsed() < ATTACH_REMINDER);
+        if repeat {
+            return;
+        }
+        match e {
+            RingError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
+                tracing::info!(ring = %ring.display(), "waiting for the digitiser's ring (no such file yet)")
+            }
+            RingError::NotReady { .. } => {
+                tracing::info!(ring = %ring.display(), "waiting for the digitiser's producer to finish creating the ring")
+            }
+            _ => {
+                tracing::warn!(ring = %ring.display(), error = %e, "cannot attach the digitiser's ring; retrying")
+            }
+        }
+        self.said = Some((reason, Instant::now()));
+    }
+}
+
+/// The digitiser's state from the reader: running while frames come; past [`STALL`] without
+/// one, stalled or gone as its producer is.
+fn digitiser_state(reader: &RingReader) -> u32 {
+    if reader.idle() < STALL {
+        return state::RUNNING;
+    }
+    match reader.producer() {
+        Producer::Running { .. } | Producer::Unknown => state::STALLED,
+        Producer::Gone { .. } | Producer::Closed => state::LOST,
+    }
+}
+
 /// Runs until `stop` is set; `on_frame` gets each envelope frame (it may swap the buffer out for
 /// one of the same geometry), its acquisition time on the host clock — the digitiser's ticks
 /// through a clock model fitted to the commit times — and the counters. `turns` counts the
 /// loop's turns (at least one per 100 ms, waiting for a producer included): its liveness.
+/// `digitiser` holds the digitiser's [`state`] as the stage sees it.
 pub fn run_rf_stage(
     ring: &Path,
     config: &EnvelopeConfig,
     stop: &AtomicBool,
     turns: &AtomicU64,
+    digitiser: &AtomicU32,
     instrument: Option<Instrument>,
     mut on_frame: impl FnMut(&mut EnvelopeFrame, HostTime, &RfStageStats),
 ) -> Result<RfStageStats, RfStageError> {
     let mut stats = RfStageStats::default();
     let turn = || turns.fetch_add(1, Ordering::Relaxed);
+    let mut attach_log = AttachLog { said: None };
     let mut reader = loop {
         turn();
         match RingReader::open(ring) {
             Ok(r) => break r,
-            // No producer yet: wait for one (stopping while waiting is not an error).
-            Err(RingError::Io { .. }) | Err(RingError::NotReady { .. }) => {
+            // No producer yet, or one the daemon may not read yet: wait, saying why (stopping
+            // while waiting is not an error). A ring that is not one is.
+            Err(
+                e @ (RingError::Io { .. }
+                | RingError::NotReady { .. }
+                | RingError::Permission { .. }),
+            ) => {
+                attach_log.failed(ring, &e);
                 if stop.load(Ordering::Relaxed) {
                     return Ok(stats);
                 }
@@ -70,6 +131,7 @@ pub fn run_rf_stage(
             Err(e) => return Err(e.into()),
         }
     };
+    tracing::info!(ring = %ring.display(), geometry = ?reader.geometry(), "digitiser's ring attached");
     let make =
         |reader: &RingReader| -> Result<(EnvelopeDetector, RfFrame, EnvelopeFrame), RfStageError> {
             let detector = EnvelopeDetector::new(*reader.geometry(), config).map_err(|source| {
@@ -87,10 +149,31 @@ pub fn run_rf_stage(
     };
     let mut clock = frame_clock(&reader);
     let mut envelope_time = Duration::ZERO;
+    let mut said_state = state::WAITING;
     while !stop.load(Ordering::Relaxed) {
         turn();
         instrumented(instrument, "rf", || -> Result<(), RfStageError> {
-            match reader.read(&mut rf, Duration::from_millis(100))? {
+            let event = reader.read(&mut rf, Duration::from_millis(100))?;
+            let now = digitiser_state(&reader);
+            if now != said_state {
+                match (now, reader.producer()) {
+                    (state::RUNNING, _) => {
+                        tracing::info!(ring = %ring.display(), "digitiser running")
+                    }
+                    (state::STALLED, p) => {
+                        tracing::warn!(ring = %ring.display(), producer = ?p, idle_s = reader.idle().as_secs_f64(), "digitiser stalled: its producer runs but commits no frame")
+                    }
+                    (_, Producer::Closed) => {
+                        tracing::warn!(ring = %ring.display(), "digitiser stopped: its producer closed the ring")
+                    }
+                    (_, p) => {
+                        tracing::warn!(ring = %ring.display(), producer = ?p, "digitiser gone: its producer's process ended without closing the ring")
+                    }
+                }
+                said_state = now;
+                digitiser.store(now, Ordering::Relaxed);
+            }
+            match event {
                 ReadEvent::Frame { lost } => {
                     if let Some(lost) = lost {
                         tracing::warn!(first = lost.first, count = lost.count, "RF frames lost");
@@ -110,7 +193,15 @@ pub fn run_rf_stage(
                     on_frame(&mut envelope, acquired, &stats);
                 }
                 ReadEvent::TimedOut => {}
-                ReadEvent::Reattached { epoch } => {
+                ReadEvent::Reattached { epoch, lost } => {
+                    if let Some(lost) = lost {
+                        tracing::warn!(
+                            first = lost.first,
+                            count = lost.count,
+                            "RF frames of the old ring lost"
+                        );
+                    }
+                    stats.lost = reader.stats().lost;
                     stats.reattached += 1;
                     tracing::info!(epoch, "RF producer restarted");
                     clock = frame_clock(&reader);

@@ -112,8 +112,10 @@ pub struct EnvelopeHeader {
 pub mod state {
     pub const WAITING: u32 = 0;
     pub const RUNNING: u32 = 1;
-    /// Connected before but silent now (unplugged, reconnecting).
+    /// Connected before but silent now (unplugged, reconnecting; the digitiser's producer gone).
     pub const LOST: u32 = 2;
+    /// The digitiser's producer runs but has committed no frame for [`STALL`](crate::daemon::rf_stage::STALL).
+    pub const STALLED: u32 = 3;
 }
 
 /// Counters of every stage, published once a second and on a change of state.

@@ -8,7 +8,12 @@
  *    file is replaced or the epoch changes); never shrink a mapped ring file;
  *  - every access to the mapping is atomic (readers copy with atomic word loads);
  *  - commit = seq odd, release fence, payload, metadata, seq even (release), write_seq,
- *    notify += 1, FUTEX_WAKE if waiters > 0. Never wait for readers.
+ *    notify += 1, FUTEX_WAKE if waiters > 0. Never wait for readers;
+ *  - take the bounds (stride, payload, slot count) from your own copy, never from the mapping:
+ *    any process that maps the ring read-write could otherwise steer your writes;
+ *  - create the file mode 0660 (whatever the umask) in a group the daemon is in: readers map the
+ *    ring read-write to register as waiters;
+ *  - write your pid, so that readers tell a stalled producer from a gone one.
  *
  * Linux, GCC or Clang (uses __atomic builtins and the futex system call). Header-only.
  */
@@ -22,6 +27,7 @@
 #include <stdio.h>
 #include <string.h>
 #include <sys/mman.h>
+#include <sys/stat.h>
 #include <sys/syscall.h>
 #include <time.h>
 #include <unistd.h>
@@ -54,6 +60,8 @@ typedef struct fh_ring_header {
     uint64_t write_seq;        /*  88 frames committed; frame n is in slot n % slot_count */
     uint32_t notify;           /*  96 futex word, +1 per commit */
     uint32_t waiters;          /* 100 readers sleeping on notify */
+    uint32_t producer_pid;     /* 104 the producer's process id (0: not given) */
+    uint32_t reserved0;        /* 108 */
 } fh_ring_header;
 
 typedef struct fh_ring_slot {
@@ -69,13 +77,27 @@ _Static_assert(offsetof(fh_ring_header, epoch) == 16, "layout");
 _Static_assert(offsetof(fh_ring_header, slot_count) == 64, "layout");
 _Static_assert(offsetof(fh_ring_header, write_seq) == 88, "layout");
 _Static_assert(offsetof(fh_ring_header, waiters) == 100, "layout");
-_Static_assert(sizeof(fh_ring_header) == 104, "layout");
+_Static_assert(offsetof(fh_ring_header, producer_pid) == 104, "layout");
+_Static_assert(sizeof(fh_ring_header) == 112, "layout");
 _Static_assert(sizeof(fh_ring_slot) == FH_RING_SLOT_HEADER_SIZE, "layout");
+
+/* Commits in a row whose wake woke no reader before the header's waiter count is taken as stale
+ * (a reader killed while it slept never decrements it): from then on the producer wakes only
+ * when the count rises above that level, so a dead reader costs at most this many system calls. */
+#define FH_RING_STALE_AFTER 8u
 
 typedef struct fh_ring {
     uint8_t *base;
     size_t len;
     uint64_t next;
+    /* The producer's own bounds, fixed at create (never re-read from the mapping). */
+    uint64_t stride;
+    uint64_t payload;
+    uint32_t slots;
+    /* The wake bookkeeping: waiters counted that no wake finds, wakes in a row that woke none. */
+    uint32_t stale_waiters;
+    uint32_t idle_wakes;
+    uint64_t wakes; /* futex wakes made */
 } fh_ring;
 
 static inline uint64_t fh_ring_double_bits(double v) {
@@ -101,15 +123,22 @@ static inline int fh_ring_create(fh_ring *r, const char *path, uint32_t vectors,
     size_t len = FH_RING_HEADER_SIZE + stride * slot_count;
     char tmp[4096];
     snprintf(tmp, sizeof tmp, "%s.tmp-%d", path, (int)getpid());
-    int fd = open(tmp, O_RDWR | O_CREAT | O_TRUNC, 0644);
+    int fd = open(tmp, O_RDWR | O_CREAT | O_TRUNC, 0660);
     if (fd < 0) return -1;
-    if (ftruncate(fd, (off_t)len) != 0) { close(fd); return -1; }
+    /* The umask may have taken the group's write bit: set the mode readers need explicitly. */
+    if (fchmod(fd, 0660) != 0 || ftruncate(fd, (off_t)len) != 0) { close(fd); return -1; }
     void *m = mmap(NULL, len, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
     close(fd);
     if (m == MAP_FAILED) return -1;
     r->base = (uint8_t *)m;
     r->len = len;
     r->next = 0;
+    r->stride = stride;
+    r->payload = payload;
+    r->slots = slot_count;
+    r->stale_waiters = 0;
+    r->idle_wakes = 0;
+    r->wakes = 0;
     fh_ring_header *h = fh_ring_head(r);
     __atomic_store_n(&h->magic, FH_RING_MAGIC, __ATOMIC_RELAXED);
     __atomic_store_n(&h->version, FH_RING_LAYOUT_VERSION, __ATOMIC_RELAXED);
@@ -126,6 +155,7 @@ static inline int fh_ring_create(fh_ring *r, const char *path, uint32_t vectors,
     __atomic_store_n(&h->slot_stride, stride, __ATOMIC_RELAXED);
     __atomic_store_n(&h->payload_bytes, payload, __ATOMIC_RELAXED);
     __atomic_store_n(&h->write_seq, 0, __ATOMIC_RELAXED);
+    __atomic_store_n(&h->producer_pid, (uint32_t)getpid(), __ATOMIC_RELAXED);
     __atomic_store_n(&h->state, FH_RING_STATE_READY, __ATOMIC_RELEASE);
     return rename(tmp, path);
 }
@@ -134,9 +164,8 @@ static inline int fh_ring_create(fh_ring *r, const char *path, uint32_t vectors,
 static inline void fh_ring_commit(fh_ring *r, uint64_t frame_number, uint64_t ticks, const int16_t *samples) {
     fh_ring_header *h = fh_ring_head(r);
     uint64_t n = r->next;
-    uint64_t stride = __atomic_load_n(&h->slot_stride, __ATOMIC_RELAXED);
-    uint64_t payload = __atomic_load_n(&h->payload_bytes, __ATOMIC_RELAXED);
-    uint32_t slots = __atomic_load_n(&h->slot_count, __ATOMIC_RELAXED);
+    uint64_t stride = r->stride, payload = r->payload;
+    uint32_t slots = r->slots;
     uint8_t *slot_base = r->base + FH_RING_HEADER_SIZE + (n % slots) * stride;
     fh_ring_slot *slot = (fh_ring_slot *)slot_base;
     uint64_t *words = (uint64_t *)(slot_base + FH_RING_SLOT_HEADER_SIZE);
@@ -156,8 +185,18 @@ static inline void fh_ring_commit(fh_ring *r, uint64_t frame_number, uint64_t ti
     __atomic_store_n(&slot->seq, 2 * n + 2, __ATOMIC_RELEASE);
     __atomic_store_n(&h->write_seq, n + 1, __ATOMIC_SEQ_CST);
     __atomic_fetch_add(&h->notify, 1u, __ATOMIC_SEQ_CST);
-    if (__atomic_load_n(&h->waiters, __ATOMIC_SEQ_CST) > 0)
-        syscall(SYS_futex, &h->notify, FUTEX_WAKE, 0x7fffffff, NULL, NULL, 0);
+    uint32_t waiters = __atomic_load_n(&h->waiters, __ATOMIC_SEQ_CST);
+    if (waiters < r->stale_waiters) r->stale_waiters = waiters;
+    if (waiters > r->stale_waiters) {
+        long woken = syscall(SYS_futex, &h->notify, FUTEX_WAKE, 0x7fffffff, NULL, NULL, 0);
+        r->wakes++;
+        if (woken > 0) {
+            r->idle_wakes = 0;
+        } else if (++r->idle_wakes >= FH_RING_STALE_AFTER) {
+            r->idle_wakes = 0;
+            r->stale_waiters = waiters;
+        }
+    }
     r->next = n + 1;
 }
 

@@ -49,6 +49,10 @@ pub struct RingHeader {
     pub notify: AtomicU32,
     /// Readers blocked on `notify`; the writer wakes them only when there are any.
     pub waiters: AtomicU32,
+    /// The producer's process id, for readers to tell a stalled producer from a gone one; 0:
+    /// not given (a producer older than the field: the header's unused bytes are zero).
+    pub producer_pid: AtomicU32,
+    pub _reserved: AtomicU32,
 }
 
 /// The header of each slot.
@@ -175,7 +179,8 @@ mod tests {
         assert_eq!(offset_of!(RingHeader, write_seq), 88);
         assert_eq!(offset_of!(RingHeader, notify), 96);
         assert_eq!(offset_of!(RingHeader, waiters), 100);
-        assert_eq!(size_of::<RingHeader>(), 104);
+        assert_eq!(offset_of!(RingHeader, producer_pid), 104);
+        assert_eq!(size_of::<RingHeader>(), 112);
         assert_eq!(align_of::<RingHeader>(), 8);
         assert_eq!(offset_of!(SlotHeader, seq), 0);
         assert_eq!(offset_of!(SlotHeader, frame_number), 8);

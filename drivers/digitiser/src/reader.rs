@@ -33,9 +33,24 @@ pub enum ReadEvent {
     Frame { lost: Option<Lost> },
     /// No frame within the timeout.
     TimedOut,
-    /// The producer restarted (new epoch, or the file was replaced): the reader attached to the
-    /// new ring and goes on from its newest frame. The geometry may have changed.
-    Reattached { epoch: u64 },
+    /// The producer restarted (new epoch, or the file was replaced): the reader read every frame
+    /// the old ring had committed, attached to the new ring and goes on from its first frame.
+    /// `lost`: frames of the old ring not delivered since the last frame read (its ring indices).
+    /// The geometry may have changed.
+    Reattached { epoch: u64, lost: Option<Lost> },
+}
+
+/// Whether the ring's producer is there ([`RingReader::producer`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub enum Producer {
+    /// Its process runs (it may still be stalled: no frame for a while).
+    Running { pid: u32 },
+    /// It closed the ring (a clean stop).
+    Closed,
+    /// Its process is gone without closing the ring (killed, crashed).
+    Gone { pid: u32 },
+    /// The ring does not say (a producer that does not write its pid).
+    Unknown,
 }
 
 /// Counters over the reader's life.
@@ -50,8 +65,10 @@ pub struct ReaderStats {
     pub reattached: u64,
 }
 
-/// How often a waiting reader checks whether the ring file was replaced.
-const IDENTITY_CHECK: Duration = Duration::from_millis(50);
+/// No frame for this long: the reader checks, at each wait, whether the file was replaced.
+pub const IDLE: Duration = Duration::from_millis(50);
+/// While frames come: how often the reader checks whether the file was replaced.
+const IDENTITY_CHECK: Duration = Duration::from_secs(1);
 
 pub struct RingReader {
     path: PathBuf,
@@ -64,12 +81,35 @@ pub struct RingReader {
     next: u64,
     pending_loss: Option<Lost>,
     last_identity_check: Instant,
+    last_frame: Instant,
     stats: ReaderStats,
 }
 
+/// What an attempt to copy the next frame did.
+enum Copy {
+    Copied,
+    /// The frame was overwritten before or while it was copied: counted lost, move on.
+    Lost,
+    /// Its slot is still being written.
+    Busy,
+}
+
 impl RingReader {
-    /// Attaches to the ring at `path`, positioned at its newest committed frame.
+    /// Attaches to the ring at `path`, positioned at its newest committed frame (the frames
+    /// before it were committed before this reader existed: they are not losses).
     pub fn open(path: &Path) -> Result<RingReader, RingError> {
+        let mut reader = RingReader::attach(path)?;
+        reader.next = reader
+            .map
+            .header()
+            .write_seq
+            .load(Ordering::Acquire)
+            .saturating_sub(1);
+        Ok(reader)
+    }
+
+    /// Attaches to the ring at `path`, positioned at its first frame.
+    fn attach(path: &Path) -> Result<RingReader, RingError> {
         let io = |source| RingError::Io {
             path: path.into(),
             source,
@@ -78,7 +118,13 @@ impl RingReader {
             .read(true)
             .write(true)
             .open(path)
-            .map_err(io)?;
+            .map_err(|e| {
+                if e.kind() == std::io::ErrorKind::PermissionDenied {
+                    RingError::permission(path, e)
+                } else {
+                    io(e)
+                }
+            })?;
         let meta = file.metadata().map_err(io)?;
         let map = SharedMap::map(&file).map_err(|e| match e.kind() {
             std::io::ErrorKind::InvalidData => RingError::Geometry {
@@ -88,11 +134,6 @@ impl RingReader {
             _ => io(e),
         })?;
         let (geometry, slot_count, stride, epoch) = validate(&map, path)?;
-        let newest = map
-            .header()
-            .write_seq
-            .load(Ordering::Acquire)
-            .saturating_sub(1);
         Ok(RingReader {
             path: path.into(),
             map,
@@ -101,11 +142,38 @@ impl RingReader {
             slot_count,
             stride,
             epoch,
-            next: newest,
+            next: 0,
             pending_loss: None,
             last_identity_check: Instant::now(),
+            last_frame: Instant::now(),
             stats: ReaderStats::default(),
         })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Whether the producer is there: the ring's state and its pid (signal 0: a process of
+    /// another user counts as running; a pid namespace apart from the producer's cannot tell).
+    pub fn producer(&self) -> Producer {
+        let h = self.map.header();
+        if h.state.load(Ordering::Acquire) == STATE_CLOSED {
+            return Producer::Closed;
+        }
+        let pid = h.producer_pid.load(Ordering::Relaxed);
+        if pid == 0 || pid > i32::MAX as u32 {
+            return Producer::Unknown;
+        }
+        match nix::sys::signal::kill(nix::unistd::Pid::from_raw(pid as i32), None) {
+            Err(nix::errno::Errno::ESRCH) => Producer::Gone { pid },
+            _ => Producer::Running { pid },
+        }
+    }
+
+    /// How long since the last frame read (or since attaching).
+    pub fn idle(&self) -> Duration {
+        self.last_frame.elapsed()
     }
 
     pub fn geometry(&self) -> &Geometry {
@@ -120,14 +188,20 @@ impl RingReader {
         self.stats
     }
 
-    /// Reads the next frame into `out` (which must have the ring's geometry; after a
-    /// [`ReadEvent::Reattached`] make a new one if the geometry changed), waiting up to `timeout`.
+    /// Reads the next frame into `out`, waiting up to `timeout`. `out` must have the ring's
+    /// geometry (after a [`ReadEvent::Reattached`] that changed it, make a new one); a buffer of
+    /// another geometry is an error, never a silently wrong frame. The deadline holds whatever
+    /// the producer does (a slot that stays "being written" included).
     pub fn read(&mut self, out: &mut RfFrame, timeout: Duration) -> Result<ReadEvent, RingError> {
+        if out.geometry() != &self.geometry {
+            return Err(RingError::Buffer {
+                path: self.path.clone(),
+                ring: self.geometry,
+                buffer: *out.geometry(),
+            });
+        }
         let deadline = Instant::now() + timeout;
         loop {
-            if let Some(event) = self.check_producer()? {
-                return Ok(event);
-            }
             let h = self.map.header();
             let written = h.write_seq.load(Ordering::Acquire);
             if written > self.next {
@@ -136,22 +210,39 @@ impl RingReader {
                     self.stats.overruns += 1;
                     self.lose(written - 1 - self.next);
                 }
-                if self.try_copy(out) {
-                    return Ok(ReadEvent::Frame {
-                        lost: self.pending_loss.take(),
-                    });
+                match self.try_copy(out) {
+                    Copy::Copied => {
+                        self.last_frame = Instant::now();
+                        return Ok(ReadEvent::Frame {
+                            lost: self.pending_loss.take(),
+                        });
+                    }
+                    Copy::Lost => continue,
+                    Copy::Busy => {
+                        // A commit takes microseconds; a slot busy past the deadline is a
+                        // producer that died mid-commit or does not follow the protocol.
+                        if Instant::now() >= deadline {
+                            return Ok(ReadEvent::TimedOut);
+                        }
+                        std::thread::yield_now();
+                        continue;
+                    }
                 }
-                continue;
+            }
+            // Caught up: the time to look for a restarted producer.
+            if let Some(event) = self.check_producer()? {
+                return Ok(event);
             }
             let now = Instant::now();
             if now >= deadline {
                 return Ok(ReadEvent::TimedOut);
             }
             // Sleep until a commit, the deadline, or the next identity check.
+            let h = self.map.header();
             let seen = h.notify.load(Ordering::SeqCst);
             h.waiters.fetch_add(1, Ordering::SeqCst);
             if h.write_seq.load(Ordering::SeqCst) <= self.next {
-                futex_wait(&h.notify, seen, (deadline - now).min(IDENTITY_CHECK));
+                futex_wait(&h.notify, seen, (deadline - now).min(IDLE));
             }
             h.waiters.fetch_sub(1, Ordering::SeqCst);
         }
@@ -175,15 +266,15 @@ impl RingReader {
         self.next += count;
     }
 
-    /// Copies frame `next` if it is intact; false when it was overwritten (it is then lost).
-    fn try_copy(&mut self, out: &mut RfFrame) -> bool {
+    /// Copies frame `next` if it is intact.
+    fn try_copy(&mut self, out: &mut RfFrame) -> Copy {
         let n = self.next;
         let offset = HEADER_SIZE + (n % self.slot_count as u64) * self.stride;
         let words = out.words_mut();
         let Some((slot, payload)) = self.map.slot(offset, words.len()) else {
-            // Validated at attach: unreachable unless the geometry of `out` is wrong.
+            // Unreachable: the slots were validated at attach and `out` has the ring's geometry.
             self.lose(1);
-            return false;
+            return Copy::Lost;
         };
         let expected = 2 * n + 2;
         let before = slot.seq.load(Ordering::Acquire);
@@ -191,9 +282,10 @@ impl RingReader {
             if before > expected {
                 // Overwritten by a later frame before we got to it.
                 self.lose(1);
+                return Copy::Lost;
             }
             // Below: the writer is committing it right now; look again.
-            return false;
+            return Copy::Busy;
         }
         for (dst, src) in words.iter_mut().zip(payload) {
             *dst = src.load(Ordering::Relaxed);
@@ -205,7 +297,7 @@ impl RingReader {
         if slot.seq.load(Ordering::Relaxed) != expected {
             self.stats.torn += 1;
             self.lose(1);
-            return false;
+            return Copy::Lost;
         }
         out.ring_index = n;
         out.frame_number = frame_number;
@@ -213,16 +305,24 @@ impl RingReader {
         out.committed = HostTime::from_nanos(host_ns);
         self.next = n + 1;
         self.stats.frames += 1;
-        true
+        Copy::Copied
     }
 
-    /// Re-attaches when the producer restarted; `None` while the ring is the same.
+    /// Re-attaches when the producer restarted; `None` while the ring is the same. Called when
+    /// caught up: the old ring has nothing left to read.
     fn check_producer(&mut self) -> Result<Option<ReadEvent>, RingError> {
         let h = self.map.header();
         let epoch = h.epoch.load(Ordering::Acquire);
         let closed = h.state.load(Ordering::Acquire) == STATE_CLOSED;
+        let interval = if closed {
+            Duration::ZERO
+        } else if self.last_frame.elapsed() >= IDLE {
+            IDLE
+        } else {
+            IDENTITY_CHECK
+        };
         let mut replaced = false;
-        if closed || self.last_identity_check.elapsed() >= IDENTITY_CHECK {
+        if self.last_identity_check.elapsed() >= interval {
             self.last_identity_check = Instant::now();
             replaced = match std::fs::metadata(&self.path) {
                 Ok(m) => (m.dev(), m.ino()) != self.identity,
@@ -232,15 +332,18 @@ impl RingReader {
         if epoch == self.epoch && !replaced {
             return Ok(None);
         }
-        let stats = self.stats;
-        match RingReader::open(&self.path) {
+        match RingReader::attach(&self.path) {
             Ok(fresh) if fresh.epoch != self.epoch || replaced => {
                 tracing::info!(ring = %self.path.display(), epoch = fresh.epoch, "RF ring producer restarted: re-attached");
+                let lost = self.pending_loss.take();
+                let stats = self.stats;
                 *self = fresh;
                 self.stats = stats;
                 self.stats.reattached += 1;
-                // Start before the newest frame is fine: read it.
-                Ok(Some(ReadEvent::Reattached { epoch: self.epoch }))
+                Ok(Some(ReadEvent::Reattached {
+                    epoch: self.epoch,
+                    lost,
+                }))
             }
             Ok(_) => Ok(None),
             // The new ring is still being made, or not there yet: keep waiting on the old one.

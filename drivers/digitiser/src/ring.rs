@@ -21,9 +21,9 @@ use std::time::Duration;
 
 /// A ring file mapped read-write and shared with other processes.
 pub struct SharedMap {
-    // Kept for the unmap on drop; never dereferenced as a slice (that would be a plain read of
-    // memory other processes write).
-    _map: memmap2::MmapMut,
+    // Kept for the unmap on drop. A raw map: it hands out a pointer only, never a `&[u8]` or
+    // `&mut [u8]` (a reference to memory other processes write would be unsound by itself).
+    _map: memmap2::MmapRaw,
     base: *mut u8,
     len: u64,
 }
@@ -44,14 +44,12 @@ impl SharedMap {
                 "shorter than the ring header",
             ));
         }
-        // SAFETY: the file is shared with other processes that may modify it while it is mapped;
-        // that is what the ring is for. This is sound because the mapping is never viewed as a
-        // Rust slice: only through atomics (see the module documentation).
-        let mut map = unsafe {
-            memmap2::MmapOptions::new()
-                .len(len as usize)
-                .map_mut(file)?
-        };
+        // The file is shared with other processes that may modify it while it is mapped; that is
+        // what the ring is for. `map_raw` is safe because it makes no reference to the memory:
+        // every access below goes through `view`, as atomics (see the module documentation).
+        let map = memmap2::MmapOptions::new()
+            .len(len as usize)
+            .map_raw(file)?;
         let base = map.as_mut_ptr();
         Ok(SharedMap {
             _map: map,
@@ -122,10 +120,10 @@ pub fn futex_wait(word: &AtomicU32, expected: u32, timeout: Duration) {
     }
 }
 
-/// Wakes every thread of every process sleeping on `word`.
-pub fn futex_wake(word: &AtomicU32) {
+/// Wakes every thread of every process sleeping on `word`; returns how many it woke.
+pub fn futex_wake(word: &AtomicU32) -> u32 {
     // SAFETY: FUTEX_WAKE only uses the address of `word` as a key; it reads and writes no memory.
-    unsafe {
+    let woken = unsafe {
         libc::syscall(
             libc::SYS_futex,
             word.as_ptr(),
@@ -134,6 +132,7 @@ pub fn futex_wake(word: &AtomicU32) {
             0usize,
             0usize,
             0u32,
-        );
-    }
+        )
+    };
+    woken.max(0) as u32
 }

@@ -3,14 +3,41 @@
 //! Wait-free: a commit is a fixed sequence of atomic stores (seqlock odd, payload, metadata,
 //! seqlock even, write sequence) plus, only when a reader sleeps, one futex wake. Readers that
 //! fall behind are lapped; they detect it and report the loss.
+//!
+//! The writer trusts nothing in the mapping: its bounds (stride, payload, slot count) are its
+//! own, fixed at create, so another process scribbling on the header cannot steer its writes. A
+//! reader killed while it slept leaves the header's waiter count one too high for good; the
+//! writer notices that its wakes wake nobody ([`STALE_AFTER`] commits in a row) and from then on
+//! wakes only when the count rises above that stale level, so a dead reader costs at most
+//! [`STALE_AFTER`] futex calls, not one per commit forever.
 
 use crate::layout::*;
 use crate::ring::{futex_wake, SharedMap};
 use crate::RingError;
 use freehand_clock::HostTime;
+use serde::Serialize;
 use std::fs::OpenOptions;
+use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{fence, Ordering};
+
+/// Commits in a row whose wake woke no reader before the waiter count is taken as stale.
+pub const STALE_AFTER: u32 = 8;
+
+/// The ring file's mode: the producer and the daemon share a group, and the reader maps the ring
+/// read-write (it registers as a waiter in the header). Set explicitly, whatever the umask.
+pub const RING_MODE: u32 = 0o660;
+
+/// What the writer's wakes did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct WriterStats {
+    /// Futex wakes made (commits that found a reader waiting).
+    pub wakes: u64,
+    /// Readers those wakes woke.
+    pub woken: u64,
+    /// Waiters counted in the header that no wake finds (readers that died while waiting).
+    pub stale_waiters: u32,
+}
 
 pub struct RingWriter {
     path: PathBuf,
@@ -20,6 +47,9 @@ pub struct RingWriter {
     stride: u64,
     epoch: u64,
     next: u64,
+    /// Consecutive wakes that woke nobody.
+    idle_wakes: u32,
+    stats: WriterStats,
 }
 
 impl RingWriter {
@@ -53,6 +83,8 @@ impl RingWriter {
             .truncate(true)
             .open(&tmp)
             .map_err(io)?;
+        file.set_permissions(std::fs::Permissions::from_mode(RING_MODE))
+            .map_err(io)?;
         file.set_len(len).map_err(io)?;
         let map = SharedMap::map(&file).map_err(io)?;
         let epoch = (HostTime::now().as_nanos() << 16) ^ std::process::id() as u64 | 1;
@@ -77,6 +109,7 @@ impl RingWriter {
         h.write_seq.store(0, r);
         h.notify.store(0, r);
         h.waiters.store(0, r);
+        h.producer_pid.store(std::process::id(), r);
         h.state.store(STATE_READY, Ordering::Release);
         std::fs::rename(&tmp, path).map_err(io)?;
         tracing::info!(ring = %path.display(), slots = slot_count, epoch, "RF ring created");
@@ -88,7 +121,14 @@ impl RingWriter {
             stride,
             epoch,
             next: 0,
+            idle_wakes: 0,
+            stats: WriterStats::default(),
         })
+    }
+
+    /// What the wakes did so far.
+    pub fn stats(&self) -> WriterStats {
+        self.stats
     }
 
     pub fn path(&self) -> &Path {
@@ -161,11 +201,31 @@ impl RingWriter {
         let h = self.map.header();
         h.write_seq.store(n + 1, Ordering::SeqCst);
         h.notify.fetch_add(1, Ordering::SeqCst);
-        if h.waiters.load(Ordering::SeqCst) > 0 {
-            futex_wake(&h.notify);
-        }
+        self.wake_waiters(h.waiters.load(Ordering::SeqCst));
         self.next = n + 1;
         n
+    }
+
+    /// Wakes the sleeping readers when the header counts more than the stale ones.
+    fn wake_waiters(&mut self, waiters: u32) {
+        // A live reader counted as stale has since stopped waiting: the level follows it down.
+        self.stats.stale_waiters = self.stats.stale_waiters.min(waiters);
+        if waiters <= self.stats.stale_waiters {
+            return;
+        }
+        let woken = futex_wake(&self.map.header().notify);
+        self.stats.wakes += 1;
+        self.stats.woken += woken as u64;
+        if woken > 0 {
+            self.idle_wakes = 0;
+            return;
+        }
+        self.idle_wakes += 1;
+        if self.idle_wakes >= STALE_AFTER {
+            self.idle_wakes = 0;
+            self.stats.stale_waiters = waiters;
+            tracing::warn!(ring = %self.path.display(), waiters, "RF ring: waiters counted that no wake finds (a reader died while waiting); waking only above that count");
+        }
     }
 }
 

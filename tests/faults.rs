@@ -1,0 +1,376 @@
+//! The fault matrix (docs/reliability.md): the daemon on an emulated digitiser, one fault
+//! injected per run, and what it did — the state it published, the frames lost against the
+//! frames committed, the time to recover, its exit. Every figure of the table comes from here
+//! (`cargo test --test faults -- --nocapture` prints them).
+
+mod common;
+
+use common::{freehand, json_lines};
+use freehand_clock::HostTime;
+use freehand_digitiser::ring::SharedMap;
+use freehand_digitiser::{Geometry, RingWriter};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+/// The daemon with no sensor (it waits for one) and the ring at `work/ring`, its log in a file.
+struct Daemon {
+    child: Child,
+    prefix: String,
+    log: PathBuf,
+}
+
+impl Daemon {
+    fn start(work: &Path, name: &str) -> Daemon {
+        Daemon::start_with(work, name, "")
+    }
+
+    /// With `extra` appended to the configuration.
+    fn start_with(work: &Path, name: &str, extra: &str) -> Daemon {
+        let prefix = format!("freehand-faults-{name}-{}", std::process::id());
+        let config = work.join("freehand.toml");
+        std::fs::write(
+            &config,
+            format!(
+                "[sensor]\nport = {:?}\n[digitiser]\nring = {:?}\n[publish]\nprefix = {prefix:?}\n{extra}",
+                work.join("no-sensor"),
+                work.join("ring"),
+            ),
+        )
+        .unwrap();
+        let log = work.join("daemon.log");
+        let child = freehand()
+            .arg("--config")
+            .arg(&config)
+            .arg("run")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        Daemon { child, prefix, log }
+    }
+
+    /// `freehand subscribe <stream>` for `seconds`, its NDJSON collected by [`finish`].
+    fn subscribe(&self, stream: &str, seconds: f64) -> Child {
+        freehand()
+            .args(["subscribe", stream, "--prefix", &self.prefix, "--seconds"])
+            .arg(seconds.to_string())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap()
+    }
+
+    /// SIGTERM; the exit status and the log.
+    fn stop(mut self) -> (std::process::ExitStatus, String) {
+        signal(&self.child, "TERM");
+        let status = self.child.wait().unwrap();
+        (status, std::fs::read_to_string(&self.log).unwrap())
+    }
+
+    /// Waits up to `limit` for the daemon to end on its own.
+    fn wait_for_exit(mut self, limit: Duration) -> (Option<std::process::ExitStatus>, String) {
+        let start = Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break Some(s);
+            }
+            if start.elapsed() > limit {
+                signal(&self.child, "KILL");
+                let _ = self.child.wait();
+                break None;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        };
+        (status, std::fs::read_to_string(&self.log).unwrap())
+    }
+}
+
+fn signal(child: &Child, name: &str) {
+    let ok = Command::new("kill")
+        .arg(format!("-{name}"))
+        .arg(child.id().to_string())
+        .status()
+        .unwrap();
+    assert!(ok.success());
+}
+
+fn finish(child: Child) -> Vec<Value> {
+    let out = child.wait_with_output().unwrap();
+    json_lines(&out.stdout)
+}
+
+/// `freehand digitiser emulate`: the test pattern of `vectors × samples` at 30 frames/s.
+fn emulate(ring: &Path, vectors: u32, samples: u32, frames: Option<u64>) -> Child {
+    let mut cmd = freehand();
+    cmd.args(["digitiser", "emulate", "--ring"])
+        .arg(ring)
+        .args(["--vectors", &vectors.to_string()])
+        .args(["--samples", &samples.to_string()]);
+    if let Some(n) = frames {
+        cmd.args(["--frames", &n.to_string()]);
+    }
+    cmd.stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// The ring file at `path` once a producer has made it (another inode than `not`, if given),
+/// opened as the producer's memory: what it committed stays readable after it is gone.
+fn ring_of(path: &Path, not: Option<u64>) -> (std::fs::File, SharedMap) {
+    use std::os::unix::fs::MetadataExt;
+    let start = Instant::now();
+    loop {
+        if let Ok(f) = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(path)
+        {
+            let ino = f.metadata().unwrap().ino();
+            if Some(ino) != not && f.metadata().unwrap().len() > 4096 {
+                let map = SharedMap::map(&f).unwrap();
+                if map.header().state.load(Ordering::Acquire) != 0 {
+                    return (f, map);
+                }
+            }
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(10),
+            "no ring at {path:?}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+fn inode(f: &std::fs::File) -> u64 {
+    use std::os::unix::fs::MetadataExt;
+    f.metadata().unwrap().ino()
+}
+
+/// Decorrelation curves from the shipped decorrelation-steps scenario, made in `work`; the
+/// `[tracking]` table that uses them.
+fn tracking_with_curves(work: &Path) -> String {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let steps = work.join("steps");
+    let curves = work.join("curves.json");
+    common::run_ok(
+        freehand()
+            .args(["sim", "run"])
+            .arg(root.join("config/scenarios/decorrelation-steps.toml"))
+            .arg("--out")
+            .arg(&steps),
+    );
+    common::run_ok(
+        freehand()
+            .args(["sensorless", "calibrate"])
+            .arg(&steps)
+            .arg("--out")
+            .arg(&curves),
+    );
+    format!("[tracking]\ncurves = {curves:?}\n")
+}
+
+fn u(v: &Value, key: &str) -> u64 {
+    v[key].as_u64().unwrap_or_else(|| panic!("no {key} in {v}"))
+}
+
+/// First poses (revision 0) published at or after `since`, in order.
+fn first_poses_since(poses: &[Value], since: HostTime) -> Vec<&Value> {
+    poses
+        .iter()
+        .filter(|p| u(p, "revision") == 0 && u(p, "published_ns") >= since.as_nanos())
+        .collect()
+}
+
+#[test]
+fn rf_producer_killed_mid_commit_and_restarted() {
+    let dir = tempfile::tempdir().unwrap();
+    let ring = dir.path().join("ring");
+    let daemon = Daemon::start(dir.path(), "kill");
+    let status = daemon.subscribe("status", 13.0);
+    let poses = daemon.subscribe("pose", 13.0);
+    std::thread::sleep(Duration::from_secs(1));
+    let mut first = emulate(&ring, 32, 1024, None);
+    let (old_file, old) = ring_of(&ring, None);
+    std::thread::sleep(Duration::from_secs(3));
+    signal(&first, "KILL");
+    first.wait().unwrap();
+    let killed_at = HostTime::now();
+    // What a kill in the middle of a commit leaves: the next slot's sequence odd, the write
+    // sequence not advanced.
+    let h = old.header();
+    let committed_first = h.write_seq.load(Ordering::SeqCst);
+    let slots = h.slot_count.load(Ordering::SeqCst) as u64;
+    let stride = h.slot_stride.load(Ordering::SeqCst);
+    let (slot, _) = old
+        .slot(4096 + (committed_first % slots) * stride, 0)
+        .unwrap();
+    slot.seq.store(2 * committed_first + 1, Ordering::SeqCst);
+    std::thread::sleep(Duration::from_millis(2500));
+    let restarted_at = HostTime::now();
+    let second = emulate(&ring, 32, 1024, Some(90));
+    let (_new_file, _new) = ring_of(&ring, Some(inode(&old_file)));
+    assert!(second.wait_with_output().unwrap().status.success());
+    std::thread::sleep(Duration::from_millis(1500));
+    let (exit, log) = daemon.stop();
+    let statuses = finish(status);
+    let poses = finish(poses);
+    assert!(exit.success(), "{log}");
+
+    let gone = statuses.iter().find(|s| {
+        u(s, "published_ns") > killed_at.as_nanos()
+            && u(s, "published_ns") < restarted_at.as_nanos()
+            && u(s, "digitiser_state") == 2
+    });
+    let gone =
+        gone.unwrap_or_else(|| panic!("no 'lost' state published after the kill:\n{statuses:?}"));
+    assert!(log.contains("digitiser gone"), "{log}");
+    let last = statuses.last().unwrap();
+    let committed = committed_first + 90;
+    let (frames, lost) = (u(last, "rf_frames"), u(last, "rf_lost"));
+    let recovered = first_poses_since(&poses, restarted_at)
+        .first()
+        .map(|p| (u(p, "published_ns") - restarted_at.as_nanos()) as f64 / 1e6)
+        .expect("no pose after the restart");
+    eprintln!(
+        "FAULT producer SIGKILL mid-commit: committed {committed}, delivered {frames}, lost {lost} (reported), torn {}; 'lost' published {:.2} s after the kill; first pose {recovered:.0} ms after the restart; reattached {}",
+        u(last, "rf_torn"),
+        (u(gone, "published_ns") - killed_at.as_nanos()) as f64 / 1e9,
+        u(last, "rf_reattached"),
+    );
+    assert_eq!(u(last, "rf_reattached"), 1);
+    assert_eq!(
+        frames + lost,
+        committed,
+        "every frame delivered or reported"
+    );
+    assert_eq!(
+        lost, 0,
+        "the reader drained the old ring and read the new from its start"
+    );
+    assert_eq!(u(last, "rf_torn"), 0);
+    assert_eq!(
+        u(last, "digitiser_state"),
+        2,
+        "the second producer closed its ring"
+    );
+    assert!(recovered < 1500.0, "{recovered} ms");
+    // A first pose for every frame delivered, none for the half-written one.
+    assert_eq!(
+        poses.iter().filter(|p| u(p, "revision") == 0).count() as u64,
+        frames
+    );
+}
+
+#[test]
+fn rf_ring_replaced_under_a_running_producer_with_another_geometry() {
+    let dir = tempfile::tempdir().unwrap();
+    let ring = dir.path().join("ring");
+    let tracking = tracking_with_curves(dir.path());
+    let daemon = Daemon::start_with(dir.path(), "replace", &tracking);
+    let status = daemon.subscribe("status", 11.0);
+    let envelopes = daemon.subscribe("envelope", 11.0);
+    let poses = daemon.subscribe("pose", 11.0);
+    std::thread::sleep(Duration::from_secs(1));
+    let mut first = emulate(&ring, 32, 1024, None);
+    let (old_file, old) = ring_of(&ring, None);
+    std::thread::sleep(Duration::from_secs(2));
+    // Another producer makes a ring of another geometry at the same path; the first goes on
+    // committing into its (now nameless) ring for two more seconds.
+    let replaced_at = HostTime::now();
+    let second = emulate(&ring, 16, 2048, Some(150));
+    let _ = ring_of(&ring, Some(inode(&old_file)));
+    let committed_before = old.header().write_seq.load(Ordering::SeqCst);
+    std::thread::sleep(Duration::from_secs(2));
+    signal(&first, "TERM");
+    first.wait().unwrap();
+    assert!(second.wait_with_output().unwrap().status.success());
+    std::thread::sleep(Duration::from_millis(1000));
+    let (exit, log) = daemon.stop();
+    let statuses = finish(status);
+    let envelopes: Vec<Value> = finish(envelopes)
+        .into_iter()
+        .map(|e| e["header"].clone())
+        .collect();
+    assert!(exit.success(), "{log}");
+    let last = statuses.last().unwrap();
+    // The new ring numbers its frames from 0: the first pose whose frame number falls back is
+    // the new ring's first, published when the daemon switched.
+    let firsts = first_poses_since(&finish(poses), HostTime::from_nanos(0))
+        .into_iter()
+        .cloned()
+        .collect::<Vec<_>>();
+    let switched = firsts
+        .windows(2)
+        .find(|w| u(&w[1], "frame") < u(&w[0], "frame"))
+        .map(|w| (u(&w[1], "published_ns") as f64 - replaced_at.as_nanos() as f64) / 1e6);
+    eprintln!(
+        "FAULT ring replaced (32×1024 → 16×2048) under a running producer: delivered {}, lost {}, reattached {}; the new ring's first frame published {:.0} ms after the ring was made (old ring had {committed_before} frames then)",
+        u(last, "rf_frames"),
+        u(last, "rf_lost"),
+        u(last, "rf_reattached"),
+        switched.unwrap_or(f64::NAN)
+    );
+    assert_eq!(u(last, "rf_reattached"), 1);
+    assert_eq!(
+        u(last, "rf_lost"),
+        0,
+        "the new ring is read from its first frame"
+    );
+    assert_eq!(
+        u(last, "tracked"),
+        u(last, "rf_frames") - u(last, "rf_dropped")
+    );
+    assert!(
+        log.contains("the frames' geometry changed: the sweep ends"),
+        "{log}"
+    );
+    assert!(u(last, "rf_frames") >= 150 + committed_before.min(60));
+    let switched = switched.expect("no pose of the new ring");
+    assert!(switched < 1500.0, "{switched} ms");
+    // The geometry followed: no envelope of the old geometry after the first of the new.
+    let at = envelopes
+        .iter()
+        .position(|e| u(e, "vectors") == 16)
+        .unwrap();
+    let seq: Vec<(u64, u64)> = envelopes
+        .iter()
+        .map(|e| (u(e, "vectors"), u(e, "frame")))
+        .collect();
+    assert!(
+        envelopes[at..].iter().all(|e| u(e, "vectors") == 16),
+        "{seq:?}"
+    );
+}
+
+#[test]
+fn rf_geometry_the_envelope_cannot_take_ends_the_daemon_with_an_error_naming_the_ring() {
+    let dir = tempfile::tempdir().unwrap();
+    let ring = dir.path().join("ring");
+    let daemon = Daemon::start(dir.path(), "geometry");
+    let good = Geometry::new(16, 512, 14, 66.67e6, 0.3);
+    let mut w = RingWriter::create(&ring, good, 8).unwrap();
+    for k in 0..10 {
+        w.commit(k, k * 2_222_333, &vec![0i16; good.len()]);
+        std::thread::sleep(Duration::from_millis(33));
+    }
+    // The producer restarts at 10 MHz: the configured band does not fit below Nyquist.
+    drop(w);
+    let bad = Geometry::new(16, 512, 14, 10e6, 0.3);
+    let mut w = RingWriter::create(&ring, bad, 8).unwrap();
+    w.commit(0, 0, &vec![0i16; bad.len()]);
+    let (exit, log) = daemon.wait_for_exit(Duration::from_secs(10));
+    let exit = exit.expect("the daemon went on with an RF stage that had failed");
+    eprintln!("FAULT geometry the envelope cannot take: daemon exited with {exit}");
+    assert!(
+        !exit.success(),
+        "exit 0 after a failed stage: systemd would not restart it"
+    );
+    assert!(
+        log.contains(&ring.display().to_string()) && log.contains("Nyquist"),
+        "{log}"
+    );
+}
