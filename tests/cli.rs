@@ -138,6 +138,10 @@ fn emulate_then_probe_stream_record_and_replay() {
     let report: serde_json::Value = serde_json::from_slice(&probe.stdout).unwrap();
     assert_eq!(report["device"]["product_code"], "MT9-B");
     assert_eq!(report["configuration"]["period"], 1152);
+    assert_eq!(
+        report["baud"], 115_200,
+        "the rate found, not the closed link's 0"
+    );
 
     let stream = freehand()
         .args(["sensor", "stream", "--seconds", "1.5", "--port"])

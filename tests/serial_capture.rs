@@ -39,7 +39,8 @@ fn record_live(capture: &Path, link: &Path, seconds: u64) -> Vec<Sample> {
         let (tx, mut rx) = mpsc::channel(100_000);
         let (stop_tx, stop_rx) = watch::channel(false);
         let driver = Driver::new(PortSettings::new(link), Session::new(config))
-            .with_observer(Box::new(Shared(recorder.clone())));
+            .with_observer(Box::new(Shared(recorder.clone())))
+            .unwrap();
         let task = tokio::spawn(driver.run(tx, stop_rx));
         tokio::time::sleep(Duration::from_millis(1200)).await;
         emulator.unplug(Duration::from_millis(400));

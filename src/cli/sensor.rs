@@ -202,13 +202,14 @@ fn probe(config: &Config) -> anyhow::Result<()> {
     let rt = runtime()?;
     rt.block_on(async {
         let shutdown = Shutdown::new();
-        let mut sensor = SensorDriver::start(config, None, &shutdown);
+        let mut sensor = SensorDriver::start(config, None, &shutdown)?;
         let mut device = None;
         let outcome = tokio::time::timeout(Duration::from_secs(15), async {
             while let Some(e) = sensor.events.recv().await {
                 match e {
                     Event::Identified(d) => device = Some(d),
-                    Event::Measuring(c) => return Ok(c),
+                    // The rate found (autodetected or configured), before the link closes.
+                    Event::Measuring(c) => return Ok((c, sensor.stats.borrow().baud)),
                     Event::Failed(f) => tracing::warn!("{f}"),
                     _ => {}
                 }
@@ -219,8 +220,8 @@ fn probe(config: &Config) -> anyhow::Result<()> {
         shutdown.trigger();
         sensor.task.await?;
         let port = config.sensor.port.display();
-        let configuration = match outcome {
-            Ok(Ok(c)) => c,
+        let (configuration, baud) = match outcome {
+            Ok(Ok(found)) => found,
             Ok(Err(e)) => bail!("{port}: {e}"),
             Err(_) => bail!(
                 "{port}: no MT9-B answered within 15 s (baud {:?})",
@@ -229,7 +230,7 @@ fn probe(config: &Config) -> anyhow::Result<()> {
         };
         let report = serde_json::json!({
             "port": config.sensor.port,
-            "baud": sensor.stats.borrow().baud,
+            "baud": baud,
             "device": device,
             "configuration": configuration,
         });
@@ -251,7 +252,7 @@ fn stream(config: &Config, limit: Option<Duration>, record: Option<PathBuf>) -> 
     let shutdown = Shutdown::on_signals()?.with_limit(limit)?;
     let rt = runtime()?;
     rt.block_on(async {
-        let mut sensor = SensorDriver::start(config, observer, &shutdown);
+        let mut sensor = SensorDriver::start(config, observer, &shutdown)?;
         let stdout = std::io::stdout();
         let mut out = std::io::BufWriter::new(stdout.lock());
         let mut samples = 0u64;

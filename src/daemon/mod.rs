@@ -76,22 +76,22 @@ impl SensorDriver {
         config: &Config,
         observer: Option<Box<dyn LinkObserver>>,
         shutdown: &Shutdown,
-    ) -> SensorDriver {
+    ) -> std::io::Result<SensorDriver> {
         let mut driver = Driver::new(
             config.sensor.port_settings(),
             Session::new(config.sensor.session_config()),
         );
         if let Some(o) = observer {
-            driver = driver.with_observer(o);
+            driver = driver.with_observer(o)?;
         }
         let stats = driver.stats();
         let (tx, events) = mpsc::channel(1024);
         let task = tokio::spawn(driver.run(tx, shutdown.receiver()));
-        SensorDriver {
+        Ok(SensorDriver {
             events,
             stats,
             task,
-        }
+        })
     }
 }
 
@@ -197,7 +197,7 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
     rt.block_on(async {
         tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), services = %config.publish.prefix, "freehand daemon starting");
         let mut service = service::Service::from_environment();
-        let mut sensor = SensorDriver::start(config, None, shutdown);
+        let mut sensor = SensorDriver::start(config, None, shutdown)?;
         let (pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), shutdown)?;
         let mut report = tokio::time::interval(Duration::from_secs(10));
         let mut watchdog = tokio::time::interval(service.ping_interval().unwrap_or(Duration::from_secs(1)));

@@ -8,7 +8,9 @@
 //!   rate sends garbage), or the handshake failed at its first step without one frame heard;
 //! - the rate of the last connection that reached measurement is tried first next time;
 //! - after a round of attempts the policy waits, doubling from `reconnect_min` to
-//!   `reconnect_max`, and starts again at `reconnect_min` once the device has streamed.
+//!   `reconnect_max`, and starts again at `reconnect_min` after a connection that streamed at
+//!   least [`STABLE_SAMPLES`] samples: a device that comes back after a replug is reconnected
+//!   quickly, and one that flaps (drops again within a few samples) is retried ever more slowly.
 
 use crate::session::{Session, Step};
 use serde::{Deserialize, Serialize};
@@ -22,6 +24,9 @@ pub const AUTODETECT_BAUDS: [u32; 8] = [
 
 /// Bytes of garbage, with no valid frame among them, after which autodetection moves on.
 pub const GARBAGE_BEFORE_NEXT_BAUD: usize = 600;
+
+/// Samples a connection must have streamed (1 s at 100 Hz) for its loss to restart the backoff.
+pub const STABLE_SAMPLES: u64 = 100;
 
 /// Baud rate: fixed, or found by trying [`AUTODETECT_BAUDS`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -86,6 +91,7 @@ pub enum Next {
 pub struct Attempt {
     pub baud: u32,
     frames_at_open: u64,
+    samples_at_open: u64,
     bytes_heard: usize,
 }
 
@@ -138,6 +144,7 @@ impl ConnectionPolicy {
         Attempt {
             baud,
             frames_at_open: session.stats().decoder.frames,
+            samples_at_open: session.stats().samples,
             bytes_heard: 0,
         }
     }
@@ -165,14 +172,15 @@ impl ConnectionPolicy {
         None
     }
 
-    /// An attempt ended: what to do next.
-    pub fn ended(&mut self, ended: Ended, session: &Session) -> Next {
+    /// `attempt` ended: what to do next.
+    pub fn ended(&mut self, ended: Ended, attempt: &Attempt, session: &Session) -> Next {
         match ended {
             Ended::Shutdown => Next::Stop,
             Ended::WrongBaud => Next::NextBaud,
             Ended::Lost => {
-                // A device that has streamed comes back quickly after a replug.
-                if session.stats().samples > 0 {
+                // A device that streamed on this connection comes back quickly after a replug;
+                // samples of earlier connections say nothing about this one.
+                if session.stats().samples - attempt.samples_at_open >= STABLE_SAMPLES {
                     self.backoff = self.reconnect_min;
                 }
                 Next::Wait
@@ -289,10 +297,17 @@ mod tests {
         assert_eq!(waits, [100, 200, 400, 500, 500]);
         // A session that never streamed keeps the long wait.
         let (session, _) = opened_session();
-        assert_eq!(policy.ended(Ended::Lost, &session), Next::Wait);
+        let attempt = policy.attempt(115_200, &session);
+        assert_eq!(policy.ended(Ended::Lost, &attempt, &session), Next::Wait);
         assert_eq!(policy.backoff(), Duration::from_millis(500));
-        assert_eq!(policy.ended(Ended::WrongBaud, &session), Next::NextBaud);
-        assert_eq!(policy.ended(Ended::Shutdown, &session), Next::Stop);
+        assert_eq!(
+            policy.ended(Ended::WrongBaud, &attempt, &session),
+            Next::NextBaud
+        );
+        assert_eq!(
+            policy.ended(Ended::Shutdown, &attempt, &session),
+            Next::Stop
+        );
     }
 
     #[cfg(feature = "emulator")]
@@ -337,7 +352,17 @@ mod tests {
         link.device.power_off();
         link.run_until(at + Duration::from_secs(6), &mut NoObserver, |_| {});
         assert_eq!(policy.check(&attempt, &link.session), Some(Ended::Lost));
-        assert_eq!(policy.ended(Ended::Lost, &link.session), Next::Wait);
+        assert_eq!(
+            policy.ended(Ended::Lost, &attempt, &link.session),
+            Next::Wait
+        );
         assert_eq!(policy.backoff(), Duration::from_millis(100));
+        // The next connections stream nothing (a flapping device): the session's earlier
+        // samples do not keep the wait at its minimum.
+        for expected in [200, 400, 500] {
+            let again = policy.attempt(460_800, &link.session);
+            assert_eq!(policy.ended(Ended::Lost, &again, &link.session), Next::Wait);
+            assert_eq!(policy.backoff(), Duration::from_millis(expected));
+        }
     }
 }

@@ -243,3 +243,103 @@ fn a_stalled_device_is_reopened_and_the_gap_reported() {
     let after = s.iter().filter(|x| x.epoch >= 2).count();
     assert!(after > 150, "{after} samples after the stall");
 }
+
+#[test]
+fn a_consumer_that_stops_reading_loses_old_samples_never_a_control_event() {
+    let emulator = emulator::spawn(EmulatorOptions::new(link("backlog"))).unwrap();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let events = rt.block_on(async {
+        // A consumer with room for 8 events that reads nothing for 6 s, while the device is
+        // unplugged (1.5 s) and comes back.
+        let (tx, mut rx) = mpsc::channel(8);
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let driver = Driver::new(
+            PortSettings::new(emulator.link()),
+            Session::new(SessionConfig::default()),
+        );
+        let task = tokio::spawn(driver.run(tx, stop_rx));
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        emulator.unplug(Duration::from_millis(1500));
+        tokio::time::sleep(Duration::from_secs(4)).await;
+        let mut events = Vec::new();
+        let until = Instant::now() + Duration::from_millis(500);
+        while Instant::now() < until {
+            if let Ok(Some(e)) = tokio::time::timeout(Duration::from_millis(20), rx.recv()).await {
+                events.push(e);
+            }
+        }
+        stop_tx.send(true).unwrap();
+        task.await.unwrap();
+        events
+    });
+    let count = |f: fn(&Event) -> bool| events.iter().filter(|e| f(e)).count();
+    let identified = count(|e| matches!(e, Event::Identified(_)));
+    let measuring = count(|e| matches!(e, Event::Measuring(_)));
+    let gaps = count(|e| matches!(e, Event::Gap(_)));
+    assert_eq!(
+        (identified, measuring, gaps),
+        (2, 2, 1),
+        "every control event kept: identified and measuring before and after the unplug, the gap"
+    );
+    // The samples kept are the newest: the last ones come from after the replug.
+    let s: Vec<_> = events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Sample(s) => Some(*s),
+            _ => None,
+        })
+        .collect();
+    assert!(s.last().is_some_and(|x| x.epoch >= 2), "{:?}", s.last());
+}
+
+/// An observer as slow as a capture disk that stalls: 30 ms per read chunk.
+struct SlowObserver(Arc<Mutex<u64>>);
+
+impl freehand_xbus::LinkObserver for SlowObserver {
+    fn observe(&mut self, event: &freehand_xbus::LinkEvent<'_>) {
+        if matches!(event, freehand_xbus::LinkEvent::Received { .. }) {
+            std::thread::sleep(Duration::from_millis(30));
+        }
+        *self.0.lock().unwrap() += 1;
+    }
+}
+
+#[test]
+fn a_slow_observer_does_not_hold_up_the_samples() {
+    let emulator = emulator::spawn(EmulatorOptions::new(link("slow-observer"))).unwrap();
+    let observed = Arc::new(Mutex::new(0));
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let (samples, after_stop) = rt.block_on(async {
+        let (tx, mut rx) = mpsc::channel(4096);
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let driver = Driver::new(
+            PortSettings::new(emulator.link()),
+            Session::new(SessionConfig::default()),
+        )
+        .with_observer(Box::new(SlowObserver(observed.clone())))
+        .unwrap();
+        let task = tokio::spawn(driver.run(tx, stop_rx));
+        let start = Instant::now();
+        let mut samples = 0;
+        while start.elapsed() < Duration::from_secs(4) {
+            if let Ok(Some(Event::Sample(_))) =
+                tokio::time::timeout(Duration::from_millis(20), rx.recv()).await
+            {
+                samples += 1;
+            }
+        }
+        stop_tx.send(true).unwrap();
+        task.await.unwrap();
+        (samples, *observed.lock().unwrap())
+    });
+    // 100 Hz after a handshake of well under a second: nearly 400 samples, in time, whatever
+    // the observer does; it catches up by the driver's end (every event observed).
+    assert!(samples > 280, "{samples} samples in 4 s");
+    assert!(after_stop > 10, "{after_stop} events observed");
+}
