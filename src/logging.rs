@@ -1,6 +1,8 @@
 //! Logging set-up: tracing to stderr (stdout carries data), filter from `RUST_LOG` when set,
-//! else from the configuration.
+//! else from the configuration. Colours only on a terminal: the journal and log files get plain
+//! text.
 
+use std::io::IsTerminal;
 use tracing_subscriber::EnvFilter;
 
 /// Installs the global subscriber. `level` is a tracing filter ("info", "freehand=debug", …).
@@ -9,5 +11,6 @@ pub fn init(level: &str) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal())
         .try_init();
 }

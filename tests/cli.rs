@@ -1,12 +1,11 @@
 //! The `freehand` binary as its users run it: decode a raw byte file, emulate a sensor in one
 //! process and stream / record / replay / probe it from others, refuse a bad configuration.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::Stdio;
 
 mod common;
-use common::{freehand, json_lines, run_ok};
+use common::{emulate, emulate_with, freehand, json_lines, run_ok};
 
 #[test]
 fn xbus_decode_prints_one_object_per_message_and_a_summary() {
@@ -94,38 +93,6 @@ fn wait_for_ring(path: &Path) -> freehand::digitiser::RingReader {
             Err(e) => panic!("{e}"),
         }
     }
-}
-
-/// A `freehand sensor emulate` process; killed on drop.
-struct Emulator(std::process::Child);
-
-impl Drop for Emulator {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn emulate(link: &Path) -> Emulator {
-    emulate_with(link, &[])
-}
-
-/// An emulated MT9-B at `link` with extra `freehand sensor emulate` arguments.
-fn emulate_with(link: &Path, extra: &[&std::ffi::OsStr]) -> Emulator {
-    let mut child = freehand()
-        .args(["sensor", "emulate", "--link"])
-        .arg(link)
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut pty = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut pty)
-        .unwrap();
-    assert!(pty.starts_with("/dev/pts/"), "{pty}");
-    Emulator(child)
 }
 
 #[test]

@@ -24,18 +24,17 @@ struct Daemon {
 
 impl Daemon {
     fn start(work: &Path, name: &str) -> Daemon {
-        Daemon::start_with(work, name, "")
+        Daemon::start_with(work, name, &work.join("no-sensor"), "")
     }
 
-    /// With `extra` appended to the configuration.
-    fn start_with(work: &Path, name: &str, extra: &str) -> Daemon {
+    /// With the MT9-B at `sensor` and `extra` appended to the configuration.
+    fn start_with(work: &Path, name: &str, sensor: &Path, extra: &str) -> Daemon {
         let prefix = format!("freehand-faults-{name}-{}", std::process::id());
         let config = work.join("freehand.toml");
         std::fs::write(
             &config,
             format!(
-                "[sensor]\nport = {:?}\n[digitiser]\nring = {:?}\n[publish]\nprefix = {prefix:?}\n{extra}",
-                work.join("no-sensor"),
+                "[sensor]\nport = {sensor:?}\n[digitiser]\nring = {:?}\n[publish]\nprefix = {prefix:?}\n{extra}",
                 work.join("ring"),
             ),
         )
@@ -270,7 +269,12 @@ fn rf_ring_replaced_under_a_running_producer_with_another_geometry() {
     let dir = tempfile::tempdir().unwrap();
     let ring = dir.path().join("ring");
     let tracking = tracking_with_curves(dir.path());
-    let daemon = Daemon::start_with(dir.path(), "replace", &tracking);
+    let daemon = Daemon::start_with(
+        dir.path(),
+        "replace",
+        &dir.path().join("no-sensor"),
+        &tracking,
+    );
     let status = daemon.subscribe("status", 11.0);
     let envelopes = daemon.subscribe("envelope", 11.0);
     let poses = daemon.subscribe("pose", 11.0);
@@ -373,4 +377,142 @@ fn rf_geometry_the_envelope_cannot_take_ends_the_daemon_with_an_error_naming_the
         log.contains(&ring.display().to_string()) && log.contains("Nyquist"),
         "{log}"
     );
+}
+
+/// The "sensor gap" lines of the daemon's log: (missed samples, gap duration in ms).
+fn sensor_gaps(log: &str) -> Vec<(u64, f64)> {
+    let field = |line: &str, key: &str| -> Option<f64> {
+        let rest = line.split(&format!("{key}=")).nth(1)?;
+        rest.split_whitespace().next()?.parse().ok()
+    };
+    log.lines()
+        .filter(|l| l.contains("sensor gap"))
+        .filter_map(|l| Some((field(l, "missed_samples")? as u64, field(l, "duration_ms")?)))
+        .collect()
+}
+
+/// The daemon on an emulated MT9-B (`freehand sensor emulate` with `faults`) for `seconds`,
+/// no digitiser: the statuses it published and its log.
+fn sensor_run(name: &str, faults: &[&str], seconds: f64) -> (Vec<Value>, String) {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("mt9b");
+    let extra: Vec<&std::ffi::OsStr> = faults.iter().map(std::ffi::OsStr::new).collect();
+    let _emulator = common::emulate_with(&link, &extra);
+    let daemon = Daemon::start_with(dir.path(), name, &link, "");
+    let status = daemon.subscribe("status", seconds);
+    let statuses = finish(status);
+    let (exit, log) = daemon.stop();
+    assert!(exit.success(), "{log}");
+    (statuses, log)
+}
+
+#[test]
+fn sensor_unplugged_and_replugged() {
+    let (statuses, log) = sensor_run(
+        "unplug",
+        &["--unplug-every", "3", "--unplug-for", "1"],
+        11.0,
+    );
+    let gaps = sensor_gaps(&log);
+    let last = statuses.last().unwrap();
+    eprintln!(
+        "FAULT sensor unplug 1 s every 3 s: gaps (missed samples, ms) {gaps:?} (injected 100 samples, 1000 ms each); link losses {}, samples {}",
+        u(last, "sensor_link_losses"),
+        u(last, "sensor_samples")
+    );
+    assert!(gaps.len() >= 2, "{log}");
+    for &(missed, ms) in &gaps {
+        assert!((100..=300).contains(&missed), "{gaps:?}");
+        assert!(
+            (1000.0..3000.0).contains(&ms),
+            "{gaps:?}: resumed within 2 s of the replug"
+        );
+    }
+    assert!(
+        statuses.iter().any(|s| u(s, "sensor_state") == 2),
+        "the loss is published"
+    );
+    assert!(u(last, "sensor_link_losses") >= 2);
+}
+
+#[test]
+fn sensor_stalled() {
+    let (statuses, log) = sensor_run("stall", &["--stall-every", "3", "--stall-for", "1.5"], 11.0);
+    let gaps = sensor_gaps(&log);
+    let last = statuses.last().unwrap();
+    eprintln!(
+        "FAULT sensor stall 1.5 s every 3 s: gaps (missed samples, ms) {gaps:?} (injected 150 samples, 1500 ms each); link losses {}, samples {}",
+        u(last, "sensor_link_losses"),
+        u(last, "sensor_samples")
+    );
+    assert!(gaps.len() >= 2, "{log}");
+    for &(missed, ms) in &gaps {
+        assert!((150..=400).contains(&missed), "{gaps:?}");
+        assert!((1500.0..4000.0).contains(&ms), "{gaps:?}");
+    }
+    assert!(
+        statuses.iter().any(|s| u(s, "sensor_state") == 2),
+        "the stall is published"
+    );
+    assert_eq!(u(last, "sensor_state"), 1, "measuring again");
+}
+
+#[test]
+fn sensor_line_corrupted_at_1e_3() {
+    let seconds = 8.0;
+    let (statuses, log) = sensor_run(
+        "corrupt",
+        &["--corrupt-rate", "0.001", "--seed", "7"],
+        seconds,
+    );
+    let first = statuses
+        .iter()
+        .find(|s| u(s, "sensor_samples") > 0)
+        .expect("samples");
+    let last = statuses.last().unwrap();
+    let span_s = (u(last, "published_ns") - u(first, "published_ns")) as f64 / 1e9;
+    let received = u(last, "sensor_samples") - u(first, "sensor_samples");
+    let expected = span_s * 100.0;
+    eprintln!(
+        "FAULT sensor line corrupted at 1e-3 per byte: {received} samples in {span_s:.1} s (100 Hz: {expected:.0}); checksum errors {}, dropped {}, gaps {}, link losses {}",
+        u(last, "sensor_checksum_errors"),
+        u(last, "sensor_dropped"),
+        u(last, "sensor_gaps"),
+        u(last, "sensor_link_losses"),
+    );
+    assert!(u(last, "sensor_checksum_errors") > 0, "{log}");
+    // A flipped bit costs its message: a few percent of the samples, never the connection.
+    assert!(
+        received as f64 > 0.9 * expected,
+        "{received} of {expected:.0}"
+    );
+    assert_eq!(u(last, "sensor_state"), 1);
+}
+
+#[test]
+fn sensor_baud_rate_changed_at_the_device() {
+    let dir = tempfile::tempdir().unwrap();
+    let link = dir.path().join("mt9b");
+    let first = common::emulate(&link);
+    let daemon = Daemon::start_with(dir.path(), "baud", &link, "");
+    let status = daemon.subscribe("status", 10.0);
+    std::thread::sleep(Duration::from_secs(3));
+    drop(first);
+    let restarted_at = HostTime::now();
+    let _second = common::emulate_with(&link, &["--baud".as_ref(), "460800".as_ref()]);
+    let statuses = finish(status);
+    let (exit, log) = daemon.stop();
+    assert!(exit.success(), "{log}");
+    let back = statuses
+        .iter()
+        .find(|s| {
+            u(s, "published_ns") > restarted_at.as_nanos()
+                && u(s, "sensor_state") == 1
+                && u(s, "sensor_samples") > 0
+        })
+        .map(|s| (u(s, "published_ns") - restarted_at.as_nanos()) as f64 / 1e9);
+    eprintln!("FAULT sensor baud rate changed 115200 → 460800 at the device: measuring again {back:?} s after the device restarted");
+    let back = back.unwrap_or_else(|| panic!("not measuring again:\n{log}"));
+    assert!(back < 5.0, "{back} s");
+    assert!(log.contains("baud=460800"), "{log}");
 }

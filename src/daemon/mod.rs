@@ -213,11 +213,18 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
                         tracing::info!(period = c.period, "sensor measuring");
                         service.status(&status_line(&pipeline));
                     }
+                    // The driver closing the line as the daemon stops is no loss.
+                    Some(Event::Failed(_)) if shutdown.is_triggered() => {}
                     Some(Event::Failed(f)) => {
                         sink.set_state(state::LOST);
                         tracing::warn!(%f, "sensor connection lost");
                         service.status(&status_line(&pipeline));
                     }
+                    Some(Event::Gap(g)) => tracing::warn!(
+                        missed_samples = g.missed_samples,
+                        duration_ms = format_args!("{:.0}", g.duration().as_secs_f64() * 1e3),
+                        "sensor gap: samples missed"
+                    ),
                     Some(other) => tracing::info!(event = ?other, "sensor"),
                     None => break,
                 },

@@ -100,3 +100,37 @@ pub fn truth_calibration(
     .save(out)
     .unwrap();
 }
+
+/// A `freehand sensor emulate` process; killed on drop.
+pub struct Emulator(pub std::process::Child);
+
+impl Drop for Emulator {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// An emulated MT9-B at `link`.
+pub fn emulate(link: &std::path::Path) -> Emulator {
+    emulate_with(link, &[])
+}
+
+/// An emulated MT9-B at `link` with extra `freehand sensor emulate` arguments.
+pub fn emulate_with(link: &std::path::Path, extra: &[&std::ffi::OsStr]) -> Emulator {
+    let mut child = freehand()
+        .args(["sensor", "emulate", "--link"])
+        .arg(link)
+        .args(extra)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    use std::io::BufRead;
+    let mut pty = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut pty)
+        .unwrap();
+    assert!(pty.starts_with("/dev/pts/"), "{pty}");
+    Emulator(child)
+}

@@ -165,6 +165,8 @@ pub enum SessionError {
     ConfigMismatch { what: String },
     #[error("no data for {0:?} while measuring")]
     Stalled(Duration),
+    #[error("the line closed while measuring: {reason}")]
+    LinkClosed { reason: String },
 }
 
 /// What identifies the device.
@@ -416,7 +418,7 @@ impl Session {
                     .decode(bytes, |frame| core.on_frame(&frame, at));
             }
             LinkEvent::Timer { at } => self.core.on_timer(at),
-            LinkEvent::Closed { .. } => self.core.close(),
+            LinkEvent::Closed { reason, .. } => self.core.close(reason),
             LinkEvent::Sent { .. } => {}
         }
     }
@@ -456,9 +458,17 @@ impl Core {
         self.start_step(0, at);
     }
 
-    fn close(&mut self) {
+    /// The line closed; while measuring, that ends the stream as a failure would (unplugged):
+    /// the consumer hears of it at once, not only at the gap once the device is back.
+    fn close(&mut self, reason: &str) {
         if self.last_sample.is_some() {
             self.gap_pending = true;
+        }
+        if matches!(self.state, State::Measuring { .. }) {
+            self.events
+                .push_back(Event::Failed(SessionError::LinkClosed {
+                    reason: reason.to_string(),
+                }));
         }
         self.state = State::Closed;
     }
