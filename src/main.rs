@@ -21,7 +21,21 @@ fn main() {
     };
     freehand::logging::init(cli.command.log_level(&config, cli.config.is_some()));
     if let Err(e) = cli.command.run(&config) {
-        eprintln!("freehand: {e:#}");
+        eprintln!("freehand: {}", error_chain(&e));
         std::process::exit(1);
     }
+}
+
+/// The error and its causes, joined by ": ", each cause said once: the project's errors name
+/// the file or port and include their cause in their own message ("{file}: {source}").
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.ends_with(&cause) {
+            text.push_str(": ");
+            text.push_str(&cause);
+        }
+    }
+    text
 }

@@ -516,3 +516,228 @@ fn sensor_baud_rate_changed_at_the_device() {
     assert!(back < 5.0, "{back} s");
     assert!(log.contains("baud=460800"), "{log}");
 }
+
+/// The summary line of `freehand sensor replay --quiet`: (records, samples, damaged records).
+fn replayed(capture: &Path) -> (u64, u64, u64) {
+    let out = common::run_ok(
+        freehand()
+            .args(["sensor", "replay", "--quiet"])
+            .arg(capture),
+    );
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    let line = text
+        .lines()
+        .find(|l| l.contains(" damaged records"))
+        .unwrap_or_else(|| panic!("no summary in {text}"));
+    let number_before = |word: &str| -> u64 {
+        let at = line.find(word).unwrap();
+        line[..at]
+            .split_whitespace()
+            .last()
+            .unwrap()
+            .trim_start_matches(':')
+            .parse()
+            .unwrap()
+    };
+    (
+        number_before(" records"),
+        number_before(" samples"),
+        number_before(" damaged records"),
+    )
+}
+
+/// The frames of an RF capture, and whether it ends in an incomplete record; fails on a damaged one.
+fn rf_capture_frames(capture: &Path) -> (u64, Option<u64>) {
+    let mut reader = freehand::capture::rf::RfReader::open(capture).unwrap();
+    let mut frame = freehand_digitiser::RfFrame::new(*reader.geometry());
+    let mut frames = 0;
+    while let Some(record) = reader.next(&mut frame) {
+        if record.unwrap() == freehand::capture::rf::RfRecord::Frame {
+            frames += 1;
+        }
+    }
+    (frames, reader.truncated_at())
+}
+
+/// An emulated MT9-B and digitiser to record from.
+struct RecordingRig {
+    dir: tempfile::TempDir,
+    link: PathBuf,
+    ring: PathBuf,
+    _sensor: common::Emulator,
+    digitiser: Child,
+}
+
+impl RecordingRig {
+    fn start() -> RecordingRig {
+        let dir = tempfile::tempdir().unwrap();
+        let (link, ring) = (dir.path().join("mt9b"), dir.path().join("ring"));
+        let sensor = common::emulate(&link);
+        let digitiser = emulate(&ring, 32, 1024, None);
+        let _ = ring_of(&ring, None);
+        RecordingRig {
+            dir,
+            link,
+            ring,
+            _sensor: sensor,
+            digitiser,
+        }
+    }
+}
+
+#[test]
+fn recording_stopped_by_sigterm_leaves_complete_captures() {
+    let rig = RecordingRig::start();
+    let (link, ring, mut digitiser) = (rig.link.clone(), rig.ring.clone(), rig.digitiser);
+    let (serial_cap, rf_cap) = (rig.dir.path().join("s.cap"), rig.dir.path().join("r.cap"));
+    let record = |args: &[&str], out: &Path| {
+        freehand()
+            .args(args)
+            .arg("--out")
+            .arg(out)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let port = link.to_str().unwrap();
+    let serial = record(&["sensor", "record", "--port", port], &serial_cap);
+    let rf = record(
+        &["digitiser", "record", "--ring", ring.to_str().unwrap()],
+        &rf_cap,
+    );
+    std::thread::sleep(Duration::from_secs(3));
+    signal(&serial, "TERM");
+    signal(&rf, "TERM");
+    let (serial, rf) = (
+        serial.wait_with_output().unwrap(),
+        rf.wait_with_output().unwrap(),
+    );
+    signal(&digitiser, "TERM");
+    digitiser.wait().unwrap();
+    let said = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(serial.status.success(), "{}", said(&serial));
+    assert!(rf.status.success(), "{}", said(&rf));
+    let (records, samples, damaged) = replayed(&serial_cap);
+    let (frames, truncated) = rf_capture_frames(&rf_cap);
+    let recorded_frames: u64 = said(&rf)
+        .lines()
+        .find_map(|l| {
+            l.split(" frames recorded")
+                .next()
+                .filter(|_| l.contains(" frames recorded"))
+                .and_then(|n| n.trim().parse().ok())
+        })
+        .unwrap_or_else(|| panic!("{}", said(&rf)));
+    eprintln!(
+        "FAULT SIGTERM while recording: serial capture {records} records, {samples} samples replayed, {damaged} damaged; RF capture {frames} frames of {recorded_frames} recorded, truncated {truncated:?}"
+    );
+    assert_eq!(damaged, 0);
+    assert!(samples > 200, "{samples} samples in 3 s");
+    assert_eq!(truncated, None, "the RF capture ends on a whole record");
+    assert_eq!(frames, recorded_frames);
+    assert!(frames > 60, "{frames} frames in 3 s");
+}
+
+#[test]
+fn recording_onto_a_full_disk_says_so_and_keeps_what_was_written() {
+    let rig = RecordingRig::start();
+    let (link, ring, mut digitiser) = (rig.link.clone(), rig.ring.clone(), rig.digitiser);
+    let (serial_cap, rf_cap) = (rig.dir.path().join("s.cap"), rig.dir.path().join("r.cap"));
+    // A file-size limit stands in for the full disk: writes past it fail (EFBIG, with SIGXFSZ
+    // ignored), as they would with ENOSPC.
+    let limited = |blocks: u32, args: &str| {
+        Command::new("sh")
+            .arg("-c")
+            .arg(format!(
+                "trap '' XFSZ; ulimit -f {blocks}; exec \"$0\" {args}"
+            ))
+            .arg(freehand().get_program())
+            .output()
+            .unwrap()
+    };
+    let rf = limited(
+        1000,
+        &format!("digitiser record --seconds 4 --ring {ring:?} --out {rf_cap:?}"),
+    );
+    let serial = limited(
+        20,
+        &format!("sensor record --seconds 3 --port {link:?} --out {serial_cap:?}"),
+    );
+    signal(&digitiser, "TERM");
+    digitiser.wait().unwrap();
+    let said = |o: &std::process::Output| String::from_utf8_lossy(&o.stderr).into_owned();
+    let (frames, truncated) = rf_capture_frames(&rf_cap);
+    let (records, samples, damaged) = replayed(&serial_cap);
+    eprintln!(
+        "FAULT capture disk full: digitiser record exits {} ({}); {frames} whole frames kept, truncated at {truncated:?}; sensor record exits {} ({}); {records} records, {samples} samples kept, {damaged} damaged",
+        rf.status,
+        said(&rf).lines().last().unwrap_or(""),
+        serial.status,
+        said(&serial).lines().last().unwrap_or(""),
+    );
+    assert!(!rf.status.success());
+    assert!(
+        said(&rf).contains(&rf_cap.display().to_string()) && said(&rf).contains("File too large"),
+        "{}",
+        said(&rf)
+    );
+    assert!(frames > 0);
+    assert!(
+        !serial.status.success(),
+        "a recording that lost events is not a success"
+    );
+    let last = said(&serial).lines().last().unwrap_or("").to_string();
+    assert!(
+        last.contains(&serial_cap.display().to_string()) && last.contains("File too large"),
+        "{last}"
+    );
+    assert_eq!(damaged, 0, "what was written replays");
+    assert!(samples > 0);
+}
+
+#[test]
+fn subscribers_killed_or_stopped_do_not_hold_up_the_others() {
+    let dir = tempfile::tempdir().unwrap();
+    let ring = dir.path().join("ring");
+    let daemon = Daemon::start(dir.path(), "subscribers");
+    let steady = daemon.subscribe("pose", 10.0);
+    let status = daemon.subscribe("status", 10.0);
+    let killed = daemon.subscribe("pose", 10.0);
+    let stopped = daemon.subscribe("pose", 10.0);
+    std::thread::sleep(Duration::from_secs(1));
+    let digitiser = emulate(&ring, 32, 1024, Some(180));
+    std::thread::sleep(Duration::from_secs(2));
+    // One subscriber killed mid-stream, one that stops reading (SIGSTOP) for 4 s.
+    signal(&killed, "KILL");
+    signal(&stopped, "STOP");
+    // A subscriber that comes after the kill.
+    let late = daemon.subscribe("pose", 5.0);
+    std::thread::sleep(Duration::from_secs(4));
+    signal(&stopped, "CONT");
+    assert!(digitiser.wait_with_output().unwrap().status.success());
+    let steady = finish(steady);
+    let statuses = finish(status);
+    let late = finish(late);
+    let stopped = finish(stopped);
+    let _ = finish(killed);
+    let (exit, log) = daemon.stop();
+    assert!(exit.success(), "{log}");
+    let last = statuses.last().unwrap();
+    let firsts = |poses: &[Value]| poses.iter().filter(|p| u(p, "revision") == 0).count() as u64;
+    eprintln!(
+        "FAULT subscribers: one SIGKILLed, one SIGSTOPped 4 s: steady subscriber {} first poses of {} frames; late subscriber {}; stopped one {} in all; daemon poses dropped {}, RF frames dropped {}",
+        firsts(&steady),
+        u(last, "rf_frames"),
+        firsts(&late),
+        firsts(&stopped),
+        u(last, "poses_dropped"),
+        u(last, "rf_dropped"),
+    );
+    assert_eq!(u(last, "rf_frames"), 180);
+    assert_eq!(firsts(&steady), 180, "the steady subscriber missed nothing");
+    assert_eq!(u(last, "rf_dropped"), 0, "the frame path was not held up");
+    assert!(firsts(&late) > 60, "a subscriber after the kill is served");
+    assert!(firsts(&stopped) > 0, "the stopped subscriber reads again");
+}

@@ -25,6 +25,8 @@ pub struct SerialRecorder {
     writer: CaptureWriter,
     pub records: u64,
     pub write_errors: u64,
+    /// The first write error, as said.
+    pub first_error: Option<String>,
 }
 
 impl SerialRecorder {
@@ -43,6 +45,7 @@ impl SerialRecorder {
             writer: CaptureWriter::create(file, StreamKind::Serial, &meta)?,
             records: 0,
             write_errors: 0,
+            first_error: None,
         })
     }
 
@@ -68,11 +71,25 @@ impl LinkObserver for SerialRecorder {
             Ok(()) => self.records += 1,
             Err(e) => {
                 if self.write_errors == 0 {
-                    tracing::error!(%e, "cannot record the serial capture");
+                    tracing::error!(%e, "cannot record the serial capture; the session goes on");
+                    self.first_error = Some(e.to_string());
                 }
                 self.write_errors += 1;
             }
         }
+    }
+}
+
+/// A recorder the driver's observer thread writes and its owner finishes once the driver ends.
+#[derive(Clone)]
+pub struct SharedRecorder(pub std::sync::Arc<std::sync::Mutex<SerialRecorder>>);
+
+impl LinkObserver for SharedRecorder {
+    fn observe(&mut self, event: &LinkEvent<'_>) {
+        self.0
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .observe(event);
     }
 }
 

@@ -4,7 +4,7 @@
 use super::secs;
 use anyhow::{anyhow, bail, Context};
 use clap::{Args, Subcommand};
-use freehand::capture::serial::{self, SerialRecorder};
+use freehand::capture::serial::{self, SerialRecorder, SharedRecorder};
 use freehand::config::{BaudValue, Config};
 use freehand::daemon::{runtime, SensorDriver};
 use freehand::session_dir::SessionDir;
@@ -14,6 +14,7 @@ use freehand::xbus::message::baud_code;
 use freehand::xbus::{Event, LinkObserver};
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 #[derive(Subcommand)]
@@ -241,14 +242,17 @@ fn probe(config: &Config) -> anyhow::Result<()> {
 
 /// `sensor stream` (samples as NDJSON) and `sensor record` (every link event to a capture).
 fn stream(config: &Config, limit: Option<Duration>, record: Option<PathBuf>) -> anyhow::Result<()> {
-    let observer: Option<Box<dyn LinkObserver>> = match &record {
-        Some(out) => Some(Box::new(SerialRecorder::create(
+    let recorder = match &record {
+        Some(out) => Some(Arc::new(Mutex::new(SerialRecorder::create(
             out,
             &config.sensor.port,
             &config.sensor.session_config(),
-        )?)),
+        )?))),
         None => None,
     };
+    let observer = recorder
+        .clone()
+        .map(|r| Box::new(SharedRecorder(r)) as Box<dyn LinkObserver>);
     let shutdown = Shutdown::on_signals()?.with_limit(limit)?;
     let rt = runtime()?;
     rt.block_on(async {
@@ -266,6 +270,8 @@ fn stream(config: &Config, limit: Option<Duration>, record: Option<PathBuf>) -> 
                         out.flush()?;
                     }
                 }
+                // The driver closing the line as the command stops is no loss.
+                Event::Failed(_) if shutdown.is_triggered() => {}
                 Event::Failed(f) => tracing::warn!("{f}"),
                 other => tracing::info!(event = ?other, "sensor"),
             }
@@ -276,8 +282,21 @@ fn stream(config: &Config, limit: Option<Duration>, record: Option<PathBuf>) -> 
             "{samples} samples; {} dropped, {} checksum errors, {} garbage bytes, {} gaps",
             s.dropped_samples, s.decoder.checksum_errors, s.decoder.garbage_bytes, s.gaps
         );
-        if let Some(out) = record {
-            eprintln!("recorded to {}", out.display());
+        if let (Some(out), Some(recorder)) = (record, recorder) {
+            // The driver has ended: its observer thread let go of the recorder.
+            let recorder = Arc::try_unwrap(recorder)
+                .map_err(|_| anyhow!("{}: the recorder is still in use", out.display()))?
+                .into_inner()
+                .unwrap_or_else(|poisoned| poisoned.into_inner());
+            let (records, errors) = (recorder.records, recorder.write_errors);
+            let first_error = recorder.first_error.clone();
+            recorder
+                .finish()
+                .with_context(|| format!("finishing {}", out.display()))?;
+            if let Some(e) = first_error {
+                bail!("{e}: {errors} link events not recorded ({records} were); the capture is complete up to the first of them");
+            }
+            eprintln!("{records} link events recorded to {}", out.display());
         }
         Ok(())
     })
