@@ -227,6 +227,12 @@ fn rf_producer_killed_mid_commit_and_restarted() {
     let gone =
         gone.unwrap_or_else(|| panic!("no 'lost' state published after the kill:\n{statuses:?}"));
     assert!(log.contains("digitiser gone"), "{log}");
+    // The second of waiting for the first ring (some fifty attempts) is said once.
+    assert_eq!(
+        log.matches("waiting for the digitiser's ring").count(),
+        1,
+        "{log}"
+    );
     let last = statuses.last().unwrap();
     let committed = committed_first + 90;
     let (frames, lost) = (u(last, "rf_frames"), u(last, "rf_lost"));

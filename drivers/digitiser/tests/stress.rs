@@ -1,6 +1,7 @@
 //! Concurrent writer and reader over more than a million small frames with checksummed payloads,
 //! the writer faster than the reader: no torn frame is ever accepted, and every frame the reader
-//! did not get is reported lost.
+//! did not get is reported lost. The writer goes on until the reader has caught (and discarded)
+//! [`MIN_TORN`] torn copies, so the torn path is shown to run, whatever the machine's load.
 
 use freehand_digitiser::{Geometry, ReadEvent, RfFrame, RingReader, RingWriter};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -8,6 +9,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 const FRAMES: u64 = 1_200_000;
+/// Torn copies the reader must have seen and discarded.
+const MIN_TORN: u64 = 3;
+/// The writer's limit while waiting for them (about 10 s).
+const MAX_FRAMES: u64 = 200_000_000;
 const SAMPLES: usize = 32;
 
 /// Frame k: its index in the first four samples, a CRC of the rest in the next two, then data.
@@ -35,12 +40,16 @@ fn a_million_frames_no_torn_frame_every_loss_reported() {
     let mut writer = RingWriter::create(&path, g, 8).unwrap();
     let mut reader = RingReader::open(&path).unwrap();
     let done = Arc::new(AtomicBool::new(false));
+    let enough_torn = Arc::new(AtomicBool::new(false));
     let writer_done = done.clone();
+    let writer_may_stop = enough_torn.clone();
     let producer = std::thread::spawn(move || {
         let mut buf = vec![0i16; SAMPLES];
-        for k in 0..FRAMES {
+        let mut k = 0;
+        while k < FRAMES || (!writer_may_stop.load(Ordering::Relaxed) && k < MAX_FRAMES) {
             payload(k, &mut buf);
             writer.commit(k, k * 10, &buf);
+            k += 1;
         }
         writer_done.store(true, Ordering::SeqCst);
         // Keep the ring open until the reader has drained it.
@@ -75,6 +84,9 @@ fn a_million_frames_no_torn_frame_every_loss_reported() {
                 assert_eq!(s, &expected[..], "torn frame {k} accepted");
                 read += 1;
                 expect_next += 1;
+                if reader.stats().torn >= MIN_TORN {
+                    enough_torn.store(true, Ordering::Relaxed);
+                }
                 // The reader is slower than the writer: a little work per frame.
                 if read % 64 == 0 {
                     std::thread::yield_now();
@@ -86,9 +98,9 @@ fn a_million_frames_no_torn_frame_every_loss_reported() {
         }
     }
     let committed = producer.join().unwrap();
-    assert_eq!(committed, FRAMES);
+    assert!(committed >= FRAMES);
     // The reader started at the newest frame when it attached (frame 0 here).
-    assert_eq!(read + lost, FRAMES, "read {read} + lost {lost}");
+    assert_eq!(read + lost, committed, "read {read} + lost {lost}");
     let stats = reader.stats();
     assert_eq!(stats.frames, read);
     assert_eq!(stats.lost, lost);
@@ -99,5 +111,10 @@ fn a_million_frames_no_torn_frame_every_loss_reported() {
     assert!(
         lost > 0,
         "the writer was faster: some frames must have been lapped"
+    );
+    assert!(
+        stats.torn >= MIN_TORN,
+        "{} torn copies in {committed} frames: the torn path did not run",
+        stats.torn
     );
 }
