@@ -36,3 +36,99 @@ fn decoding_allocates_nothing() {
         "{frames} {s:?}"
     );
 }
+
+/// Link events as recorded, to be replayed.
+#[derive(Default)]
+struct Recorded(Vec<(u8, u64, Vec<u8>, u32)>);
+
+impl freehand_xbus::LinkObserver for Recorded {
+    fn observe(&mut self, event: &freehand_xbus::LinkEvent<'_>) {
+        use freehand_xbus::LinkEvent::*;
+        let at = event.at().as_nanos();
+        self.0.push(match *event {
+            Opened { baud, .. } => (0, at, Vec::new(), baud),
+            Received { bytes, .. } => (1, at, bytes.to_vec(), 0),
+            Sent { .. } => (2, at, Vec::new(), 0),
+            Timer { .. } => (3, at, Vec::new(), 0),
+            Closed { .. } => (4, at, Vec::new(), 0),
+        });
+    }
+}
+
+#[test]
+fn a_measuring_session_allocates_nothing() {
+    use freehand_clock::HostTime;
+    use freehand_xbus::emulator::{
+        DeviceSpec, LineFaults, LinkTiming, ProbeWobble, VirtualLink, VirtualMt9b,
+    };
+    use freehand_xbus::{Event, LinkEvent, Session, SessionConfig};
+    // The emulated MT9-B's link, recorded over 8 s (a line fault now and then: checksum errors
+    // and lost bytes on the measured path too).
+    let at = HostTime::from_nanos(1_000_000_000);
+    let mut device = VirtualMt9b::new(DeviceSpec::default(), Box::new(ProbeWobble::default()), at);
+    device.power_on(at);
+    let mut recorded = Recorded::default();
+    let mut link = VirtualLink::open(
+        device,
+        Session::new(SessionConfig::default()),
+        LineFaults::new(2e-4, 2e-4, 3),
+        LinkTiming::coarse(),
+        at,
+        1,
+        &mut recorded,
+    );
+    link.run_until(
+        at + std::time::Duration::from_secs(8),
+        &mut recorded,
+        |_| {},
+    );
+    // Replayed into a fresh session: the handshake and the first 2 s warm it up, the rest is
+    // counted.
+    let mut session = Session::new(SessionConfig::default());
+    let warm = at.as_nanos() + 2_000_000_000;
+    let samples = std::cell::Cell::new(0u64);
+    let mut out = Vec::with_capacity(256);
+    let mut apply = |session: &mut Session,
+                     &(kind, t, ref bytes, baud): &(u8, u64, Vec<u8>, u32)| {
+        let at = HostTime::from_nanos(t);
+        match kind {
+            0 => session.handle(&LinkEvent::Opened { at, baud }),
+            1 => session.handle(&LinkEvent::Received { at, bytes }),
+            3 => session.handle(&LinkEvent::Timer { at }),
+            4 => session.handle(&LinkEvent::Closed {
+                at,
+                reason: "closed",
+            }),
+            _ => {}
+        }
+        out.clear();
+        session.poll_transmit(&mut out);
+        while let Some(e) = session.poll_event() {
+            if let Event::Sample(_) = e {
+                samples.set(samples.get() + 1);
+            }
+        }
+    };
+    let split = recorded.0.iter().position(|e| e.1 >= warm).unwrap();
+    for e in &recorded.0[..split] {
+        apply(&mut session, e);
+    }
+    assert!(session.is_measuring());
+    let before = samples.get();
+    let info = allocation_counter::measure(|| {
+        for e in &recorded.0[split..] {
+            apply(&mut session, e);
+        }
+    });
+    let s = session.stats();
+    let measured = samples.get() - before;
+    assert!(measured > 500, "{measured} samples measured");
+    assert!(
+        s.decoder.checksum_errors > 0,
+        "the faults reached the measured path: {s:?}"
+    );
+    assert_eq!(
+        info.count_total, 0,
+        "the measuring session allocated: {info:?}"
+    );
+}
