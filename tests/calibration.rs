@@ -18,18 +18,30 @@ use std::sync::{Mutex, OnceLock};
 /// The shipped scenario `config/scenarios/<name>.toml` (changed by `edit`), simulated once into
 /// a directory shared by the tests of this run.
 fn simulated(name: &str, edit: impl FnOnce(&mut Scenario)) -> SessionDir {
-    static ROOT: OnceLock<tempfile::TempDir> = OnceLock::new();
+    // One directory under the target's scratch space, emptied when this run first uses it: no
+    // directory left behind per run. A test that panics while simulating does not poison the
+    // others (the lock's data is only the directory, which stays consistent).
+    static ROOT: OnceLock<std::path::PathBuf> = OnceLock::new();
     static LOCK: Mutex<()> = Mutex::new(());
-    let root = ROOT.get_or_init(|| tempfile::tempdir().unwrap());
-    let _guard = LOCK.lock().unwrap();
+    let _guard = LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    let root = ROOT.get_or_init(|| {
+        let root = Path::new(env!("CARGO_TARGET_TMPDIR")).join("calibration-sessions");
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        root
+    });
     let mut s = Scenario::load(
         &Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("config/scenarios/{name}.toml")),
     )
     .unwrap();
     edit(&mut s);
-    let dir = SessionDir::new(root.path().join(&s.name));
+    let dir = SessionDir::new(root.join(&s.name));
     if !dir.exists() {
-        session::run(&s, dir.root()).unwrap();
+        // Rendered aside and renamed: a render that panics leaves no half-made session.
+        let partial = root.join(format!("{}.partial", s.name));
+        let _ = std::fs::remove_dir_all(&partial);
+        session::run(&s, &partial).unwrap();
+        std::fs::rename(&partial, dir.root()).unwrap();
     }
     dir
 }

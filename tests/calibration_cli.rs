@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 mod common;
-use common::{freehand, run_err, run_ok};
+use common::{freehand, run_err, run_ok, toml_with};
 
 /// `freehand calibrate temporal` on a video and a tracker sequence.
 fn temporal_on_sequences(video: &Path, tracker: &Path, transform: &str) -> Command {
@@ -26,11 +26,14 @@ fn scenario(name: &str) -> PathBuf {
 
 /// The temporal-calibration scenario, shortened to 6 s, simulated with `freehand sim run`.
 fn temporal_session(dir: &Path) -> PathBuf {
-    let text = std::fs::read_to_string(scenario("temporal-calibration")).unwrap();
     let short = dir.join("temporal.toml");
     std::fs::write(
         &short,
-        text.replace("duration_s = 10.0", "duration_s = 6.0"),
+        toml_with(
+            &scenario("temporal-calibration"),
+            "trajectory.duration_s",
+            6.0,
+        ),
     )
     .unwrap();
     let session = dir.join("temporal");
@@ -67,11 +70,10 @@ fn session_calibrations_go_into_one_file_the_daemon_can_load() {
     // The floor session, calibrated into the same file: the temporal section stays and is
     // used as the sensor offset.
     let plane = dir.path().join("plane");
-    let text = std::fs::read_to_string(scenario("plane-calibration")).unwrap();
     let short = dir.path().join("plane.toml");
     std::fs::write(
         &short,
-        text.replace("duration_s = 20.0", "duration_s = 8.0"),
+        toml_with(&scenario("plane-calibration"), "trajectory.duration_s", 8.0),
     )
     .unwrap();
     run_ok(
@@ -226,9 +228,12 @@ fn sequence_files_export_and_temporal_calibration() {
 #[test]
 fn evaluations_print_the_papers_tables_and_json() {
     let dir = tempfile::tempdir().unwrap();
-    let text = std::fs::read_to_string(scenario("mechanism")).unwrap();
     let short = dir.path().join("mechanism.toml");
-    std::fs::write(&short, text.replace("hold_s = 0.5", "hold_s = 0.25")).unwrap();
+    std::fs::write(
+        &short,
+        toml_with(&scenario("mechanism"), "trajectory.hold_s", 0.25),
+    )
+    .unwrap();
     let out = run_ok(
         freehand()
             .args([

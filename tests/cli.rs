@@ -283,8 +283,18 @@ fn sim_run_then_both_emulators_play_the_session() {
     assert!(replay.status.success());
     assert!(String::from_utf8_lossy(&replay.stderr).contains("0 damaged records"));
 
-    // The digitiser emulator plays the session's frames into a ring.
+    // The digitiser emulator plays the session's frames into a ring. A reader attached to a
+    // ring already there follows the emulator's ring when it replaces it, from its first
+    // frame: every one of the 31 frames is read, however long the attach takes.
     let ring = dir.path().join("ring");
+    let placeholder = freehand::digitiser::RingWriter::create(
+        &ring,
+        freehand::digitiser::Geometry::new(2, 2, 14, 66.67e6, 0.3),
+        2,
+    )
+    .unwrap();
+    let mut reader = freehand::digitiser::RingReader::open(&ring).unwrap();
+    drop(placeholder);
     let mut digitiser = freehand()
         .args(["digitiser", "emulate", "--fps", "100", "--ring"])
         .arg(&ring)
@@ -294,21 +304,23 @@ fn sim_run_then_both_emulators_play_the_session() {
         .spawn()
         .unwrap();
     let start = Instant::now();
-    let mut reader = wait_for_ring(&ring);
+    let mut frame = RfFrame::new(*reader.geometry());
+    let (mut got, mut lost) = (0, 0);
+    while got + lost < 31 && start.elapsed() < Duration::from_secs(20) {
+        match reader.read(&mut frame, Duration::from_millis(200)).unwrap() {
+            ReadEvent::Frame { lost: l } => {
+                got += 1;
+                lost += l.map_or(0, |l| l.count);
+            }
+            ReadEvent::Reattached { .. } => frame = RfFrame::new(*reader.geometry()),
+            ReadEvent::TimedOut => {}
+        }
+    }
     assert_eq!(
         (reader.geometry().vectors, reader.geometry().samples),
         (12, 800)
     );
-    let mut frame = RfFrame::new(*reader.geometry());
-    let mut got = 0;
-    while got < 10 && start.elapsed() < Duration::from_secs(10) {
-        if let ReadEvent::Frame { .. } =
-            reader.read(&mut frame, Duration::from_millis(200)).unwrap()
-        {
-            got += 1;
-        }
-    }
-    assert_eq!(got, 10);
+    assert_eq!((got, lost), (31, 0));
     assert!(digitiser.wait().unwrap().success());
 
     // The MT9-B emulator follows the session's trajectory: probe it.
