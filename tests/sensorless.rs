@@ -198,7 +198,8 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
 /// docs/sensorless.md): on the tissue-like sweep (sparse scatterers, a specular layer, a strong
 /// point) speckle selection leaves out the patches dominated by strong scatterers, which read too
 /// short a distance: length error −24.5 % → −17.2 %, tilt error −4.20° → +3.50°. The length goal
-/// (≤ 10 %) is not met under the physical beam.
+/// (≤ 10 %) is not met under the physical beam. On speckle scanned 15 dB noisier than the
+/// calibration, the noise compensation takes out the tilt the noise makes (+7.7° → +0.3°).
 #[test]
 fn bias_reductions_on_the_shipped_sessions() {
     use freehand::evaluate::sensorless::{self as evaluate, BiasReduction};
@@ -223,20 +224,35 @@ fn bias_reductions_on_the_shipped_sessions() {
     }
     let g = PatchGrid::default();
     let curves = evaluate::calibrate_session(&sessions[0], &g).unwrap();
-    let run = |rotation, speckle_selection| {
+    let run_on = |session: usize, rotation, speckle_selection, noise| {
         let e = evaluate::evaluate(
-            &sessions[1],
+            &sessions[session],
             &curves,
             &g,
             BiasReduction {
                 rotation,
                 speckle_selection,
-                noise: false,
+                noise,
             },
         );
         let p = &e.parts[0];
         (p.length_error_percent, p.tilt_error_deg)
     };
+    let run = |rotation, speckle_selection| run_on(1, rotation, speckle_selection, false);
+    // Speckle scanned 15 dB noisier than the curves were calibrated at (docs/sensorless.md):
+    // the noise tilts the plane (uneven in depth: the deep patches are the noisiest) and the
+    // compensation takes that out; it over-corrects the length (not asserted: not solved).
+    let (noisy_len, noisy_tilt) = run_on(2, false, false, false);
+    let (compensated_len, compensated_tilt) = run_on(2, false, false, true);
+    eprintln!("speckle 15 dB noisier: {noisy_len:+.1}%, {noisy_tilt:+.2}° plain; {compensated_len:+.1}%, {compensated_tilt:+.2}° noise-compensated");
+    assert!(
+        noisy_tilt.abs() > 3.0,
+        "the noise tilts the plane: {noisy_tilt}°"
+    );
+    assert!(
+        compensated_tilt.abs() < 1.0 && compensated_tilt.abs() < noisy_tilt.abs() / 3.0,
+        "compensated {compensated_tilt}° (plain {noisy_tilt}°)"
+    );
     let (plain_len, plain_tilt) = run(false, false);
     let (len, tilt) = run(false, true);
     assert!(
