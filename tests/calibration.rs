@@ -83,17 +83,32 @@ fn spatial_calibration_recovers_r_sb_and_orientation_accuracy_meets_the_goals() 
     let track = session_sensor(&plane).unwrap();
     let c = cal::spatial_calibration(&lines, &track, offset).unwrap();
     let truth = s.sensor.r_sb();
-    // Error about each B-scan axis within three of its own standard deviations.
+    // The error about each B-scan axis, and the precision the fit reports, against the goals
+    // (docs/calibration.md: sd tilt ≤ 0.5°, yaw ≤ 0.5°, roll ≤ 0.08°), not against the fit's
+    // own uncertainty: one calibration errs by at most twice the precision goal.
     let e = (truth.inverse() * c.r_sb).scaled_axis();
+    let goal_sd = [0.5, 0.5, 0.08];
+    eprintln!(
+        "calibration error tilt/yaw/roll {:.3}° {:.3}° {:.3}°, reported sd {:?}",
+        e[0].to_degrees(),
+        e[1].to_degrees(),
+        e[2].to_degrees(),
+        c.sd_tilt_yaw_roll_deg
+    );
     for k in 0..3 {
-        let sd = c.sd_tilt_yaw_roll_deg[k];
         assert!(
-            e[k].to_degrees().abs() < 3.0 * sd + 0.05,
-            "axis {k}: {:.3}° off, sd {sd:.3}: {c:?}",
-            e[k].to_degrees()
+            e[k].to_degrees().abs() <= 2.0 * goal_sd[k],
+            "axis {k}: {:.3}° off (goal sd {}°): {c:?}",
+            e[k].to_degrees(),
+            goal_sd[k]
+        );
+        assert!(
+            c.sd_tilt_yaw_roll_deg[k] <= goal_sd[k],
+            "axis {k}: reported sd {:.3}° above the goal {}°",
+            c.sd_tilt_yaw_roll_deg[k],
+            goal_sd[k]
         );
     }
-    assert!(c.sd_tilt_yaw_roll_deg[2] < 0.08, "roll precision {c:?}");
     assert!(c.warnings.is_empty(), "{:?}", c.warnings);
     assert!(c.images_used > 550, "{c:?}");
 
@@ -102,8 +117,12 @@ fn spatial_calibration_recovers_r_sb_and_orientation_accuracy_meets_the_goals() 
     let track = session_sensor(&mechanism).unwrap();
     let held = held_orientations(&mechanism, &track, offset).unwrap();
     assert_eq!(held.len(), 77);
-    let a = orientation_accuracy(&held, &[c.r_sb, truth]);
-    assert_eq!(a.pairs, 2 * 77 * 76 / 2);
+    // Asserted on the estimated calibration alone; the true one is the control (what the
+    // simulator's noise alone gives).
+    let a = orientation_accuracy(&held, &[c.r_sb]);
+    let control = orientation_accuracy(&held, &[truth]);
+    assert_eq!(a.pairs, 77 * 76 / 2);
+    eprintln!("orientation accuracy {a:?}\ncontrol (true calibration) {control:?}");
     for (axis, spread) in [
         ("tilt", a.tilt_deg),
         ("yaw", a.yaw_deg),
@@ -118,7 +137,7 @@ fn spatial_calibration_recovers_r_sb_and_orientation_accuracy_meets_the_goals() 
     let magnetic = simulated("mechanism-magnetic", |_| {});
     let track = session_sensor(&magnetic).unwrap();
     let held = held_orientations(&magnetic, &track, offset).unwrap();
-    let m = orientation_accuracy(&held, &[c.r_sb, truth]);
+    let m = orientation_accuracy(&held, &[c.r_sb]);
     assert!(m.yaw_deg.sd > 4.0 * a.yaw_deg.sd, "{m:?} vs {a:?}");
     assert!(m.tilt_deg.sd <= 0.3, "{m:?}");
 }
@@ -146,8 +165,11 @@ fn repeated_calibrations_are_precise() {
     }
     let p = calibration_precision(&r_sb, truth).unwrap();
     let [tilt, yaw, roll] = p.sd_tilt_yaw_roll_deg;
-    assert!(roll <= 0.08 && yaw <= 0.5 && tilt <= 0.5 * 1.5, "{p:?}");
-    assert!(p.mean_error_deg.unwrap() < 1.0, "{p:?}");
+    // The precision goals as they are (docs/calibration.md), and the mean calibration within
+    // the tilt goal of the truth.
+    eprintln!("precision over 4 repeats: {p:?}");
+    assert!(roll <= 0.08 && yaw <= 0.5 && tilt <= 0.5, "{p:?}");
+    assert!(p.mean_error_deg.unwrap() <= 0.5, "{p:?}");
 }
 
 #[test]

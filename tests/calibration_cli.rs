@@ -101,7 +101,8 @@ fn session_calibrations_go_into_one_file_the_daemon_can_load() {
     );
     let file = freehand::calibrate::file::CalibrationFile::load(&cal).unwrap();
     let truth = freehand::sim::Scenario::load(&short).unwrap().sensor.r_sb();
-    assert!(file.r_sb().unwrap().angle_to(&truth).to_degrees() < 1.5);
+    // Twice the tilt precision goal (0.5°), as in tests/calibration.rs.
+    assert!(file.r_sb().unwrap().angle_to(&truth).to_degrees() <= 1.0);
     assert!((file.sensor_offset_s().unwrap() + sensor).abs() < 1e-12);
 
     // The same from a B-mode video sequence and the serial capture.
@@ -126,13 +127,14 @@ fn session_calibrations_go_into_one_file_the_daemon_can_load() {
     );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["images_used"].as_u64().unwrap() > 200, "{v}");
-    // Within three of its own standard deviations (8 s of a small geometry: tilt sd ~0.5°).
+    // Against the goals, not the fit's own uncertainty: the same bound as from the captures
+    // (8 s of a small geometry), and the reported tilt sd capped at twice its goal (0.5°).
     let other = freehand::calibrate::file::CalibrationFile::load(&from_video).unwrap();
     let sd = v["sd_tilt_yaw_roll_deg"][0].as_f64().unwrap();
-    assert!(
-        other.r_sb().unwrap().angle_to(&truth).to_degrees() < 3.0 * sd + 0.2,
-        "{v}"
-    );
+    let off = other.r_sb().unwrap().angle_to(&truth).to_degrees();
+    eprintln!("from the video: {off:.3}° from the truth, tilt sd {sd:.3}°");
+    assert!(off <= 1.0, "{off}°: {v}");
+    assert!(sd <= 1.0, "reported tilt sd {sd}°: {v}");
 
     // The daemon's configuration names the file; a damaged one is refused naming it.
     let config = dir.path().join("cart.toml");
