@@ -121,6 +121,45 @@ fn sensor_streams_reproduce_noise_latency_and_calibration() {
     )
     .unwrap();
     assert!(samples.len() > 380, "{}", samples.len());
+    // Stamps: each replayed sample's estimated acquisition time against the time the simulator
+    // took it (truth/sensor.csv, by counter; one connection here), after the clock model's first
+    // second. docs/simulator.md: within 1 ms (measured: mean −0.79 ms, sd 0.28 ms).
+    let truth: std::collections::HashMap<u64, u64> =
+        freehand::session_dir::SessionDir::new(dir.path())
+            .read_truth_sensor()
+            .unwrap()
+            .into_iter()
+            .map(|t| (t.counter, t.acquired_ns))
+            .collect();
+    let mut stamp_errors_ms: Vec<f64> = samples
+        .iter()
+        .filter(|x| x.epoch == 1)
+        .filter_map(|x| {
+            let t = *truth.get(&x.time.counter)?;
+            (t >= SESSION_T0_NS + 1_000_000_000)
+                .then(|| (x.time.acquired.as_nanos() as f64 - t as f64) / 1e6)
+        })
+        .collect();
+    assert!(
+        stamp_errors_ms.len() > 250,
+        "{} samples matched",
+        stamp_errors_ms.len()
+    );
+    stamp_errors_ms.sort_by(|a, b| a.abs().total_cmp(&b.abs()));
+    let median = stamp_errors_ms[stamp_errors_ms.len() / 2].abs();
+    let worst = stamp_errors_ms.last().unwrap().abs();
+    let mean = stamp_errors_ms.iter().sum::<f64>() / stamp_errors_ms.len() as f64;
+    let sd = (stamp_errors_ms
+        .iter()
+        .map(|e| (e - mean).powi(2))
+        .sum::<f64>()
+        / stamp_errors_ms.len() as f64)
+        .sqrt();
+    eprintln!("replayed stamps: median |error| {median:.4} ms, worst {worst:.4} ms, mean {mean:+.4} ms, sd {sd:.4} ms");
+    assert!(
+        worst <= 1.5 && mean.abs() <= 1.0 && sd <= 0.5,
+        "stamp errors: mean {mean} ms, sd {sd} ms, worst {worst} ms"
+    );
     let o = s.sensor.global_from_phantom();
     let r_sb = s.sensor.r_sb();
     let t_of = |ns: u64| (ns as f64 - SESSION_T0_NS as f64) * 1e-9;
