@@ -191,6 +191,49 @@ fn rendered_speckle_decorrelates_as_the_reference_field() {
     // the speckle power the same at every depth): the model's over the band, which the formula
     // test above holds to the reference at the band's centre.
     let beam = p.beam();
+    // The decorrelation distance, measured: where each band's mean correlation falls to 0.5,
+    // against the model's over the band, within 10 % (a correlation check alone passes a 20 %
+    // error in the elevational beam width).
+    let half_at = |curve: &[f64]| -> Option<f64> {
+        curve.windows(2).enumerate().find_map(|(k, w)| {
+            (w[0] >= 0.5 && w[1] < 0.5).then(|| {
+                let (d0, d1) = (
+                    reference.shifts_mm[steps[k]],
+                    reference.shifts_mm[steps[k + 1]],
+                );
+                d0 + (w[0] - 0.5) / (w[0] - w[1]) * (d1 - d0)
+            })
+        })
+    };
+    let mut compared = 0;
+    for (b, (depth, ..)) in reference.depths.iter().enumerate() {
+        let got: Vec<f64> = measured[b]
+            .iter()
+            .map(|v| v.iter().sum::<f64>() / v.len() as f64)
+            .collect();
+        let model: Vec<f64> = steps
+            .iter()
+            .map(|&s| {
+                let d = reference.shifts_mm[s];
+                (0..=20)
+                    .map(|i| beam.intensity_correlation(d, depth - 1.0 + 0.1 * i as f64))
+                    .sum::<f64>()
+                    / 21.0
+            })
+            .collect();
+        if let (Some(g), Some(m)) = (half_at(&got), half_at(&model)) {
+            eprintln!("{depth} mm: decorrelation distance {g:.3} mm measured, {m:.3} mm model");
+            assert!(
+                (g - m).abs() <= 0.1 * m,
+                "{depth} mm: ρ = 0.5 at {g:.3} mm, the model's at {m:.3} mm"
+            );
+            compared += 1;
+        }
+    }
+    assert!(
+        compared >= 2,
+        "{compared} depth bands decorrelate below 0.5 within 1.2 mm"
+    );
     for (b, (depth, _, _, rho)) in reference.depths.iter().enumerate() {
         for (k, &s) in steps.iter().enumerate() {
             let d = reference.shifts_mm[s];
