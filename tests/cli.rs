@@ -335,7 +335,7 @@ fn sim_run_then_both_emulators_play_the_session() {
 }
 
 #[test]
-fn sensorless_calibrate_and_evaluate_a_simulated_sweep() {
+fn smoke_sensorless_calibrate_and_evaluate_a_simulated_sweep() {
     let dir = tempfile::tempdir().unwrap();
     let write = |name: &str, trajectory: &str| {
         let path = dir.path().join(format!("{name}.toml"));
@@ -389,6 +389,8 @@ fn sensorless_calibrate_and_evaluate_a_simulated_sweep() {
     let parts = report["parts"].as_array().unwrap();
     assert_eq!(parts.len(), 2, "forward and reverse parts: {report}");
     assert_eq!(parts[1]["part"], "reverse");
+    // A smoke test of the command (its JSON, its parts, its plot): the ±25 % only says the
+    // tracking ran; the length goals are not asserted on one small session.
     for p in parts {
         let err = p["length_error_percent"].as_f64().unwrap();
         assert!(err.abs() < 25.0, "{p}");

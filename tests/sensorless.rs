@@ -74,8 +74,11 @@ fn tracked_positions(
         .collect()
 }
 
+/// A smoke test, not the goal: the speckle length goal is ≤ 3 % and this synthetic scanner's
+/// monotone sweep comes out at −9.5 % (2026-12-15); the bound (10 %) only says the tracker
+/// works at all. The goals are for the robustness study over unseen seeds (issue 12).
 #[test]
-fn speckle_sweeps_are_reconstructed_from_decorrelation() {
+fn smoke_speckle_sweeps_are_reconstructed_from_decorrelation() {
     let mut scanner = Scanner::new(21);
     let curves = scanner.calibrated_curves();
     assert!(curves.bands.len() >= 5);
