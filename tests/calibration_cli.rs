@@ -263,3 +263,71 @@ fn evaluations_print_the_papers_tables_and_json() {
     );
     assert!(e.contains("--calibration"), "{e}");
 }
+
+#[test]
+fn calibration_precision_then_orientation_accuracy_with_the_estimated_calibrations() {
+    let dir = tempfile::tempdir().unwrap();
+    // Three repeats of a 10 s plane session (the documented figures use 25 of 20 s).
+    let plane = dir.path().join("plane.toml");
+    std::fs::write(
+        &plane,
+        toml_with(
+            &scenario("plane-calibration"),
+            "trajectory.duration_s",
+            10.0,
+        ),
+    )
+    .unwrap();
+    let calibrations = dir.path().join("calibrations");
+    let out = run_ok(
+        freehand()
+            .args([
+                "evaluate",
+                "calibration-precision",
+                "--repeats",
+                "3",
+                "--json",
+            ])
+            .args(["--sensor-offset-ms", "-11"])
+            .arg(&plane)
+            .arg("--work")
+            .arg(dir.path().join("plane-sessions"))
+            .arg("--out-dir")
+            .arg(&calibrations),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("precision: {v}");
+    let p = &v["report"];
+    assert_eq!(p["calibrations"], 3, "{p}");
+    let sd = |k: usize| p["sd_tilt_yaw_roll_deg"][k].as_f64().unwrap();
+    // The precision goals (roll ≤ 0.08°, yaw and tilt ≤ 0.5°), and the mean calibration within
+    // the tilt goal of the truth.
+    assert!(sd(0) <= 0.5 && sd(1) <= 0.5 && sd(2) <= 0.08, "{p}");
+    assert!(p["mean_error_deg"].as_f64().unwrap() <= 0.5, "{p}");
+    assert_eq!(std::fs::read_dir(&calibrations).unwrap().count(), 3);
+
+    // The mechanism experiment with those three estimated calibrations, not the truth.
+    let mechanism = dir.path().join("mechanism.toml");
+    std::fs::write(
+        &mechanism,
+        toml_with(&scenario("mechanism"), "trajectory.hold_s", 0.25),
+    )
+    .unwrap();
+    let out = run_ok(
+        freehand()
+            .args(["evaluate", "orientation-accuracy", "--json"])
+            .args(["--sensor-offset-ms", "-11"])
+            .arg(&mechanism)
+            .arg("--calibration")
+            .arg(&calibrations)
+            .arg("--work")
+            .arg(dir.path()),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    eprintln!("accuracy: {v}");
+    assert_eq!(v["pairs"], 3 * 77 * 76 / 2);
+    for axis in ["tilt_deg", "yaw_deg", "roll_deg"] {
+        assert!(v[axis]["mean"].as_f64().unwrap().abs() <= 0.1, "{v}");
+        assert!(v[axis]["sd"].as_f64().unwrap() <= 0.3, "{v}");
+    }
+}
