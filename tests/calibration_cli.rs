@@ -227,15 +227,21 @@ fn sequence_files_export_and_temporal_calibration() {
     );
 }
 
-#[test]
-fn evaluations_print_the_papers_tables_and_json() {
-    let dir = tempfile::tempdir().unwrap();
-    let short = dir.path().join("mechanism.toml");
+/// The mechanism scenario with its orientations held 0.25 s (0.5 shipped), written into `dir`.
+fn short_mechanism(dir: &Path) -> PathBuf {
+    let path = dir.join("mechanism.toml");
     std::fs::write(
-        &short,
+        &path,
         toml_with(&scenario("mechanism"), "trajectory.hold_s", 0.25),
     )
     .unwrap();
+    path
+}
+
+#[test]
+fn evaluations_print_the_papers_tables_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let short = short_mechanism(dir.path());
     let out = run_ok(
         freehand()
             .args([
@@ -307,12 +313,7 @@ fn calibration_precision_then_orientation_accuracy_with_the_estimated_calibratio
     assert_eq!(std::fs::read_dir(&calibrations).unwrap().count(), 3);
 
     // The mechanism experiment with those three estimated calibrations, not the truth.
-    let mechanism = dir.path().join("mechanism.toml");
-    std::fs::write(
-        &mechanism,
-        toml_with(&scenario("mechanism"), "trajectory.hold_s", 0.25),
-    )
-    .unwrap();
+    let mechanism = short_mechanism(dir.path());
     let out = run_ok(
         freehand()
             .args(["evaluate", "orientation-accuracy", "--json"])
