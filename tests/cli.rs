@@ -395,6 +395,43 @@ fn smoke_sensorless_calibrate_and_evaluate_a_simulated_sweep() {
         let err = p["length_error_percent"].as_f64().unwrap();
         assert!(err.abs() < 25.0, "{p}");
     }
+    // The bias-reduction flags reach the tracker: with them the figures change.
+    let with_flags = run_ok(
+        freehand()
+            .args(["evaluate", "sensorless", "--json"])
+            .args([
+                "--rotation-compensation",
+                "--speckle-selection",
+                "--noise-compensation",
+            ])
+            .arg(&sweep)
+            .arg("--curves")
+            .arg(&curves),
+    );
+    let flagged: serde_json::Value = serde_json::from_slice(&with_flags.stdout).unwrap();
+    let figures = |r: &serde_json::Value| -> Vec<(f64, f64)> {
+        r["parts"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|p| {
+                (
+                    p["length_error_percent"].as_f64().unwrap(),
+                    p["tilt_error_deg"].as_f64().unwrap(),
+                )
+            })
+            .collect()
+    };
+    eprintln!(
+        "plain {:?}, with the flags {:?}",
+        figures(&report),
+        figures(&flagged)
+    );
+    assert_ne!(
+        figures(&report),
+        figures(&flagged),
+        "the flags changed nothing"
+    );
     assert!(std::fs::read_to_string(&plot).unwrap().starts_with("<svg"));
 }
 
