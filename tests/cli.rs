@@ -331,7 +331,33 @@ fn sim_run_then_both_emulators_play_the_session() {
         .arg(&link)
         .output()
         .unwrap();
-    assert!(String::from_utf8_lossy(&stream.stdout).lines().count() > 40);
+    // Samples of one connection, counter after counter, unit quaternions that move as the
+    // session's probe does (5° of tilt at 1 Hz), not just lines.
+    let samples = json_lines(&stream.stdout);
+    assert!(samples.len() > 40, "{} samples", samples.len());
+    let q = |v: &serde_json::Value| -> nalgebra::UnitQuaternion<f64> {
+        let c: Vec<f64> = v["q_gs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let raw = nalgebra::Quaternion::new(c[0], c[1], c[2], c[3]);
+        assert!((raw.norm() - 1.0).abs() < 1e-6, "{v}");
+        nalgebra::UnitQuaternion::from_quaternion(raw)
+    };
+    assert!(samples
+        .windows(2)
+        .all(|w| w[1]["counter"].as_u64().unwrap() == w[0]["counter"].as_u64().unwrap() + 1));
+    let first = q(&samples[0]);
+    let turned = samples
+        .iter()
+        .map(|s| q(s).angle_to(&first).to_degrees())
+        .fold(0.0, f64::max);
+    assert!(
+        turned > 1.0,
+        "the emulated sensor did not follow the trajectory: {turned:.2}°"
+    );
 }
 
 #[test]
