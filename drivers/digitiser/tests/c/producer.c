@@ -1,6 +1,7 @@
 /* A digitiser producer in C, as the vendor-SDK process would be: `producer --layout` prints the
  * struct offsets; `producer RING FRAMES` creates the ring and commits FRAMES frames of a pattern
- * (sample i of frame k = k * 7 + i, wrapping), one per millisecond, then prints the number of
+ * (sample i of frame k = k * 7 + i, wrapping), one per millisecond into 256 slots (a reader
+ * keeping up has 256 ms of slack), then prints the number of
  * futex wakes it made (`wakes N`). */
 #include "freehand_ring.h"
 #include <stdlib.h>
@@ -28,7 +29,7 @@ int main(int argc, char **argv) {
         return 2;
     }
     fh_ring ring;
-    if (fh_ring_create(&ring, argv[1], VECTORS, SAMPLES, 14, 66.67e6, 0.3, 16) != 0) {
+    if (fh_ring_create(&ring, argv[1], VECTORS, SAMPLES, 14, 66.67e6, 0.3, 256) != 0) {
         perror(argv[1]);
         return 1;
     }
