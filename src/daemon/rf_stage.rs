@@ -164,7 +164,7 @@ pub fn run_rf_stage(
                         tracing::warn!(ring = %ring.display(), producer = ?p, idle_s = reader.idle().as_secs_f64(), "digitiser stalled: its producer runs but commits no frame")
                     }
                     (_, Producer::Closed) => {
-                        tracing::warn!(ring = %ring.display(), "digitiser stopped: its producer closed the ring")
+                        tracing::info!(ring = %ring.display(), "digitiser stopped: its producer closed the ring")
                     }
                     (_, p) => {
                         tracing::warn!(ring = %ring.display(), producer = ?p, "digitiser gone: its producer's process ended without closing the ring")
