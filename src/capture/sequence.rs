@@ -150,6 +150,36 @@ impl SequenceFrame {
     }
 }
 
+/// What `freehand seq info` says of a sequence file (docs/sequence-files.md).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct SequenceInfo {
+    pub file: PathBuf,
+    pub frames: usize,
+    /// Columns, rows, frames (0 0 N: tracker only).
+    pub dim_size: [usize; 3],
+    /// MetaIO's name: `MET_UCHAR` or `MET_USHORT`; `None` without pixels.
+    pub element_type: Option<&'static str>,
+    pub channels: usize,
+    /// `UltrasoundImageOrientation` (e.g. `MF`).
+    pub orientation: Option<String>,
+    pub spacing: Option<[f64; 3]>,
+    /// Newest minus oldest filtered timestamp, and the frames per second over it.
+    pub time_span_s: Option<f64>,
+    pub mean_rate_hz: Option<f64>,
+    /// Each transform the file holds, with the frames whose status is OK and those where it is
+    /// not (a matrix with no status counts as OK).
+    pub transforms: BTreeMap<String, TransformStatusCount>,
+    /// The per-frame fields other than transforms and their statuses.
+    pub fields: Vec<String>,
+}
+
+/// Frames of a transform by status.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct TransformStatusCount {
+    pub ok: usize,
+    pub invalid: usize,
+}
+
 /// A whole sequence file in memory.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sequence {
@@ -179,6 +209,23 @@ const OWN_FIELDS: &[&str] = &[
     "UltrasoundImageOrientation",
     "ultrasound image orientation",
 ];
+
+/// Bytes of `sizes` pixels of `element`, or an error naming `field` when the sizes overflow.
+fn pixel_bytes(
+    file: &Path,
+    field: &str,
+    sizes: [usize; 3],
+    element: Element,
+) -> Result<usize, SequenceError> {
+    sizes
+        .iter()
+        .try_fold(element.bytes(), |acc, &d| acc.checked_mul(d))
+        .ok_or_else(|| SequenceError::Field {
+            file: file.into(),
+            field: field.into(),
+            reason: format!("sizes {sizes:?} are more pixels than any file holds"),
+        })
+}
 
 fn io(file: &Path) -> impl Fn(std::io::Error) -> SequenceError + '_ {
     move |source| SequenceError::Io {
@@ -267,6 +314,65 @@ impl Sequence {
             && self.frames[k]
                 .get("ImageStatus")
                 .is_none_or(|s| s.trim().eq_ignore_ascii_case("OK"))
+    }
+
+    /// A summary: sizes, pixel type, orientation, spacing, time span, transforms by status and
+    /// the per-frame fields.
+    pub fn info(&self) -> SequenceInfo {
+        let mut transforms = BTreeMap::new();
+        for name in self.transform_names() {
+            let (matrix, status) = (format!("{name}Transform"), format!("{name}TransformStatus"));
+            let mut count = TransformStatusCount::default();
+            for f in &self.frames {
+                match (f.get(&matrix), f.get(&status)) {
+                    (_, Some(st)) if st.trim().eq_ignore_ascii_case("OK") => count.ok += 1,
+                    (_, Some(_)) => count.invalid += 1,
+                    (Some(_), None) => count.ok += 1,
+                    (None, None) => {}
+                }
+            }
+            transforms.insert(name, count);
+        }
+        let mut fields: Vec<String> = self
+            .frames
+            .iter()
+            .flat_map(|f| f.fields.keys())
+            .filter(|k| !k.ends_with("Transform") && !k.ends_with("TransformStatus"))
+            .cloned()
+            .collect();
+        fields.sort();
+        fields.dedup();
+        let times: Vec<f64> = (0..self.frames.len())
+            .filter_map(|k| self.timestamp(k).ok())
+            .filter(|t| t.is_finite())
+            .collect();
+        let span = (times.len() >= 2).then(|| {
+            let (lo, hi) = times
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &t| {
+                    (lo.min(t), hi.max(t))
+                });
+            hi - lo
+        });
+        let g = self.image.as_ref();
+        SequenceInfo {
+            file: self.file.clone(),
+            frames: self.frames.len(),
+            dim_size: sizes_of(self),
+            element_type: g.map(|g| match g.element {
+                Element::U8 => "MET_UCHAR",
+                Element::U16 => "MET_USHORT",
+            }),
+            channels: 1,
+            orientation: g.map(|g| g.orientation.code.clone()),
+            spacing: g.map(|g| g.spacing),
+            time_span_s: span,
+            mean_rate_hz: span
+                .filter(|&s| s > 0.0)
+                .map(|s| (times.len() - 1) as f64 / s),
+            transforms,
+            fields,
+        }
     }
 
     /// The transform names (without `Transform`) the file holds, e.g. `ProbeToTracker`.
@@ -525,7 +631,8 @@ impl Header {
         pixels: Vec<u8>,
     ) -> Result<Sequence, SequenceError> {
         let [w, h, n] = sizes;
-        let image = if w * h > 0 {
+        let expected = pixel_bytes(&self.file, "DimSize", sizes, element)?;
+        let image = if w > 0 && h > 0 {
             Some(ImageGeometry {
                 width: w,
                 height: h,
@@ -536,7 +643,6 @@ impl Header {
         } else {
             None
         };
-        let expected = w * h * n * element.bytes();
         if pixels.len() < expected {
             return Err(SequenceError::Truncated {
                 file: self.file.clone(),
@@ -544,7 +650,16 @@ impl Header {
                 found: pixels.len(),
             });
         }
-        let count = n.max(self.frames.keys().next_back().map_or(0, |k| k + 1));
+        let listed = self.frames.keys().next_back().map_or(0, |k| k + 1);
+        if image.is_none() && n > listed {
+            // Without pixels a frame is its fields: a size beyond them is no frame at all (and
+            // would only allocate).
+            return Err(self.error(
+                "DimSize",
+                format!("{n} frames without pixels, fields for {listed}"),
+            ));
+        }
+        let count = n.max(listed);
         if let Some(&k) = self.frames.keys().find(|&&k| k >= n) {
             return Err(self.error(
                 &format!("Seq_Frame{k:04}"),
@@ -583,7 +698,9 @@ fn inflate(
     gzip: bool,
     expected: usize,
 ) -> Result<Vec<u8>, SequenceError> {
-    let mut out = Vec::with_capacity(expected);
+    // The header's size is only a claim: reserve at most what a stream of this length could
+    // plausibly hold (deflate rarely exceeds 1:1000), the rest grows as it comes.
+    let mut out = Vec::with_capacity(expected.min(data.len().saturating_mul(1024)));
     let r = if gzip {
         GzDecoder::new(data).read_to_end(&mut out)
     } else {
@@ -683,7 +800,7 @@ fn read_metaio(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
         raw_owned = std::fs::read(&path).map_err(io(&path))?;
         &raw_owned
     };
-    let expected = sizes.iter().product::<usize>() * element.bytes();
+    let expected = pixel_bytes(file, "DimSize", [sizes[0], sizes[1], sizes[2]], element)?;
     let pixels = if compressed {
         let size = header
             .get("CompressedDataSize")
@@ -943,7 +1060,7 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
         None if ended => &bytes[pos..],
         None => return Err(header.error("header", "no blank line before the data")),
     };
-    let expected = w * h * n * element.bytes();
+    let expected = pixel_bytes(file, "sizes", sizes, element)?;
     let pixels = match field("encoding")? {
         "raw" => raw.to_vec(),
         "gzip" | "gz" => inflate(file, raw, true, expected)?,
@@ -1183,5 +1300,84 @@ mod tests {
         let e = s.transform(1, "ProbeToReference").unwrap_err().to_string();
         assert!(e.contains("Seq_Frame0001_ProbeToTrackerTransform"), "{e}");
         assert!(Sequence::read(&dir.path().join("x.png")).is_err());
+    }
+}
+
+#[cfg(test)]
+mod header_mutations {
+    //! The reader never panics, whatever a header says (sizes that overflow, counts of frames
+    //! no file holds, broken numbers): it reads the file or names the field.
+    use super::*;
+    use proptest::prelude::*;
+
+    /// A small valid sequence written as `name`, its bytes.
+    fn valid(dir: &Path, name: &str, compress: bool) -> Vec<u8> {
+        let g = ImageGeometry {
+            width: 3,
+            height: 2,
+            element: Element::U8,
+            spacing: [0.3, 0.1, 1.0],
+            orientation: ImageOrientation::parse("MF").unwrap(),
+        };
+        let file = dir.join(name);
+        let mut s = Sequence::new(&file, Some(g));
+        for k in 0..4 {
+            let mut f = SequenceFrame::default();
+            f.set("Timestamp", format!("{}", k as f64 * 0.1));
+            f.set(
+                "ProbeToReferenceTransform",
+                "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1",
+            );
+            f.set("ProbeToReferenceTransformStatus", "OK");
+            s.push_frame(f, Some(&[0.5; 6]));
+        }
+        s.write(&file, compress).unwrap();
+        std::fs::read(&file).unwrap()
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(300))]
+
+        #[test]
+        fn mutated_headers_never_panic_the_reader(
+            kind in 0usize..4,
+            edits in proptest::collection::vec((any::<usize>(), prop_oneof![
+                Just("99999999999999999999".to_string()),
+                Just("4294967296 4294967296 4294967296".to_string()),
+                Just("0 0 1000000000000".to_string()),
+                Just("-1".to_string()),
+                Just("nan".to_string()),
+                Just("".to_string()),
+                Just("Seq_Frame99999999_Timestamp = 1".to_string()),
+                "[ -~]{0,12}".prop_map(|s| s),
+            ]), 1..4),
+        ) {
+            let dir = tempfile::tempdir().unwrap();
+            let (name, compress) = [("a.mha", false), ("b.mha", true), ("c.nrrd", false), ("d.nrrd", true)][kind];
+            let bytes = valid(dir.path(), name, compress);
+            // The header is the text before the pixels: replace what follows a separator on
+            // some of its lines.
+            let header_end = bytes.windows(2).position(|w| w == b"\n\n").unwrap_or(bytes.len()).min(
+                bytes.windows(15).position(|w| w == b"ElementDataFile").unwrap_or(bytes.len()));
+            let text = String::from_utf8_lossy(&bytes[..header_end]).into_owned();
+            let mut lines: Vec<String> = text.lines().map(String::from).collect();
+            for (at, value) in &edits {
+                let i = at % lines.len();
+                let line = &lines[i];
+                let cut = line.find(['=', ':']).map_or(0, |c| c + 1);
+                lines[i] = format!("{} {value}", &line[..cut]);
+            }
+            let mut mutated = lines.join("\n").into_bytes();
+            mutated.extend_from_slice(&bytes[header_end..]);
+            let file = dir.path().join(name);
+            std::fs::write(&file, &mutated).unwrap();
+            if let Ok(s) = Sequence::read(&file) {
+                let _ = s.info();
+                for k in 0..s.frames.len() {
+                    let _ = s.timestamp(k);
+                    let _ = s.bscan(k);
+                }
+            }
+        }
     }
 }

@@ -10,6 +10,7 @@ pub mod evaluate;
 pub mod export;
 pub mod sensor;
 pub mod sensorless;
+pub mod seq;
 pub mod sim;
 pub mod subscribe;
 pub mod xbus;
@@ -59,6 +60,9 @@ pub enum Command {
     Calibrate(calibrate::CalibrateCommand),
     /// Export a session (images and poses) as sequence files for 3D Slicer / PLUS.
     Export(export::ExportArgs),
+    /// Sequence files (PLUS / 3D Slicer).
+    #[command(subcommand)]
+    Seq(seq::SeqCommand),
     /// Print what the daemon publishes (iceoryx2) as NDJSON.
     Subscribe(subscribe::SubscribeArgs),
     /// Send the daemon a request: start or end a sweep, or reset.
@@ -96,6 +100,7 @@ impl Command {
             Command::Sensorless(c) => sensorless::run(c),
             Command::Calibrate(c) => calibrate::run(c),
             Command::Export(args) => export::run(args),
+            Command::Seq(c) => seq::run(c),
             Command::Evaluate(c) => evaluate::run(c),
             Command::Subscribe(args) => subscribe::run(config, args),
             Command::Bench(c) => bench::run(c),

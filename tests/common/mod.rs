@@ -45,7 +45,7 @@ pub fn python() -> std::path::PathBuf {
     let _one_at_a_time = MADE.lock().unwrap();
     let ready = |p: &std::path::Path| {
         Command::new(p)
-            .args(["-c", "import iceoryx2"])
+            .args(["-c", "import iceoryx2, SimpleITK, nrrd"])
             .output()
             .is_ok_and(|o| o.status.success())
     };

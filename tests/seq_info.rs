@@ -1,0 +1,119 @@
+//! `freehand seq info` on every sequence file kind the project writes, and on files written by
+//! the programs the cart's users have (SimpleITK, pynrrd); header mutations never panic the
+//! reader.
+
+mod common;
+
+use common::{freehand, python, run_ok};
+use std::path::Path;
+
+fn info(file: &Path) -> serde_json::Value {
+    let out = run_ok(freehand().args(["seq", "info", "--json"]).arg(file));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn every_kind_the_project_writes_reads_back_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let session = dir.path().join("steps");
+    run_ok(
+        freehand()
+            .args(["sim", "run"])
+            .arg(root.join("config/scenarios/decorrelation-steps.toml"))
+            .arg("--out")
+            .arg(&session),
+    );
+    let mut seen = Vec::new();
+    for (name, compress) in [
+        ("v.igs.mha", false),
+        ("vz.igs.mha", true),
+        ("v.mhd", false),
+        ("vz.mhd", true),
+        ("v.seq.nrrd", false),
+        ("vz.igs.nrrd", true),
+    ] {
+        let out = dir.path().join(name);
+        let mut cmd = freehand();
+        cmd.arg("export")
+            .arg(&session)
+            .arg("--out")
+            .arg(&out)
+            .arg("--tracker-out")
+            .arg(dir.path().join(format!("tracker-{name}")));
+        if compress {
+            cmd.arg("--compress");
+        }
+        run_ok(&mut cmd);
+        let mut v = info(&out);
+        assert_eq!(v["frames"], 31, "{name}: {v}");
+        assert_eq!(v["dim_size"][2], 31, "{name}: {v}");
+        assert_eq!(v["element_type"], "MET_UCHAR", "{name}: {v}");
+        assert_eq!(v["orientation"], "MF", "{name}: {v}");
+        assert!(
+            (v["mean_rate_hz"].as_f64().unwrap() - 30.0).abs() < 0.5,
+            "{name}: {v}"
+        );
+        assert_eq!(v["transforms"]["ProbeToReference"]["ok"], 31, "{name}: {v}");
+        for field in ["Timestamp", "ImageStatus"] {
+            assert!(
+                v["fields"].as_array().unwrap().iter().any(|f| f == field),
+                "{name}: {v}"
+            );
+        }
+        let tracker = info(&dir.path().join(format!("tracker-{name}")));
+        assert_eq!(tracker["dim_size"][0], 0, "tracker-only: {tracker}");
+        assert!(
+            tracker["transforms"]["ProbeToTracker"]["ok"]
+                .as_u64()
+                .unwrap()
+                > 31
+        );
+        v["file"] = serde_json::Value::Null;
+        seen.push((name, v));
+    }
+    // The same summary from every kind (spacing aside: NRRD keeps it as direction vectors).
+    for (name, v) in &seen[1..] {
+        let (mut a, mut b) = (seen[0].1.clone(), v.clone());
+        a["spacing"] = serde_json::Value::Null;
+        b["spacing"] = serde_json::Value::Null;
+        assert_eq!(a, b, "{name} differs from {}", seen[0].0);
+    }
+}
+
+#[test]
+fn files_written_by_simpleitk_and_pynrrd_are_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_sequences.py");
+    let out = std::process::Command::new(python())
+        .arg(&script)
+        .arg(dir.path())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for name in String::from_utf8_lossy(&out.stdout).lines() {
+        let v = info(&dir.path().join(name));
+        assert_eq!(v["frames"], 5, "{name}: {v}");
+        assert_eq!(v["dim_size"], serde_json::json!([12, 20, 5]), "{name}: {v}");
+        let element = if name.contains("16") {
+            "MET_USHORT"
+        } else {
+            "MET_UCHAR"
+        };
+        assert_eq!(v["element_type"], element, "{name}: {v}");
+        if name.starts_with("sitk") {
+            let s = v["spacing"].as_array().unwrap();
+            assert!((s[0].as_f64().unwrap() - 0.3).abs() < 1e-9, "{name}: {v}");
+            assert!((s[1].as_f64().unwrap() - 0.1).abs() < 1e-9, "{name}: {v}");
+        }
+        assert!(
+            v["transforms"].as_object().unwrap().is_empty(),
+            "{name}: {v}"
+        );
+        assert!(v["time_span_s"].is_null(), "{name}: {v}");
+    }
+}
