@@ -191,6 +191,9 @@ pub struct Sequence {
     pub frames: Vec<SequenceFrame>,
     /// Other header fields, in file order (kept when writing back).
     pub extra: Vec<(String, String)>,
+    /// Channels per pixel in the file read (3 or 4: RGB(A) video, held here as its luma, one
+    /// channel, and written back so); 1 otherwise.
+    pub channels: usize,
 }
 
 /// The header fields this module writes itself (others are carried in `extra`).
@@ -260,6 +263,7 @@ impl Sequence {
             pixels: Vec::new(),
             frames: Vec::new(),
             extra: Vec::new(),
+            channels: 1,
         }
     }
 
@@ -363,7 +367,7 @@ impl Sequence {
                 Element::U8 => "MET_UCHAR",
                 Element::U16 => "MET_USHORT",
             }),
-            channels: 1,
+            channels: self.channels,
             orientation: g.map(|g| g.orientation.code.clone()),
             spacing: g.map(|g| g.spacing),
             time_span_s: span,
@@ -688,6 +692,7 @@ impl Header {
             pixels,
             frames,
             extra,
+            channels: 1,
         })
     }
 }
@@ -776,10 +781,10 @@ fn read_metaio(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
             .numbers::<usize>("ElementNumberOfChannels", 1)
             .map(|v| v[0])
     })?;
-    if channels != 1 {
+    if !(channels == 1 || (element == Element::U8 && matches!(channels, 3 | 4))) {
         return Err(header.error(
             "ElementNumberOfChannels",
-            format!("expected 1, found {channels}"),
+            format!("expected 1, or 3 or 4 (RGB, RGBA) for 8-bit pixels, found {channels}"),
         ));
     }
     let spacing = match header.get("ElementSpacing") {
@@ -800,7 +805,9 @@ fn read_metaio(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
         raw_owned = std::fs::read(&path).map_err(io(&path))?;
         &raw_owned
     };
-    let expected = pixel_bytes(file, "DimSize", [sizes[0], sizes[1], sizes[2]], element)?;
+    let expected = pixel_bytes(file, "DimSize", [sizes[0], sizes[1], sizes[2]], element)?
+        .checked_mul(channels)
+        .ok_or_else(|| header.error("DimSize", "more pixels than any file holds"))?;
     let pixels = if compressed {
         let size = header
             .get("CompressedDataSize")
@@ -825,7 +832,23 @@ fn read_metaio(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
     } else {
         raw.to_vec()
     };
-    header.into_sequence([sizes[0], sizes[1], sizes[2]], element, spacing, pixels)
+    let pixels = if channels > 1 {
+        luma(&pixels, channels)
+    } else {
+        pixels
+    };
+    let mut seq = header.into_sequence([sizes[0], sizes[1], sizes[2]], element, spacing, pixels)?;
+    seq.channels = channels;
+    Ok(seq)
+}
+
+/// Colour pixels (`channels` bytes each, RGB first) as their luma (ITU-R BT.601), one byte each:
+/// B-mode video recorded in colour is grey in its scan area, and overlays are not the image.
+fn luma(pixels: &[u8], channels: usize) -> Vec<u8> {
+    pixels
+        .chunks_exact(channels)
+        .map(|p| (0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64).round() as u8)
+        .collect()
 }
 
 /// The key/value lines: extra header fields, the image orientation (under `orientation_key`)
