@@ -32,10 +32,11 @@ impl Signal {
         Some(self.values[i - 1] * (1.0 - w) + self.values[i] * w)
     }
 
-    /// The standard deviation of the values about their linear trend.
+    /// The standard deviation of the values about their linear trend (0 for no values; never
+    /// −0: an empty f64 sum is −0.0, which would print as "-0.0000").
     pub fn detrended_sd(&self) -> f64 {
         let d = detrend(&self.times_s, &self.values);
-        (d.iter().map(|x| x * x).sum::<f64>() / d.len().max(1) as f64).sqrt()
+        (d.iter().map(|x| x * x).fold(0.0, |a, b| a + b) / d.len().max(1) as f64).sqrt()
     }
 
     /// Positions projected on their principal axis of motion.
@@ -151,6 +152,12 @@ pub struct TemporalCalibration {
 
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum TemporalError {
+    #[error("the {stream} signal has {samples} samples; at least {needed} are needed (for images: frames where a line was found)")]
+    TooFewSamples {
+        stream: &'static str,
+        samples: usize,
+        needed: usize,
+    },
     #[error("too little motion in the {stream} signal: {sd:.4} (detrended sd), {needed} needed")]
     TooLittleMotion {
         stream: &'static str,
@@ -235,12 +242,24 @@ fn period(s: &Signal) -> Option<f64> {
     (crossings >= 3).then(|| 2.0 * (last - first) / (crossings - 1) as f64)
 }
 
+/// Samples each signal needs before its motion is even looked at (as many as the overlap needs).
+const MIN_SAMPLES: usize = 20;
+
 /// Measures the lag of `moving` behind `fixed`.
 pub fn measure_lag(
     fixed: &Signal,
     moving: &Signal,
     config: &TemporalConfig,
 ) -> Result<TemporalCalibration, TemporalError> {
+    for (stream, signal) in [("fixed", fixed), ("moving", moving)] {
+        if signal.values.len() < MIN_SAMPLES {
+            return Err(TemporalError::TooFewSamples {
+                stream,
+                samples: signal.values.len(),
+                needed: MIN_SAMPLES,
+            });
+        }
+    }
     let (fixed_sd, moving_sd) = (fixed.detrended_sd(), moving.detrended_sd());
     if fixed_sd.is_nan() || fixed_sd < config.min_fixed_sd {
         return Err(TemporalError::TooLittleMotion {
@@ -396,6 +415,19 @@ mod tests {
                 ..
             })
         ));
+        // Images in which no line was found: said as such, not as "-0.0000" of motion.
+        let empty = Signal {
+            times_s: Vec::new(),
+            values: Vec::new(),
+        };
+        assert_eq!(empty.detrended_sd().to_string(), "0");
+        let e = measure_lag(&empty, &moving, &TemporalConfig::height_against_rotation())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("the fixed signal has 0 samples; at least 20 are needed"),
+            "{e}"
+        );
         // A different motion (a third of the frequency, noise): no match.
         let other = sampled(100.0, 4.0, |t| 0.05 * (2.1 * t).sin().powi(3), 0.02, 7);
         let e =
