@@ -394,13 +394,7 @@ fn smoke_sensorless_calibrate_and_evaluate_a_simulated_sweep() {
         "kind = \"sweep\"\nlegs_mm = [3.0, -1.5]\nspeed_mm_s = 4.5\n",
     );
     let curves = dir.path().join("curves.json");
-    run_ok(
-        freehand()
-            .args(["sensorless", "calibrate"])
-            .arg(&steps)
-            .arg("--out")
-            .arg(&curves),
-    );
+    common::calibrate_curves(&steps, &curves);
     let plot = dir.path().join("plot.svg");
     let eval = run_ok(
         freehand()

@@ -162,13 +162,7 @@ fn tracking_with_curves(work: &Path) -> String {
             .arg("--out")
             .arg(&steps),
     );
-    common::run_ok(
-        freehand()
-            .args(["sensorless", "calibrate"])
-            .arg(&steps)
-            .arg("--out")
-            .arg(&curves),
-    );
+    common::calibrate_curves(&steps, &curves);
     format!("[tracking]\ncurves = {curves:?}\n")
 }
 

@@ -126,3 +126,79 @@ fn files_written_by_simpleitk_and_pynrrd_are_read() {
         assert!(v["time_span_s"].is_null(), "{name}: {v}");
     }
 }
+
+#[test]
+fn a_corrected_sweep_exported_opens_in_simpleitk_and_pynrrd() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let (steps, sweep) = (dir.path().join("steps"), dir.path().join("sweep"));
+    for (scenario, out) in [
+        ("decorrelation-steps", &steps),
+        ("speckle-rotation", &sweep),
+    ] {
+        run_ok(
+            freehand()
+                .args(["sim", "run"])
+                .arg(root.join(format!("config/scenarios/{scenario}.toml")))
+                .arg("--out")
+                .arg(out),
+        );
+    }
+    let curves = dir.path().join("curves.json");
+    common::calibrate_curves(&steps, &curves);
+    let (mha, nrrd) = (dir.path().join("c.igs.mha"), dir.path().join("c.seq.nrrd"));
+    for out in [&mha, &nrrd] {
+        run_ok(
+            freehand()
+                .arg("export")
+                .arg(&sweep)
+                .arg("--out")
+                .arg(out)
+                .args(["--poses", "orientation", "--true-calibration", "--curves"])
+                .arg(&curves),
+        );
+    }
+    // What freehand says it wrote: each frame's ImageToReference, a rigid pose times the
+    // pixel scaling (its columns as long as the spacing).
+    let seq = freehand::capture::sequence::Sequence::read(&mha).unwrap();
+    let g = seq.image.clone().unwrap();
+    let mut matrices = Vec::new();
+    for k in 0..seq.frames.len() {
+        let m = seq.transform(k, "ImageToReference").unwrap().unwrap();
+        let r = m.fixed_view::<3, 3>(0, 0);
+        assert!(
+            (r.column(0).norm() - g.spacing[0]).abs() < 1e-9,
+            "frame {k}: {m}"
+        );
+        assert!(
+            (r.column(1).norm() - g.spacing[1]).abs() < 1e-9,
+            "frame {k}: {m}"
+        );
+        assert!(r.column(0).dot(&r.column(1)).abs() < 1e-9, "frame {k}: {m}");
+        matrices.push(m.transpose().iter().copied().collect::<Vec<f64>>());
+    }
+    let expected = dir.path().join("expected.json");
+    std::fs::write(
+        &expected,
+        serde_json::json!({
+            "dim_size": [g.width, g.height, seq.frames.len()],
+            "spacing": g.spacing,
+            "method": "orientation",
+            "image_to_reference": matrices,
+        })
+        .to_string(),
+    )
+    .unwrap();
+    let out = std::process::Command::new(python())
+        .arg(root.join("tests/python/read_corrected.py"))
+        .args([&mha, &nrrd, &expected])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    eprintln!("{}", String::from_utf8_lossy(&out.stdout).trim());
+}

@@ -65,6 +65,20 @@ pub struct DriftOptions {
     noise_compensation: bool,
 }
 
+impl DriftOptions {
+    /// The options another command needs to compute the drift methods (no bias reductions).
+    pub fn new(curves: PathBuf, calibration: Option<PathBuf>, true_calibration: bool) -> Self {
+        DriftOptions {
+            curves,
+            calibration,
+            true_calibration,
+            json: false,
+            speckle_selection: false,
+            noise_compensation: false,
+        }
+    }
+}
+
 #[derive(Args)]
 pub struct DriftArgs {
     /// A simulator session directory with an MT9-B (sensor.cap).
@@ -96,6 +110,23 @@ fn drift_of(
     dir: &SessionDir,
     o: &DriftOptions,
 ) -> anyhow::Result<freehand::evaluate::drift::DriftEvaluation> {
+    let (frames, methods) = drift_methods_of(dir, o)?;
+    Ok(freehand::evaluate::drift::compare(
+        &frames.scenario.name,
+        &frames.truth,
+        frames.scenario.centre(),
+        &methods,
+    ))
+}
+
+/// The session's frames and every drift-correction method's poses of them.
+pub fn drift_methods_of(
+    dir: &SessionDir,
+    o: &DriftOptions,
+) -> anyhow::Result<(
+    sensorless::SessionFrames,
+    Vec<freehand::evaluate::drift::MethodPoses>,
+)> {
     let curves = DecorrelationCurves::load(&o.curves)?;
     let frames = sensorless::load_session(dir)?;
     let track = inputs::session_sensor(dir)?;
@@ -150,14 +181,15 @@ fn drift_of(
         sensor_offset_s: offset_s,
         tracker: samples.as_deref().zip(tracker_offset_s),
     };
-    freehand::evaluate::drift::evaluate_drift(
+    let methods = freehand::evaluate::drift::drift_methods(
         &frames,
         &inputs,
         &curves,
         &PatchGrid::default(),
         reduction,
     )
-    .with_context(|| dir.root().display().to_string())
+    .with_context(|| dir.root().display().to_string())?;
+    Ok((frames, methods))
 }
 
 fn drift(a: DriftArgs) -> anyhow::Result<()> {

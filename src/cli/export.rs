@@ -1,5 +1,6 @@
 //! `freehand export`: a session directory as sequence files for 3D Slicer / PLUS.
 
+use anyhow::anyhow;
 use clap::Args;
 use freehand::session_dir::{export::export_session, SessionDir};
 use std::path::PathBuf;
@@ -17,11 +18,61 @@ pub struct ExportArgs {
     /// Compress the pixel data (zlib; gzip in NRRD).
     #[arg(long)]
     pub compress: bool,
+    /// Also write each frame's ImageToReferenceTransform from this drift-correction method's
+    /// poses (sensorless, orientation, orientation_filtered, orientation_incremental, six_dof),
+    /// computed as `freehand evaluate drift` computes them: needs --curves and --calibration (or
+    /// --true-calibration).
+    #[arg(long, requires = "curves")]
+    pub poses: Option<String>,
+    /// Decorrelation curves, for --poses.
+    #[arg(long, requires = "poses")]
+    pub curves: Option<PathBuf>,
+    /// The calibration file (R_SB, the sensor offset), for --poses.
+    #[arg(long, requires = "poses", conflicts_with = "true_calibration")]
+    pub calibration: Option<PathBuf>,
+    /// The simulator's true calibration instead (ablations only), for --poses.
+    #[arg(long, requires = "poses")]
+    pub true_calibration: bool,
 }
 
 pub fn run(a: ExportArgs) -> anyhow::Result<()> {
     let dir = SessionDir::new(&a.session);
-    let s = export_session(&dir, &a.out, a.tracker_out.as_deref(), a.compress)?;
+    let methods = match (&a.poses, &a.curves) {
+        (Some(m), Some(curves)) => {
+            if a.calibration.is_none() && !a.true_calibration {
+                return Err(anyhow!(
+                    "--poses {m}: needs --calibration (or --true-calibration)"
+                ));
+            }
+            let o = super::evaluate::DriftOptions::new(
+                curves.clone(),
+                a.calibration.clone(),
+                a.true_calibration,
+            );
+            Some(super::evaluate::drift_methods_of(&dir, &o)?.1)
+        }
+        _ => None,
+    };
+    let corrected = match (&a.poses, &methods) {
+        (Some(m), Some(methods)) => {
+            let (name, poses) = methods.iter().find(|(n, _)| n == m).ok_or_else(|| {
+                let known: Vec<&str> = methods.iter().map(|(n, _)| *n).collect();
+                anyhow!(
+                    "--poses {m}: not a method of this session (it has {})",
+                    known.join(", ")
+                )
+            })?;
+            Some((*name, poses.as_slice()))
+        }
+        _ => None,
+    };
+    let s = export_session(
+        &dir,
+        &a.out,
+        a.tracker_out.as_deref(),
+        a.compress,
+        corrected,
+    )?;
     println!(
         "{} frames to {}{}",
         s.frames,

@@ -172,6 +172,18 @@ pub struct DriftInputs<'a> {
     pub tracker: Option<(&'a [TrackerSample], f64)>,
 }
 
+/// A method's name and its pose of every frame.
+pub type MethodPoses = (&'static str, Vec<Isometry3<f64>>);
+
+/// The methods of [`drift_methods`], by name.
+pub const METHODS: [&str; 5] = [
+    "sensorless",
+    "orientation",
+    "orientation_filtered",
+    "orientation_incremental",
+    "six_dof",
+];
+
 /// Tracks the session, corrects it with the MT9-B (and the tracker, when given) and compares
 /// every method with the truth.
 pub fn evaluate_drift(
@@ -181,6 +193,26 @@ pub fn evaluate_drift(
     grid: &PatchGrid,
     reduction: BiasReduction,
 ) -> Result<DriftEvaluation, DriftEvaluationError> {
+    let methods = drift_methods(session, inputs, curves, grid, reduction)?;
+    Ok(compare(
+        &session.scenario.name,
+        &session.truth,
+        session.scenario.centre(),
+        &methods,
+    ))
+}
+
+/// Every method's pose of every frame (`recon_from_bscan`, the reconstruction's frame each):
+/// the images alone, corrected with the MT9-B (batch, filtered, incremental as first
+/// published) and, with a tracker, 6-DOF — in the order of [`METHODS`] (six_dof only with a
+/// tracker).
+pub fn drift_methods(
+    session: &SessionFrames,
+    inputs: &DriftInputs<'_>,
+    curves: &DecorrelationCurves,
+    grid: &PatchGrid,
+    reduction: BiasReduction,
+) -> Result<Vec<MethodPoses>, DriftEvaluationError> {
     let centre = session.scenario.centre();
     let mut tracker = tracker_for(session, curves, grid, reduction);
     let sensorless: Vec<Isometry3<f64>> = session
@@ -230,12 +262,7 @@ pub fn evaluate_drift(
     if let Some(six_dof) = six_dof {
         methods.push(("six_dof", six_dof.poses));
     }
-    Ok(compare(
-        &session.scenario.name,
-        &session.truth,
-        centre,
-        &methods,
-    ))
+    Ok(methods)
 }
 
 /// Every method's poses (one per frame, any reference frame) against the true poses, per part
@@ -244,7 +271,7 @@ pub fn compare(
     session: &str,
     truth: &[Isometry3<f64>],
     centre: Vector3<f64>,
-    methods: &[(&'static str, Vec<Isometry3<f64>>)],
+    methods: &[MethodPoses],
 ) -> DriftEvaluation {
     let truth = elevation_and_tilt(truth, centre);
     let methods: Vec<_> = methods

@@ -43,12 +43,16 @@ pub struct ExportSummary {
 /// (the truth, when the session has one: Reference is the phantom) and the tracker sample
 /// nearest in time as `ProbeToTrackerTransform` (INVALID when none is within a tracker
 /// interval); and, when `tracker_out` is given, the tracker's own stream as a tracker-only
-/// sequence, every sample at its own time. Timestamps are host seconds.
+/// sequence, every sample at its own time. Timestamps are host seconds. With `corrected`
+/// (a method's name and its pose of every frame, `recon_from_bscan`), each frame also gets
+/// `ImageToReferenceTransform` = pose · ImageToProbe, Reference being that method's
+/// reconstruction frame, and the header names the method (`ImageToReferenceMethod`).
 pub fn export_session(
     dir: &SessionDir,
     video_out: &Path,
     tracker_out: Option<&Path>,
     compress: bool,
+    corrected: Option<(&str, &[nalgebra::Isometry3<f64>])>,
 ) -> Result<ExportSummary, ExportError> {
     let rf_path = dir.rf_capture();
     let mut reader = RfReader::open(&rf_path)?;
@@ -73,6 +77,11 @@ pub fn export_session(
         orientation: ImageOrientation::parse("MF").expect("MF"),
     };
     let mut video = Sequence::new(video_out, Some(image));
+    if let Some((method, _)) = corrected {
+        video
+            .extra
+            .push(("ImageToReferenceMethod".into(), method.to_string()));
+    }
     let truth = dir.read_truth_frames().ok();
     let tracker_path = dir.tracker_capture();
     let tracker = if tracker_path.exists() {
@@ -107,6 +116,24 @@ pub fn export_session(
         f.set("ImageStatus", "OK");
         f.set("ImageToProbeTransform", transform_field(&image_to_probe));
         f.set("ImageToProbeTransformStatus", "OK");
+        if let Some((_, poses)) = corrected {
+            match poses.get(k) {
+                Some(p) => {
+                    f.set(
+                        "ImageToReferenceTransform",
+                        transform_field(&(p.to_homogeneous() * image_to_probe)),
+                    );
+                    f.set("ImageToReferenceTransformStatus", "OK");
+                }
+                None => {
+                    f.set(
+                        "ImageToReferenceTransform",
+                        transform_field(&Matrix4::identity()),
+                    );
+                    f.set("ImageToReferenceTransformStatus", "INVALID");
+                }
+            }
+        }
         if let Some(p) = truth.as_ref().and_then(|tr| tr.get(k)) {
             f.set(
                 "ProbeToReferenceTransform",

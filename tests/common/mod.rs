@@ -158,3 +158,15 @@ pub fn toml_with(path: &std::path::Path, key: &str, value: impl Into<toml::Value
     *slot = value.into();
     toml::to_string(&doc).unwrap()
 }
+
+/// `freehand sensorless calibrate STEPS --out CURVES`: decorrelation curves from a session of
+/// known steps.
+pub fn calibrate_curves(steps: &std::path::Path, curves: &std::path::Path) {
+    run_ok(
+        freehand()
+            .args(["sensorless", "calibrate"])
+            .arg(steps)
+            .arg("--out")
+            .arg(curves),
+    );
+}
