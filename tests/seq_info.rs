@@ -97,12 +97,13 @@ fn files_written_by_simpleitk_and_pynrrd_are_read() {
     );
     // The colour video is held as its luma (BT.601): pixel i of the stack is i mod 251 in red,
     // half that in green, 255 minus it in blue.
-    let rgb =
-        freehand::capture::sequence::Sequence::read(&dir.path().join("sitk-rgb.mha")).unwrap();
-    for (i, &p) in rgb.pixels.iter().enumerate().take(600) {
-        let v = (i % 251) as f64;
-        let luma = (0.299 * v + 0.587 * (v / 2.0).floor() + 0.114 * (255.0 - v)).round();
-        assert_eq!(p as f64, luma, "pixel {i}");
+    for name in ["sitk-rgb.mha", "pynrrd-rgb.nrrd"] {
+        let rgb = freehand::capture::sequence::Sequence::read(&dir.path().join(name)).unwrap();
+        for (i, &p) in rgb.pixels.iter().enumerate().take(600) {
+            let v = (i % 251) as f64;
+            let luma = (0.299 * v + 0.587 * (v / 2.0).floor() + 0.114 * (255.0 - v)).round();
+            assert_eq!(p as f64, luma, "{name}: pixel {i}");
+        }
     }
     for name in String::from_utf8_lossy(&out.stdout).lines() {
         let v = info(&dir.path().join(name));

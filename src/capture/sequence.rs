@@ -1025,16 +1025,22 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
             format!("expected {dimension} kinds, found {}", kinds.len()),
         ));
     }
-    let (mut domain, mut frames) = (Vec::new(), None);
-    for (k, &size) in kinds.iter().zip(&sizes) {
+    let (mut domain, mut frames, mut channels) = (Vec::new(), None, 1);
+    for (axis, (k, &size)) in kinds.iter().zip(&sizes).enumerate() {
         match k.as_str() {
             "domain" | "space" => domain.push(size),
             "list" | "time" => frames = Some(size),
             _ if size == 1 => {}
+            // Colour, as the fastest axis of 8-bit pixels (RGB(A) interleaved per pixel).
+            "rgb-color" | "rgba-color" | "3-color" | "4-color" | "vector"
+                if axis == 0 && matches!(size, 3 | 4) && element == Element::U8 =>
+            {
+                channels = size
+            }
             other => {
                 return Err(header.error(
                     "kinds",
-                    format!("a `{other}` axis of {size} (one scalar per pixel is supported)"),
+                    format!("a `{other}` axis of {size} (one scalar per pixel, or 8-bit RGB/RGBA as the first axis, is supported)"),
                 ))
             }
         }
@@ -1083,7 +1089,9 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
         None if ended => &bytes[pos..],
         None => return Err(header.error("header", "no blank line before the data")),
     };
-    let expected = pixel_bytes(file, "sizes", sizes, element)?;
+    let expected = pixel_bytes(file, "sizes", sizes, element)?
+        .checked_mul(channels)
+        .ok_or_else(|| header.error("sizes", "more pixels than any file holds"))?;
     let pixels = match field("encoding")? {
         "raw" => raw.to_vec(),
         "gzip" | "gz" => inflate(file, raw, true, expected)?,
@@ -1091,7 +1099,14 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
             return Err(header.error("encoding", format!("expected raw or gzip, found {other}")))
         }
     };
-    header.into_sequence(sizes, element, spacing, pixels)
+    let pixels = if channels > 1 {
+        luma(&pixels, channels)
+    } else {
+        pixels
+    };
+    let mut seq = header.into_sequence(sizes, element, spacing, pixels)?;
+    seq.channels = channels;
+    Ok(seq)
 }
 
 fn write_nrrd(seq: &Sequence, file: &Path, compress: bool) -> Result<(), SequenceError> {

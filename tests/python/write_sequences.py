@@ -30,5 +30,8 @@ sitk.WriteImage(img_rgb, str(out / "sitk-rgb.mha"))
 data = np.transpose(stack, (2, 1, 0))
 nrrd.write(str(out / "pynrrd.nrrd"), data, {"encoding": "raw"})
 nrrd.write(str(out / "pynrrd-gz.nrrd"), data, {"encoding": "gzip", "kinds": ["domain", "domain", "list"]})
-for name in ["sitk.mha", "sitk.mhd", "sitk16.mha", "sitk-rgb.mha", "pynrrd.nrrd", "pynrrd-gz.nrrd"]:
+# Colour NRRD: the RGB axis first (fastest), as Slicer writes colour volumes.
+rgb_axes = np.transpose(rgb, (3, 2, 1, 0))  # (3, x, y, frames)
+nrrd.write(str(out / "pynrrd-rgb.nrrd"), rgb_axes, {"encoding": "gzip", "kinds": ["RGB-color", "domain", "domain", "list"]})
+for name in ["sitk.mha", "sitk.mhd", "sitk16.mha", "sitk-rgb.mha", "pynrrd.nrrd", "pynrrd-gz.nrrd", "pynrrd-rgb.nrrd"]:
     print(name)
