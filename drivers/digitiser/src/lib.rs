@@ -222,6 +222,44 @@ mod tests {
     }
 
     #[test]
+    fn a_reader_outpaced_by_a_replaced_producer_still_follows_the_new_ring() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ring");
+        let g = small();
+        let mut old = RingWriter::create(&path, g, 64).unwrap();
+        old.commit(0, 0, &pattern(0, &g));
+        let mut r = RingReader::open(&path).unwrap();
+        let mut f = RfFrame::new(g);
+        r.read(&mut f, Duration::ZERO).unwrap();
+        // Another producer takes the path; the old one goes on, twice as fast as the reader.
+        let mut new = RingWriter::create(&path, g, 8).unwrap();
+        new.commit(100, 0, &pattern(100, &g));
+        let start = std::time::Instant::now();
+        let lost = loop {
+            assert!(
+                start.elapsed() < Duration::from_secs(5),
+                "never re-attached"
+            );
+            for _ in 0..2 {
+                let k = old.committed();
+                old.commit(k, k, &pattern(k, &g));
+            }
+            match r.read(&mut f, Duration::ZERO).unwrap() {
+                ReadEvent::Reattached { lost, .. } => break lost,
+                _ => std::thread::sleep(Duration::from_millis(2)),
+            }
+        };
+        let lost = lost.expect("the old ring's unread frames reported");
+        assert!(lost.count > 0);
+        assert_eq!(r.stats().frames + r.stats().lost, old.committed());
+        assert_eq!(
+            r.read(&mut f, Duration::ZERO).unwrap(),
+            ReadEvent::Frame { lost: None }
+        );
+        assert_eq!(f.frame_number, 100);
+    }
+
+    #[test]
     fn frames_a_restarted_producer_committed_past_a_ring_are_reported_lost() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("ring");

@@ -69,6 +69,8 @@ pub struct ReaderStats {
 pub const IDLE: Duration = Duration::from_millis(50);
 /// While frames come: how often the reader checks whether the file was replaced.
 const IDENTITY_CHECK: Duration = Duration::from_secs(1);
+/// A reader that has not caught up for this long checks all the same.
+const OUTPACED_CHECK: Duration = Duration::from_secs(2);
 
 pub struct RingReader {
     path: PathBuf,
@@ -202,6 +204,14 @@ impl RingReader {
         }
         let deadline = Instant::now() + timeout;
         loop {
+            // A reader that never catches up (a producer faster than it, committing into a
+            // ring already replaced) still looks once a second; what it had not read of the old
+            // ring is then reported lost.
+            if self.last_identity_check.elapsed() >= OUTPACED_CHECK {
+                if let Some(event) = self.check_producer()? {
+                    return Ok(event);
+                }
+            }
             let h = self.map.header();
             let written = h.write_seq.load(Ordering::Acquire);
             if written > self.next {
@@ -309,7 +319,8 @@ impl RingReader {
     }
 
     /// Re-attaches when the producer restarted; `None` while the ring is the same. Called when
-    /// caught up: the old ring has nothing left to read.
+    /// caught up (the old ring has nothing left to read), or after [`OUTPACED_CHECK`] without
+    /// catching up (what is left of the old ring is then counted lost).
     fn check_producer(&mut self) -> Result<Option<ReadEvent>, RingError> {
         let h = self.map.header();
         let epoch = h.epoch.load(Ordering::Acquire);
@@ -335,6 +346,13 @@ impl RingReader {
         match RingReader::attach(&self.path) {
             Ok(fresh) if fresh.epoch != self.epoch || replaced => {
                 tracing::info!(ring = %self.path.display(), epoch = fresh.epoch, "RF ring producer restarted: re-attached");
+                let unread = self
+                    .map
+                    .header()
+                    .write_seq
+                    .load(Ordering::Acquire)
+                    .saturating_sub(self.next);
+                self.lose(unread);
                 let lost = self.pending_loss.take();
                 let stats = self.stats;
                 *self = fresh;
