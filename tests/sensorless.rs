@@ -333,3 +333,50 @@ fn refined_orientations_re_integrate_the_recent_frames_exactly() {
     // Beyond the kept history a frame cannot be refined.
     assert!(!refined.refine(n + 5, truth(0)));
 }
+
+/// The direction's diagnostics: each frame says whether the probe moved (a step beyond twice its
+/// uncertainty) and how strongly the distances to the older references favour the direction
+/// believed. A pause mid-sweep is stillness — not a reversal.
+#[test]
+fn each_frame_reports_motion_and_the_evidence_for_its_direction() {
+    let mut scanner = Scanner::new(5);
+    let curves = scanner.calibrated_curves();
+    let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2, 3, 4]);
+    // 2.25 mm out in 0.15 mm steps, 8 frames held still, 1.5 mm more.
+    let mut zs: Vec<f64> = (0..=15).map(|k| 40.0 + k as f64 * 0.15).collect();
+    zs.extend(std::iter::repeat_n(*zs.last().unwrap(), 8));
+    zs.extend((1..=10).map(|k| 42.25 + k as f64 * 0.15));
+    let frames: Vec<_> = zs
+        .iter()
+        .enumerate()
+        .map(|(k, &z)| tracker.push(&scanner.frame(z, 3000 + k as u64)))
+        .collect();
+    let moving: Vec<bool> = frames.iter().map(|f| f.moving).collect();
+    eprintln!("moving: {moving:?}");
+    eprintln!(
+        "evidence: {:?}",
+        frames
+            .iter()
+            .map(|f| (f.direction_evidence * 10.0).round() / 10.0)
+            .collect::<Vec<_>>()
+    );
+    eprintln!(
+        "elevation over the pause: {:?}",
+        frames[15..=24]
+            .iter()
+            .map(|f| (f.elevation_mm * 1000.0).round() / 1000.0)
+            .collect::<Vec<_>>()
+    );
+    // Moving frames say so (from the third: the first has no older reference); the held
+    // frames are still.
+    assert!(moving[2..=15].iter().all(|&m| m), "{moving:?}");
+    assert!(moving[16..=23].iter().all(|&m| !m), "{moving:?}");
+    assert!(moving[25..].iter().all(|&m| m), "{moving:?}");
+    // No reversal believed across the pause, and the moving frames' evidence favours forward.
+    assert!(frames.iter().all(|f| f.direction == frames[1].direction));
+    let evidence: Vec<f64> = frames[3..=15]
+        .iter()
+        .map(|f| f.direction_evidence)
+        .collect();
+    assert!(evidence.iter().all(|&e| e > 0.0), "{evidence:?}");
+}

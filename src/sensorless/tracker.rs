@@ -113,6 +113,16 @@ pub struct TrackedFrame {
     pub roll: f64,
     /// +1 or −1: the direction of elevational motion believed.
     pub direction: f64,
+    /// Whether the frame is seen to move: its step beyond twice its uncertainty *and* the older
+    /// references telling the two directions apart (|`direction_evidence`| ≥
+    /// [`REVERSAL_EVIDENCE`]). Held still, the step is the distance of two noisy images — more
+    /// than its uncertainty says — but both directions explain the older references alike;
+    /// false too when there are no older references yet.
+    pub moving: bool,
+    /// The direction's confidence: how much worse (χ², in units of the distances' variances) the
+    /// other direction explains the distances to the older references; 0 without them. A
+    /// reversal is believed only above [`REVERSAL_EVIDENCE`].
+    pub direction_evidence: f64,
     /// Accumulated variances of elevation (mm²), tilt and yaw (rad²).
     pub elevation_var: f64,
     pub tilt_var: f64,
@@ -200,7 +210,7 @@ pub struct SensorlessTracker {
 
 /// How much better (in χ², units of the distances' variances) the other direction must explain
 /// the distances to the older references before the tracker believes a reversal.
-const REVERSAL_EVIDENCE: f64 = 4.0;
+pub const REVERSAL_EVIDENCE: f64 = 4.0;
 
 /// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
 /// correlation, inflated by the alignment search's maximum, cannot be scaled back — and is left
@@ -572,6 +582,8 @@ impl SensorlessTracker {
             if moving && chi2(-direction) + REVERSAL_EVIDENCE < chi2(direction) {
                 direction = -direction;
             }
+            t.direction_evidence = chi2(-direction) - chi2(direction);
+            t.moving = moving && t.direction_evidence.abs() >= REVERSAL_EVIDENCE;
         }
         let s = direction;
         // Each reference proposes base + step, with the base's accumulated variance plus the
