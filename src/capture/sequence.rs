@@ -60,6 +60,14 @@ pub enum Element {
 }
 
 impl Element {
+    /// MetaIO's `ElementType`.
+    pub fn metaio_name(self) -> &'static str {
+        match self {
+            Element::U8 => "MET_UCHAR",
+            Element::U16 => "MET_USHORT",
+        }
+    }
+
     fn bytes(self) -> usize {
         match self {
             Element::U8 => 1,
@@ -148,6 +156,17 @@ impl SequenceFrame {
     pub fn set(&mut self, name: &str, value: impl Into<String>) {
         self.fields.insert(name.into(), value.into());
     }
+
+    /// `<name>Transform` and its status: the matrix and OK, or (`None`) the identity and INVALID
+    /// — PLUS's way of saying a tool was not seen at this frame.
+    pub fn set_transform(&mut self, name: &str, m: Option<&Matrix4<f64>>) {
+        let (matrix, status) = match m {
+            Some(m) => (transform_field(m), "OK"),
+            None => (transform_field(&Matrix4::identity()), "INVALID"),
+        };
+        self.set(&format!("{name}Transform"), matrix);
+        self.set(&format!("{name}TransformStatus"), status);
+    }
 }
 
 /// What `freehand seq info` says of a sequence file (docs/sequence-files.md).
@@ -213,16 +232,18 @@ const OWN_FIELDS: &[&str] = &[
     "ultrasound image orientation",
 ];
 
-/// Bytes of `sizes` pixels of `element`, or an error naming `field` when the sizes overflow.
+/// Bytes of `sizes` pixels of `channels` × `element`, or an error naming `field` when the
+/// sizes overflow.
 fn pixel_bytes(
     file: &Path,
     field: &str,
     sizes: [usize; 3],
     element: Element,
+    channels: usize,
 ) -> Result<usize, SequenceError> {
     sizes
         .iter()
-        .try_fold(element.bytes(), |acc, &d| acc.checked_mul(d))
+        .try_fold(element.bytes() * channels, |acc, &d| acc.checked_mul(d))
         .ok_or_else(|| SequenceError::Field {
             file: file.into(),
             field: field.into(),
@@ -363,10 +384,7 @@ impl Sequence {
             file: self.file.clone(),
             frames: self.frames.len(),
             dim_size: sizes_of(self),
-            element_type: g.map(|g| match g.element {
-                Element::U8 => "MET_UCHAR",
-                Element::U16 => "MET_USHORT",
-            }),
+            element_type: g.map(|g| g.element.metaio_name()),
             channels: self.channels,
             orientation: g.map(|g| g.orientation.code.clone()),
             spacing: g.map(|g| g.spacing),
@@ -635,7 +653,7 @@ impl Header {
         pixels: Vec<u8>,
     ) -> Result<Sequence, SequenceError> {
         let [w, h, n] = sizes;
-        let expected = pixel_bytes(&self.file, "DimSize", sizes, element)?;
+        let expected = pixel_bytes(&self.file, "DimSize", sizes, element, 1)?;
         let image = if w > 0 && h > 0 {
             Some(ImageGeometry {
                 width: w,
@@ -805,9 +823,13 @@ fn read_metaio(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
         raw_owned = std::fs::read(&path).map_err(io(&path))?;
         &raw_owned
     };
-    let expected = pixel_bytes(file, "DimSize", [sizes[0], sizes[1], sizes[2]], element)?
-        .checked_mul(channels)
-        .ok_or_else(|| header.error("DimSize", "more pixels than any file holds"))?;
+    let expected = pixel_bytes(
+        file,
+        "DimSize",
+        [sizes[0], sizes[1], sizes[2]],
+        element,
+        channels,
+    )?;
     let pixels = if compressed {
         let size = header
             .get("CompressedDataSize")
@@ -916,13 +938,7 @@ fn write_metaio(
         spacing[0], spacing[1], spacing[2]
     );
     s += &header_lines(seq, " = ", "UltrasoundImageOrientation");
-    s += &format!(
-        "ElementType = {}\n",
-        match element {
-            Element::U8 => "MET_UCHAR",
-            Element::U16 => "MET_USHORT",
-        }
-    );
+    s += &format!("ElementType = {}\n", element.metaio_name());
     if detached {
         let raw = file.with_extension(if compress { "zraw" } else { "raw" });
         let name = raw
@@ -1089,9 +1105,7 @@ fn read_nrrd(file: &Path, bytes: &[u8]) -> Result<Sequence, SequenceError> {
         None if ended => &bytes[pos..],
         None => return Err(header.error("header", "no blank line before the data")),
     };
-    let expected = pixel_bytes(file, "sizes", sizes, element)?
-        .checked_mul(channels)
-        .ok_or_else(|| header.error("sizes", "more pixels than any file holds"))?;
+    let expected = pixel_bytes(file, "sizes", sizes, element, channels)?;
     let pixels = match field("encoding")? {
         "raw" => raw.to_vec(),
         "gzip" | "gz" => inflate(file, raw, true, expected)?,

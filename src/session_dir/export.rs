@@ -4,8 +4,8 @@
 use super::SessionDir;
 use crate::capture::rf::{RfReader, RfRecord};
 use crate::capture::sequence::{
-    transform_field, Element, ImageGeometry, ImageOrientation, Sequence, SequenceError,
-    SequenceFrame, BMODE_DYNAMIC_RANGE_DB,
+    Element, ImageGeometry, ImageOrientation, Sequence, SequenceError, SequenceFrame,
+    BMODE_DYNAMIC_RANGE_DB,
 };
 use crate::capture::{tracker, CaptureError};
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
@@ -114,32 +114,13 @@ pub fn export_session(
         f.set("Timestamp", format!("{t:.6}"));
         f.set("UnfilteredTimestamp", format!("{t:.6}"));
         f.set("ImageStatus", "OK");
-        f.set("ImageToProbeTransform", transform_field(&image_to_probe));
-        f.set("ImageToProbeTransformStatus", "OK");
+        f.set_transform("ImageToProbe", Some(&image_to_probe));
         if let Some((_, poses)) = corrected {
-            match poses.get(k) {
-                Some(p) => {
-                    f.set(
-                        "ImageToReferenceTransform",
-                        transform_field(&(p.to_homogeneous() * image_to_probe)),
-                    );
-                    f.set("ImageToReferenceTransformStatus", "OK");
-                }
-                None => {
-                    f.set(
-                        "ImageToReferenceTransform",
-                        transform_field(&Matrix4::identity()),
-                    );
-                    f.set("ImageToReferenceTransformStatus", "INVALID");
-                }
-            }
+            let image_to_reference = poses.get(k).map(|p| p.to_homogeneous() * image_to_probe);
+            f.set_transform("ImageToReference", image_to_reference.as_ref());
         }
         if let Some(p) = truth.as_ref().and_then(|tr| tr.get(k)) {
-            f.set(
-                "ProbeToReferenceTransform",
-                transform_field(&p.pose.to_homogeneous()),
-            );
-            f.set("ProbeToReferenceTransformStatus", "OK");
+            f.set_transform("ProbeToReference", Some(&p.pose.to_homogeneous()));
         }
         if let (Some(samples), Some(dt)) = (&tracker, tracker_interval) {
             let i = samples.partition_point(|s| seconds(s.at.as_nanos()) < t);
@@ -152,22 +133,11 @@ pub fn export_session(
                         .abs()
                         .total_cmp(&(seconds(b.at.as_nanos()) - t).abs())
                 });
-            match nearest.filter(|s| (seconds(s.at.as_nanos()) - t).abs() <= dt) {
-                Some(s) => {
-                    f.set(
-                        "ProbeToTrackerTransform",
-                        transform_field(&s.pose.to_homogeneous()),
-                    );
-                    f.set("ProbeToTrackerTransformStatus", "OK");
-                }
-                None => {
-                    f.set(
-                        "ProbeToTrackerTransform",
-                        transform_field(&Matrix4::identity()),
-                    );
-                    f.set("ProbeToTrackerTransformStatus", "INVALID");
-                }
-            }
+            let seen = nearest.filter(|s| (seconds(s.at.as_nanos()) - t).abs() <= dt);
+            f.set_transform(
+                "ProbeToTracker",
+                seen.map(|s| s.pose.to_homogeneous()).as_ref(),
+            );
         }
         video.push_frame(f, Some(&scaled));
         k += 1;
@@ -185,18 +155,10 @@ pub fn export_session(
                 format!("{:.6}", seconds(s.at.as_nanos())),
             );
             f.set("ImageStatus", "INVALID");
-            f.set(
-                "ProbeToTrackerTransform",
-                transform_field(&s.pose.to_homogeneous()),
-            );
-            f.set("ProbeToTrackerTransformStatus", "OK");
+            f.set_transform("ProbeToTracker", Some(&s.pose.to_homogeneous()));
             // The simulated tracker measures in the phantom's frame: the reference is the
             // tracker itself.
-            f.set(
-                "ReferenceToTrackerTransform",
-                transform_field(&Matrix4::identity()),
-            );
-            f.set("ReferenceToTrackerTransformStatus", "OK");
+            f.set_transform("ReferenceToTracker", Some(&Matrix4::identity()));
             seq.push_frame(f, None);
         }
         seq.write(out, compress)?;
