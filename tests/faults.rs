@@ -406,55 +406,62 @@ fn sensor_run(name: &str, faults: &[&str], seconds: f64) -> (Vec<Value>, String)
     (statuses, log)
 }
 
-#[test]
-fn sensor_unplugged_and_replugged() {
-    let (statuses, log) = sensor_run(
-        "unplug",
-        &["--unplug-every", "3", "--unplug-for", "1"],
-        11.0,
-    );
+/// A sensor outage row: the daemon on an emulated MT9-B with `faults` for 11 s; every gap it
+/// logged within `missed` samples and `gap_ms` long, at least two, and the sensor published lost
+/// meanwhile. Returns the statuses.
+fn sensor_outage(
+    name: &str,
+    faults: &[&str],
+    what: &str,
+    missed: std::ops::RangeInclusive<u64>,
+    gap_ms: std::ops::Range<f64>,
+) -> Vec<Value> {
+    let (statuses, log) = sensor_run(name, faults, 11.0);
     let gaps = sensor_gaps(&log);
     let last = statuses.last().unwrap();
     eprintln!(
-        "FAULT sensor unplug 1 s every 3 s: gaps (missed samples, ms) {gaps:?} (injected 100 samples, 1000 ms each); link losses {}, samples {}",
+        "FAULT sensor {what}: gaps (missed samples, ms) {gaps:?}; link losses {}, samples {}",
         u(last, "sensor_link_losses"),
         u(last, "sensor_samples")
     );
     assert!(gaps.len() >= 2, "{log}");
-    for &(missed, ms) in &gaps {
-        assert!((100..=300).contains(&missed), "{gaps:?}");
-        assert!(
-            (1000.0..3000.0).contains(&ms),
-            "{gaps:?}: resumed within 2 s of the replug"
-        );
+    for &(m, ms) in &gaps {
+        assert!(missed.contains(&m), "{gaps:?}");
+        assert!(gap_ms.contains(&ms), "{gaps:?}: resumed in time");
     }
     assert!(
         statuses.iter().any(|s| u(s, "sensor_state") == 2),
-        "the loss is published"
+        "the outage is published"
     );
-    assert!(u(last, "sensor_link_losses") >= 2);
+    statuses
+}
+
+#[test]
+fn sensor_unplugged_and_replugged() {
+    let statuses = sensor_outage(
+        "unplug",
+        &["--unplug-every", "3", "--unplug-for", "1"],
+        "unplug 1 s every 3 s (injected 100 samples, 1000 ms each)",
+        100..=300,
+        1000.0..3000.0,
+    );
+    assert!(u(statuses.last().unwrap(), "sensor_link_losses") >= 2);
 }
 
 #[test]
 fn sensor_stalled() {
-    let (statuses, log) = sensor_run("stall", &["--stall-every", "3", "--stall-for", "1.5"], 11.0);
-    let gaps = sensor_gaps(&log);
-    let last = statuses.last().unwrap();
-    eprintln!(
-        "FAULT sensor stall 1.5 s every 3 s: gaps (missed samples, ms) {gaps:?} (injected 150 samples, 1500 ms each); link losses {}, samples {}",
-        u(last, "sensor_link_losses"),
-        u(last, "sensor_samples")
+    let statuses = sensor_outage(
+        "stall",
+        &["--stall-every", "3", "--stall-for", "1.5"],
+        "stall 1.5 s every 3 s (injected 150 samples, 1500 ms each)",
+        150..=400,
+        1500.0..4000.0,
     );
-    assert!(gaps.len() >= 2, "{log}");
-    for &(missed, ms) in &gaps {
-        assert!((150..=400).contains(&missed), "{gaps:?}");
-        assert!((1500.0..4000.0).contains(&ms), "{gaps:?}");
-    }
-    assert!(
-        statuses.iter().any(|s| u(s, "sensor_state") == 2),
-        "the stall is published"
+    assert_eq!(
+        u(statuses.last().unwrap(), "sensor_state"),
+        1,
+        "measuring again"
     );
-    assert_eq!(u(last, "sensor_state"), 1, "measuring again");
 }
 
 #[test]
@@ -740,4 +747,47 @@ fn subscribers_killed_or_stopped_do_not_hold_up_the_others() {
     assert_eq!(u(last, "rf_dropped"), 0, "the frame path was not held up");
     assert!(firsts(&late) > 60, "a subscriber after the kill is served");
     assert!(firsts(&stopped) > 0, "the stopped subscriber reads again");
+}
+
+#[test]
+fn rf_producer_that_runs_but_commits_nothing_is_published_stalled() {
+    let dir = tempfile::tempdir().unwrap();
+    let ring = dir.path().join("ring");
+    let daemon = Daemon::start(dir.path(), "stalled");
+    let status = daemon.subscribe("status", 8.0);
+    std::thread::sleep(Duration::from_secs(1));
+    let g = Geometry::new(16, 512, 14, 66.67e6, 0.3);
+    let mut w = RingWriter::create(&ring, g, 8).unwrap();
+    let commit = |w: &mut RingWriter, n: u64| {
+        for _ in 0..n {
+            let k = w.committed();
+            w.commit(k, k * 2_222_333, &vec![0i16; g.len()]);
+            std::thread::sleep(Duration::from_millis(33));
+        }
+    };
+    commit(&mut w, 30);
+    // The producer's process (this one) goes on, its frames stop for 3 s, then come again.
+    let stalled_at = HostTime::now();
+    std::thread::sleep(Duration::from_secs(3));
+    let resumed_at = HostTime::now();
+    commit(&mut w, 30);
+    let statuses = finish(status);
+    drop(w);
+    let (exit, log) = daemon.stop();
+    assert!(exit.success(), "{log}");
+    let state_between = |from: HostTime, to: HostTime| -> Vec<u64> {
+        statuses
+            .iter()
+            .filter(|s| (from.as_nanos()..to.as_nanos()).contains(&u(s, "published_ns")))
+            .map(|s| u(s, "digitiser_state"))
+            .collect()
+    };
+    let during = state_between(stalled_at, resumed_at);
+    let after = state_between(resumed_at, HostTime::now());
+    eprintln!(
+        "FAULT producer alive, no frame for 3 s: digitiser states {during:?}, then {after:?}"
+    );
+    assert!(during.contains(&3), "stalled (3) published: {during:?}");
+    assert!(after.contains(&1), "running (1) again: {after:?}");
+    assert!(log.contains("digitiser stalled"), "{log}");
 }
