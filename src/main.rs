@@ -39,3 +39,20 @@ fn error_chain(e: &anyhow::Error) -> String {
     }
     text
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn each_cause_is_said_once() {
+        // The project's errors say their cause in their own message and expose it as source.
+        let e = anyhow::Error::from(freehand::capture::CaptureError::Io {
+            file: "/tmp/r.cap".into(),
+            source: std::io::Error::other("File too large (os error 27)"),
+        })
+        .context("finishing /tmp/r.cap");
+        assert_eq!(
+            super::error_chain(&e),
+            "finishing /tmp/r.cap: /tmp/r.cap: File too large (os error 27)"
+        );
+    }
+}
