@@ -39,14 +39,12 @@ fn bench(c: &mut Criterion) {
     let sweep = frames(12, 0.15);
     let mut g = c.benchmark_group("sensorless-frame");
     g.sample_size(20);
-    for (refs, reductions) in [
-        (vec![1, 2, 3, 4], true),
-        (vec![1, 2, 3, 4], false),
-        (vec![1], false),
-    ] {
+    for (refs, reductions) in [(vec![1, 2], true), (vec![1, 2], false), (vec![1], false)] {
+        // Each frame adds the tracker's adaptive references to the fixed ones.
         let label = format!(
-            "references-{}{}",
+            "references-{}+{}{}",
             refs.len(),
+            freehand::sensorless::tracker::ADAPTIVE_REFERENCES,
             if reductions { "-all-reductions" } else { "" }
         );
         let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), refs);

@@ -48,7 +48,7 @@ pub struct TrackingConfig {
     /// images are not tracked and poses carry the orientation only.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub curves: Option<PathBuf>,
-    /// References, frames back.
+    /// References always used, frames back (each frame adds the tracker's adaptive ones).
     pub references: Vec<usize>,
     /// Elevational speed above which the probe moves (mm/s), over a window (s); stillness
     /// longer than still_for_s ends a sweep.
@@ -67,7 +67,7 @@ impl Default for TrackingConfig {
         let sweep = SweepConfig::default();
         TrackingConfig {
             curves: None,
-            references: vec![1, 2, 3, 4],
+            references: vec![1, 2],
             moving_mm_s: sweep.moving_mm_s,
             window_s: sweep.window_s,
             still_for_s: sweep.still_for_s,

@@ -19,6 +19,10 @@ pub enum EvaluateCommand {
     /// Track a simulated session from its images and compare with the truth (length and tilt,
     /// forward and reverse parts).
     Sensorless(SensorlessArgs),
+    /// The robustness study: every sweep of a grid (config/studies/sensorless.toml) rendered,
+    /// tracked from its images and compared with its truth; medians, 90th percentiles and
+    /// reversals per cell, per axis value and overall.
+    SensorlessStudy(StudyArgs),
     /// Repeated spatial calibrations: spread of roll, yaw and tilt about the mean (Table 1).
     CalibrationPrecision(PrecisionArgs),
     /// The mechanism experiment: errors of the rotations between all pairs of held
@@ -35,6 +39,7 @@ pub enum EvaluateCommand {
 pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
     match command {
         EvaluateCommand::Sensorless(a) => sensorless(a),
+        EvaluateCommand::SensorlessStudy(a) => study(a),
         EvaluateCommand::CalibrationPrecision(a) => precision(a),
         EvaluateCommand::OrientationAccuracy(a) => accuracy(a),
         EvaluateCommand::Drift(a) => drift(a),
@@ -277,6 +282,48 @@ fn sensorless(a: SensorlessArgs) -> anyhow::Result<()> {
         );
     } else {
         print!("{}", e.table());
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct StudyArgs {
+    /// The grid file (TOML; docs/sensorless.md).
+    grid: PathBuf,
+    /// Decorrelation curves (from `freehand sensorless calibrate`), at the grid's probe geometry.
+    #[arg(long)]
+    curves: PathBuf,
+    /// Print the report, every sweep included, as JSON.
+    #[arg(long)]
+    json: bool,
+    /// Sweeps run at once (default: the machine's cores).
+    #[arg(long)]
+    workers: Option<usize>,
+}
+
+fn study(a: StudyArgs) -> anyhow::Result<()> {
+    use freehand::evaluate::study::{run_study, Report, StudyGrid};
+    let grid = StudyGrid::load(&a.grid)?;
+    let curves = DecorrelationCurves::load(&a.curves)?;
+    let sweeps = grid.sweeps();
+    let workers = a.workers.unwrap_or_else(|| {
+        std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get)
+    });
+    let bar = super::progress(
+        sweeps.len(),
+        "sweeps",
+        format!("{} on {workers} workers", grid.name),
+    );
+    let results = run_study(&sweeps, &curves, &PatchGrid::default(), workers, &|done| {
+        bar.set_position(done as u64)
+    })
+    .with_context(|| format!("{}: the grid's probe geometry", a.grid.display()))?;
+    bar.finish_and_clear();
+    let report = Report::new(&grid, results);
+    if a.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        print!("{}", report.table());
     }
     Ok(())
 }

@@ -368,16 +368,6 @@ pub struct MethodSummary {
     pub worst_tilt_error_deg: f64,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    match n {
-        0 => f64::NAN,
-        _ if n % 2 == 1 => v[n / 2],
-        _ => 0.5 * (v[n / 2 - 1] + v[n / 2]),
-    }
-}
-
 /// Every method's medians and worst cases over the parts of `evaluations`.
 pub fn summary(evaluations: &[DriftEvaluation]) -> Vec<MethodSummary> {
     let mut by: BTreeMap<&'static str, Vec<&MethodResult>> = BTreeMap::new();
@@ -400,8 +390,8 @@ pub fn summary(evaluations: &[DriftEvaluation]) -> Vec<MethodSummary> {
                 parts: results.len(),
                 worst_length_error_percent: length.iter().copied().fold(0.0, f64::max),
                 worst_tilt_error_deg: tilt.iter().copied().fold(0.0, f64::max),
-                median_length_error_percent: median(length),
-                median_tilt_error_deg: median(tilt),
+                median_length_error_percent: super::quantile(&length, 0.5),
+                median_tilt_error_deg: super::quantile(&tilt, 0.5),
             }
         })
         .collect()

@@ -134,7 +134,7 @@ pub fn tracker(
     grid: &PatchGrid,
     reduction: BiasReduction,
 ) -> SensorlessTracker {
-    let mut tracker = SensorlessTracker::new(curves.clone(), grid.clone(), vec![1, 2, 3, 4]);
+    let mut tracker = default_tracker(curves, grid);
     if reduction.rotation {
         tracker = tracker.with_rotation_compensation(session.scenario.probe.wavelength_mm());
     }
@@ -145,6 +145,11 @@ pub fn tracker(
         tracker = tracker.with_noise_compensation();
     }
     tracker
+}
+
+/// The tracker with the default settings (references 1–4, no bias reduction turned on).
+pub fn default_tracker(curves: &DecorrelationCurves, grid: &PatchGrid) -> SensorlessTracker {
+    SensorlessTracker::new(curves.clone(), grid.clone(), vec![1, 2])
 }
 
 /// Elevational offset (mm) of the frame centre `c` and tilt (degrees) of every pose relative to
@@ -163,19 +168,47 @@ pub fn elevation_and_tilt(poses: &[Isometry3<f64>], c: Vector3<f64>) -> (Vec<f64
         .unzip()
 }
 
-/// The parts of a sweep: split where the true elevational motion turns back, at the furthest
-/// point from the start, when the sweep comes back from it by more than 0.5 mm (tremor is not a
+/// A turn counts when the motion comes back this far from its furthest point (tremor is not a
 /// direction change).
+pub const TURN_MM: f64 = 0.5;
+
+/// The frames where the true elevational motion turns back: each is the furthest point of its
+/// leg, once the motion has come back from it by more than [`TURN_MM`].
+pub fn turns(true_elevation: &[f64]) -> Vec<usize> {
+    let mut turns = Vec::new();
+    let (mut extreme, mut direction) = (0, 0.0f64);
+    for (i, &z) in true_elevation.iter().enumerate() {
+        let from = z - true_elevation[extreme];
+        if direction == 0.0 {
+            if from.abs() > TURN_MM {
+                direction = from.signum();
+                extreme = i;
+            }
+        } else if from * direction > 0.0 {
+            extreme = i;
+        } else if -from * direction > TURN_MM {
+            turns.push(extreme);
+            direction = -direction;
+            extreme = i;
+        }
+    }
+    turns
+}
+
+/// The parts of a sweep, split at its [`turns`]: "forward", then "reverse", "forward" … .
 pub fn sweep_parts(true_elevation: &[f64]) -> Vec<(&'static str, usize, usize)> {
     let n = true_elevation.len();
-    let far = (0..n)
-        .max_by(|&a, &b| true_elevation[a].abs().total_cmp(&true_elevation[b].abs()))
-        .unwrap_or(0);
-    let back = (true_elevation[far] - true_elevation[n - 1]).abs();
-    match (back > 0.5).then_some(far) {
-        Some(t) => vec![("forward", 0, t), ("reverse", t, n - 1)],
-        None => vec![("forward", 0, n - 1)],
-    }
+    let mut bounds = vec![0];
+    bounds.extend(turns(true_elevation));
+    bounds.push(n.saturating_sub(1));
+    bounds
+        .windows(2)
+        .enumerate()
+        .map(|(k, w)| {
+            let name = if k % 2 == 0 { "forward" } else { "reverse" };
+            (name, w[0], w[1])
+        })
+        .collect()
 }
 
 /// Length and tilt of frames `a..=b` of a reconstruction against the truth.
@@ -268,5 +301,39 @@ impl Evaluation {
             );
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn turns_are_the_furthest_points_of_legs_that_come_back_more_than_half_a_millimetre() {
+        let tremor = |i: usize| 0.02 * (i as f64 * 2.1).sin();
+        // Out to 5 at frame 50, back to 2 at frame 80, out again to 4 at frame 100.
+        let z: Vec<f64> = (0..=100)
+            .map(|i| {
+                let i_f = i as f64;
+                let base = if i <= 50 {
+                    0.1 * i_f
+                } else if i <= 80 {
+                    5.0 - 0.1 * (i_f - 50.0)
+                } else {
+                    2.0 + 0.1 * (i_f - 80.0)
+                };
+                base + tremor(i)
+            })
+            .collect();
+        let t = super::turns(&z);
+        assert_eq!(t.len(), 2, "{t:?}");
+        assert!(t[0].abs_diff(50) <= 1 && t[1].abs_diff(80) <= 1, "{t:?}");
+        let parts = super::sweep_parts(&z);
+        assert_eq!(
+            parts.iter().map(|p| p.0).collect::<Vec<_>>(),
+            ["forward", "reverse", "forward"]
+        );
+        assert_eq!((parts[0].1, parts[2].2), (0, 100));
+        // Tremor alone, and a sweep backwards from the start: no turn.
+        assert!(super::turns(&(0..100).map(tremor).collect::<Vec<_>>()).is_empty());
+        assert!(super::turns(&(0..100).map(|i| -0.1 * i as f64).collect::<Vec<_>>()).is_empty());
     }
 }

@@ -14,4 +14,4 @@ pub mod curves;
 pub mod tracker;
 
 pub use curves::DecorrelationCurves;
-pub use tracker::{PatchGrid, SensorlessTracker, TrackedFrame};
+pub use tracker::{PatchGrid, SensorlessTracker, StepRange, TrackedFrame};

@@ -97,6 +97,10 @@ pub struct ReferenceFit {
     pub tilt_sigma: f64,
     /// Distance estimates the RANSAC filter left out (with a measured orientation only).
     pub outliers: usize,
+    /// Patches whose correlation was above [`RHO_CEIL`] (the separation below the curves'
+    /// range) and below [`RHO_FLOOR`] (beyond it): left out of the plane.
+    pub below_range: usize,
+    pub beyond_range: usize,
     pub patches: Vec<PatchEstimate>,
 }
 
@@ -123,10 +127,27 @@ pub struct TrackedFrame {
     /// other direction explains the distances to the older references; 0 without them. A
     /// reversal is believed only above [`REVERSAL_EVIDENCE`].
     pub direction_evidence: f64,
+    /// The elevational speed its references measured (mm per frame, unsigned): what the next
+    /// frame's adaptive references are chosen by.
+    pub speed_mm_per_frame: f64,
+    /// Whether that speed lets the references' separations reach the curves' informative
+    /// window: below it even [`MAX_LAG`] frames back (held, or creeping), above it already one
+    /// frame back (faster than the curves can follow: the length comes out short).
+    pub step_range: StepRange,
     /// Accumulated variances of elevation (mm²), tilt and yaw (rad²).
     pub elevation_var: f64,
     pub tilt_var: f64,
     pub yaw_var: f64,
+}
+
+/// Where a frame's elevational speed stands against what the references can read.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StepRange {
+    Below,
+    #[default]
+    Within,
+    Above,
 }
 
 /// A frame's image kept for use as a reference.
@@ -183,20 +204,30 @@ const SEARCH_CELLS: usize = (2 * MAX_SEARCH_VECTORS + 1) * (2 * MAX_SEARCH_SAMPL
 pub struct SensorlessTracker {
     curves: DecorrelationCurves,
     grid: PatchGrid,
-    references: Vec<usize>,
-    /// Ring of the last `max reference + 1` frames' images.
+    /// The references always used (frames back), and this frame's: those and the adaptive ones.
+    short: Vec<usize>,
+    lags: Vec<usize>,
+    /// Separations (mm) the curves read well at every depth of the patch grid: above the
+    /// distances of [`RHO_CEIL`], below those of [`RHO_FLOOR`].
+    window: (f64, f64),
+    /// Ring of the last [`MAX_LAG`] + 1 frames' images.
     slots: Vec<Slot>,
     /// Ring of the last [`HISTORY`] frames' making (buffers reused).
     made: Vec<Made>,
     /// The earliest frame whose orientation was refined since the last re-integration.
     refined_from: Option<usize>,
     frames: usize,
+    /// The elevational speed (mm per frame, unsigned) the last frame's references measured:
+    /// what the adaptive references are chosen by.
+    speed: f64,
     vectors: usize,
     samples: usize,
     pitch_mm: f64,
     spacing_mm: f64,
     matches: Vec<PatchMatch>,
     scratch: (Vec<f64>, Vec<f64>),
+    /// Per depth row of the patch grid: patches, and those out of the curves' range.
+    rows: Vec<(usize, usize)>,
     /// The RANSAC filter's inputs and inlier flags (reused: no allocation per frame).
     estimates: Vec<DistanceEstimate>,
     inliers: Vec<bool>,
@@ -207,6 +238,37 @@ pub struct SensorlessTracker {
     /// Compensate the correlation lost to electronic noise (see `with_noise_compensation`).
     noise_compensation: bool,
 }
+
+/// The oldest reference, frames back (the slot ring holds this many frames and the current).
+pub const MAX_LAG: usize = 24;
+
+/// References chosen per frame beyond the fixed ones: lags whose separation, at the recent
+/// speed, falls inside the curves' informative window (slow motion: far back, keeping the older
+/// reference while the probe creeps; fast: the nearest frames).
+pub const ADAPTIVE_REFERENCES: usize = 2;
+
+/// A patch correlation above this sits on the flat top of the curve, where the calibration's
+/// noise and the alignment search's maximum bias the distance; below [`RHO_FLOOR`] it is at the
+/// curve's floor (the search's maximum over uncorrelated speckle). Either way it is left out
+/// of the plane fit: the distance is known only to be below, or beyond, the curve's range.
+pub const RHO_CEIL: f64 = 0.85;
+pub const RHO_FLOOR: f64 = 0.3;
+
+/// The χ² of a direction's hypothesis gives each reference's distance this uncertainty besides
+/// its own: the curve's calibration error, a floor (mm) and a part of the distance (the bias of
+/// a scan unlike the calibration's: structure, hand rotation).
+const CURVE_SIGMA_MM: f64 = 0.02;
+const CURVE_RELATIVE_SIGMA: f64 = 0.1;
+
+/// A reference whose patches are beyond the curves' range for more than one in this many is
+/// not used.
+const BEYOND_RANGE_DENOMINATOR: usize = 4;
+
+/// A reference is used only when at least this many of its patches are inside the curves' range.
+const MIN_READ_PATCHES: usize = 3;
+
+/// A reference's offset is read well (it says how fast the probe moves) below this uncertainty.
+const WELL_READ_SIGMA_MM: f64 = 0.1;
 
 /// How much better (in χ², units of the distances' variances) the other direction must explain
 /// the distances to the older references before the tracker believes a reversal.
@@ -256,8 +318,9 @@ impl SensorlessTracker {
         self
     }
 
-    /// `references`: how many frames back each reference is (e.g. 1, 2, 3, 4). The alignment
-    /// search is capped at ±3 vectors and ±4 samples.
+    /// `references`: how many frames back each reference that is always used is (e.g. 1, 2; at
+    /// most [`MAX_LAG`]); each frame adds [`ADAPTIVE_REFERENCES`] more, chosen by the recent
+    /// speed. The alignment search is capped at ±3 vectors and ±4 samples.
     pub fn new(
         curves: DecorrelationCurves,
         mut grid: PatchGrid,
@@ -265,20 +328,35 @@ impl SensorlessTracker {
     ) -> SensorlessTracker {
         grid.search_vectors = grid.search_vectors.min(MAX_SEARCH_VECTORS);
         grid.search_samples = grid.search_samples.min(MAX_SEARCH_SAMPLES);
+        // The window every depth reads well: from the deepest depth's top (the curves fall
+        // slowest there) to the shallowest depth's floor (fastest).
+        let depths = (0..=8)
+            .map(|i| grid.min_depth_mm + (grid.max_depth_mm - grid.min_depth_mm) * i as f64 / 8.0);
+        let (lo, hi) = depths.fold((0.0f64, f64::INFINITY), |(lo, hi), y| {
+            (
+                lo.max(curves.distance(RHO_CEIL, y).0),
+                hi.min(curves.distance(RHO_FLOOR, y).0),
+            )
+        });
+        let (lo, hi) = if lo < hi { (lo, hi) } else { (hi, lo) };
         SensorlessTracker {
             curves,
             grid,
-            references,
+            lags: Vec::with_capacity(references.len() + ADAPTIVE_REFERENCES),
+            short: references,
+            window: (lo, hi),
             slots: Vec::new(),
             made: Vec::new(),
             refined_from: None,
             frames: 0,
+            speed: 0.0,
             vectors: 0,
             samples: 0,
             pitch_mm: 0.3,
             spacing_mm: 0.1,
             matches: Vec::new(),
             scratch: (Vec::new(), Vec::new()),
+            rows: Vec::new(),
             estimates: Vec::new(),
             inliers: Vec::new(),
             rotation_wavelength_mm: None,
@@ -301,6 +379,7 @@ impl SensorlessTracker {
     /// Forgets every frame (the next one starts a new track), the buffers kept.
     pub fn restart(&mut self) {
         self.frames = 0;
+        self.speed = 0.0;
         self.refined_from = None;
         for s in &mut self.slots {
             s.index = usize::MAX;
@@ -343,7 +422,10 @@ impl SensorlessTracker {
         let from = self.refined_from.take()?;
         for index in from..self.frames {
             self.resolve(index);
-            let state = self.combine(index);
+            let mut state = self.combine(index);
+            // What the frame's references were chosen by stays what it was.
+            let was = self.made[index % HISTORY].state;
+            (state.speed_mm_per_frame, state.step_range) = (was.speed_mm_per_frame, was.step_range);
             self.made[index % HISTORY].state = state;
         }
         Some(from)
@@ -387,7 +469,7 @@ impl SensorlessTracker {
     ) -> TrackedFrame {
         let g = frame.geometry;
         let (nv, ns) = (g.vectors as usize, g.samples as usize);
-        let depth = self.references.iter().copied().max().unwrap_or(1) + 1;
+        let depth = self.short.iter().copied().max().unwrap_or(1).max(MAX_LAG) + 1;
         if (nv, ns) != (self.vectors, self.samples) || self.slots.len() != depth {
             // The first frame, or a new geometry: size everything (the only allocations).
             self.vectors = nv;
@@ -397,20 +479,24 @@ impl SensorlessTracker {
                     index: usize::MAX,
                     intensity: vec![0.0; nv * ns],
                     sums: PrefixSums::zeroed(nv, ns),
-                    noise: PrefixSums::zeroed(nv, ns),
+                    // Noise tables only for noise compensation (they are the size of the frame).
+                    noise: if self.noise_compensation {
+                        PrefixSums::zeroed(nv, ns)
+                    } else {
+                        PrefixSums::zeroed(0, 0)
+                    },
                 })
                 .collect();
             let patches = patch_count(&self.grid, nv, ns, g.axial_spacing_mm);
             self.matches = Vec::with_capacity(patches);
-            let references = &self.references;
+            let references = self.short.len() + ADAPTIVE_REFERENCES;
             self.made = (0..HISTORY)
                 .map(|_| Made {
                     index: usize::MAX,
                     measured: None,
-                    fits: references
-                        .iter()
-                        .map(|&back| ReferenceFit {
-                            back,
+                    fits: (0..references)
+                        .map(|_| ReferenceFit {
+                            back: 0,
                             offset_mm: 0.0,
                             offset_sigma_mm: 0.0,
                             yaw: 0.0,
@@ -418,16 +504,19 @@ impl SensorlessTracker {
                             yaw_sigma: 0.0,
                             tilt_sigma: 0.0,
                             outliers: 0,
+                            below_range: 0,
+                            beyond_range: 0,
                             patches: Vec::with_capacity(patches),
                         })
                         .collect(),
-                    own: vec![OwnPlane::default(); references.len()],
+                    own: vec![OwnPlane::default(); references],
                     used: 0,
                     state: TrackedFrame::default(),
                 })
                 .collect();
             self.refined_from = None;
             self.scratch = (Vec::with_capacity(patches), Vec::with_capacity(patches));
+            self.rows = vec![(0, 0); patches];
             self.estimates = Vec::with_capacity(patches);
             self.inliers = Vec::with_capacity(patches);
         }
@@ -450,23 +539,130 @@ impl SensorlessTracker {
         self.made[h].index = index;
         self.made[h].measured = measured;
         self.made[h].used = 0;
-        for r in 0..self.references.len() {
-            let k = self.references[r];
-            if k <= index
-                && self.slots[(index - k) % depth].index == index - k
-                && self.fit(slot, (index - k) % depth, h, r)
+        self.choose_lags(index);
+        for r in 0..self.lags.len() {
+            let k = self.lags[r];
+            let u = self.made[h].used;
+            if self.slots[(index - k) % depth].index == index - k
+                && self.fit(slot, (index - k) % depth, h, u, k)
             {
-                let m = &mut self.made[h];
-                m.fits.swap(m.used, r);
-                m.own.swap(m.used, r);
-                m.used += 1;
+                self.made[h].used += 1;
             }
         }
         self.frames += 1;
         self.resolve(index);
-        let tracked = self.combine(index);
+        self.measure_speed(h);
+        let mut tracked = self.combine(index);
+        tracked.speed_mm_per_frame = self.speed;
+        let (lo, hi) = self.window;
+        tracked.step_range = if self.speed * (MAX_LAG as f64) < lo {
+            StepRange::Below
+        } else if self.speed > hi {
+            StepRange::Above
+        } else {
+            StepRange::Within
+        };
         self.made[h].state = tracked;
         tracked
+    }
+
+    /// Frame `index`'s references into `lags`: the fixed ones, then [`ADAPTIVE_REFERENCES`]
+    /// lags whose separation at the recent speed (over the last 8 frames' track) falls at
+    /// the thirds of the curves' informative window — the oldest frames when there is no
+    /// speed yet or the probe is held — each distinct and at most [`MAX_LAG`] back.
+    fn choose_lags(&mut self, index: usize) {
+        self.lags.clear();
+        self.lags
+            .extend(self.short.iter().copied().filter(|&k| k >= 1 && k <= index));
+        let oldest = index.min(MAX_LAG);
+        let speed = self.speed;
+        let (lo, hi) = self.window;
+        for j in 0..ADAPTIVE_REFERENCES {
+            let target = lo + (hi - lo) * (j + 1) as f64 / (ADAPTIVE_REFERENCES + 1) as f64;
+            let wanted = if speed > 1e-6 {
+                ((target / speed).round() as usize).clamp(1, oldest)
+            } else {
+                oldest
+            };
+            // The nearest lag not taken yet, older first.
+            let free = (wanted..=oldest)
+                .chain((1..wanted).rev())
+                .find(|k| !self.lags.contains(k));
+            if let Some(k) = free {
+                self.lags.push(k);
+            }
+        }
+    }
+
+    /// The speed for the next frame's references from frame `h`'s fits: the median of
+    /// distance / frames back over the references the curves read well; with none, faster
+    /// when most patches were beyond the range (the references were too far back), slower
+    /// when below it (too near) down to a standstill, unchanged otherwise.
+    fn measure_speed(&mut self, h: usize) {
+        let m = &self.made[h];
+        let fits = &m.fits[..m.used];
+        self.scratch.0.clear();
+        self.scratch.0.extend(
+            fits.iter()
+                .filter(|f| f.offset_sigma_mm < WELL_READ_SIGMA_MM)
+                .map(|f| f.offset_mm / f.back as f64),
+        );
+        let (lo, hi) = self.window;
+        let slowest = lo / (2 * MAX_LAG) as f64;
+        if !self.scratch.0.is_empty() {
+            self.speed = median_in_place(&mut self.scratch.0);
+        } else {
+            // The adaptive references say which way they missed (the fixed ones are where
+            // they are, whatever the speed).
+            let (below, beyond) = fits
+                .iter()
+                .filter(|f| !self.short.contains(&f.back))
+                .fold((0, 0), |(a, b), f| (a + f.below_range, b + f.beyond_range));
+            if beyond > below {
+                self.speed = (self.speed * 2.0).max(slowest);
+            } else if below > beyond {
+                // Below the range even this far back: held (or creeping slower than the
+                // oldest reference can tell), so the track holds too.
+                self.speed = if self.speed / 2.0 < slowest {
+                    0.0
+                } else {
+                    self.speed / 2.0
+                };
+            }
+        }
+        self.speed = self.speed.min(2.0 * hi);
+    }
+
+    /// The elevational speed (mm per frame, unsigned) over the 8 frames before `index`.
+    fn recent_speed(&self, index: usize) -> f64 {
+        match index.checked_sub(1) {
+            Some(prev) if prev >= 1 => {
+                let m = prev.min(8);
+                (self.state_of(prev).elevation_mm - self.state_of(prev - m).elevation_mm).abs()
+                    / m as f64
+            }
+            _ => 0.0,
+        }
+    }
+
+    /// Where frame `index` is expected (one frame on at the recent speed in the believed
+    /// direction), and the place it moves away from: the frame far enough back that the motion
+    /// since is above the curves' noise (the lower end of their window).
+    fn expected(&self, index: usize, direction: f64) -> (f64, f64) {
+        let Some(prev) = index.checked_sub(1) else {
+            return (0.0, 0.0);
+        };
+        let speed = self.recent_speed(index);
+        let oldest = index.min(MAX_LAG);
+        let back = if speed > 1e-6 {
+            ((self.window.0 / speed).ceil() as usize).clamp(1, oldest)
+        } else {
+            oldest
+        };
+        (
+            self.state_of(prev).elevation_mm + direction * speed,
+            self.state_of(index - back).elevation_mm,
+        )
     }
 
     fn state_of(&self, index: usize) -> TrackedFrame {
@@ -486,10 +682,23 @@ impl SensorlessTracker {
     /// through the RANSAC filter; elsewhere the images' own plane.
     fn resolve(&mut self, index: usize) {
         let h = index % HISTORY;
-        let s = self.direction_before(index);
+        let direction = self.direction_before(index);
         let current = self.made[h].measured;
+        let (predicted, _) = self.expected(index, direction);
         for i in 0..self.made[h].used {
             let back = self.made[h].fits[i].back;
+            // The side of the reference f is on: the relative slopes take its sign.
+            let s = if back == 1 {
+                direction
+            } else {
+                let own = self.made[h].own[i].offset_mm;
+                side(
+                    predicted,
+                    self.state_of(index - back).elevation_mm,
+                    own,
+                    direction,
+                )
+            };
             let reference = &self.made[(index - back) % HISTORY];
             let relative = match (current, reference.measured) {
                 (Some(c), Some(r)) if reference.index == index - back => Some(r.inverse() * c),
@@ -561,62 +770,96 @@ impl SensorlessTracker {
         let made = &self.made[index % HISTORY];
         let fits = &made.fits[..made.used];
         let prev = self.state_of(index - 1);
-        // Direction from the pattern of distances (see the module documentation): each sign of
-        // the step to f − 1 places f; the distances to the older references, with their
-        // uncertainties, say which place fits (χ²). A reversal needs clear evidence (hysteresis):
-        // near a slowdown the two places are close and the curve flattest, and one false
-        // reversal would integrate the rest of the sweep backwards.
-        if let Some(f1) = fits.iter().find(|f| f.back == 1) {
-            let chi2 = |s: f64| {
-                let z = prev.elevation_mm + s * f1.offset_mm;
-                fits.iter()
-                    .filter(|f| f.back == 2)
-                    .map(|f| {
-                        let base = self.state_of(index - f.back);
-                        let sigma2 = f.offset_sigma_mm.powi(2) + f1.offset_sigma_mm.powi(2);
-                        ((z - base.elevation_mm).abs() - f.offset_mm).powi(2) / sigma2.max(1e-12)
-                    })
-                    .sum::<f64>()
-            };
-            let moving = f1.offset_mm > 2.0 * f1.offset_sigma_mm;
-            if moving && chi2(-direction) + REVERSAL_EVIDENCE < chi2(direction) {
-                direction = -direction;
+        // Where f is: every reference r says |z − z_r| = d_r (distances are magnitudes), with
+        // its uncertainty. Each candidate place z_r ± d_r is scored by χ² over all references
+        // (f − 1 included) and the candidates split by the direction of motion they imply
+        // from the frame far enough back for the motion since to show (`expected`). A reversal needs clear evidence (hysteresis): the other direction's best
+        // place must explain the distances better by [`REVERSAL_EVIDENCE`]; near a slowdown or
+        // a hold both directions explain them alike and the sign holds.
+        let base = |f: &ReferenceFit| self.state_of(index - f.back).elevation_mm;
+        let chi2 = |z: f64| {
+            fits.iter()
+                .map(|f| {
+                    let sigma2 = f.offset_sigma_mm.powi(2)
+                        + (CURVE_SIGMA_MM + CURVE_RELATIVE_SIGMA * f.offset_mm).powi(2);
+                    ((z - base(f)).abs() - f.offset_mm).powi(2) / sigma2
+                })
+                .sum::<f64>()
+        };
+        let (predicted, anchor) = self.expected(index, direction);
+        let (mut best_on, mut best_back) = (f64::INFINITY, f64::INFINITY);
+        for f in fits {
+            for sign in [-1.0, 1.0] {
+                let z = base(f) + sign * f.offset_mm;
+                let c = chi2(z);
+                if (z - anchor) * direction >= 0.0 {
+                    best_on = best_on.min(c);
+                } else {
+                    best_back = best_back.min(c);
+                }
             }
-            t.direction_evidence = chi2(-direction) - chi2(direction);
-            t.moving = moving && t.direction_evidence.abs() >= REVERSAL_EVIDENCE;
         }
-        let s = direction;
-        // Each reference proposes base + step, with the base's accumulated variance plus the
-        // step's; inverse-variance fusion then favours long baselines for slowly changing
-        // quantities (tilt and yaw), where short ones add up their errors frame after frame.
-        let fuse = |pick: &dyn Fn(&TrackedFrame, &ReferenceFit) -> (f64, f64)| {
+        // With no candidate on one side the references do not tell the directions apart
+        // (held still long enough, every one is on the same side of where f was long ago).
+        if best_on.is_finite() && best_back.is_finite() {
+            if best_back + REVERSAL_EVIDENCE < best_on {
+                direction = -direction;
+                t.direction_evidence = best_on - best_back;
+            } else {
+                t.direction_evidence = best_back - best_on;
+            }
+        }
+        t.moving = t.direction_evidence.abs() >= REVERSAL_EVIDENCE;
+        let predicted = if t.direction == direction {
+            predicted
+        } else {
+            self.expected(index, direction).0
+        };
+        // Each reference proposes base ± step on the side of it f is predicted on, with the
+        // base's accumulated variance plus the step's; inverse-variance fusion then favours long
+        // baselines for slowly changing quantities (tilt and yaw), where short ones add up their
+        // errors frame after frame.
+        let fuse = |pick: &dyn Fn(&TrackedFrame, &ReferenceFit, f64) -> (f64, f64)| {
             let (mut w_sum, mut v_sum) = (0.0, 0.0);
             for f in fits {
-                let (value, var) = pick(&self.state_of(index - f.back), f);
+                let b = self.state_of(index - f.back);
+                let s = if f.back == 1 {
+                    direction
+                } else {
+                    side(predicted, b.elevation_mm, f.offset_mm, direction)
+                };
+                let (value, var) = pick(&b, f, s);
                 let w = 1.0 / var.max(1e-12);
                 w_sum += w;
                 v_sum += w * value;
             }
             (w_sum > 0.0).then(|| (v_sum / w_sum, 1.0 / w_sum))
         };
-        let z = fuse(&|b, f| {
+        let z = fuse(&|b, f, s| {
             (
                 b.elevation_mm + s * f.offset_mm,
                 b.elevation_var + f.offset_sigma_mm.powi(2),
             )
         });
-        let tilt = fuse(&|b, f| (b.tilt + s * f.tilt, b.tilt_var + f.tilt_sigma.powi(2)));
-        let yaw = fuse(&|b, f| (b.yaw + s * f.yaw, b.yaw_var + f.yaw_sigma.powi(2)));
+        let tilt = fuse(&|b, f, s| (b.tilt + s * f.tilt, b.tilt_var + f.tilt_sigma.powi(2)));
+        let yaw = fuse(&|b, f, s| (b.yaw + s * f.yaw, b.yaw_var + f.yaw_sigma.powi(2)));
         match (z, tilt, yaw) {
             (Some(z), Some(tilt), Some(yaw)) => {
                 (t.elevation_mm, t.elevation_var) = z;
                 (t.tilt, t.tilt_var) = tilt;
                 (t.yaw, t.yaw_var) = yaw;
             }
+            // No reference read well (the probe faster than the curves can follow, or held
+            // longer than the references reach back): on at the recent speed, the orientation
+            // held, the elevation as uncertain as a step.
             _ => {
-                (t.elevation_mm, t.tilt, t.yaw) = (prev.elevation_mm, prev.tilt, prev.yaw);
-                (t.elevation_var, t.tilt_var, t.yaw_var) =
-                    (prev.elevation_var, prev.tilt_var, prev.yaw_var);
+                (t.elevation_mm, t.tilt, t.yaw) = (predicted, prev.tilt, prev.yaw);
+                let step = predicted - prev.elevation_mm;
+                (t.elevation_var, t.tilt_var, t.yaw_var) = (
+                    prev.elevation_var + step * step,
+                    prev.tilt_var,
+                    prev.yaw_var,
+                );
             }
         }
         // In-plane motion against the previous frame: median displacement, roll by least squares.
@@ -642,13 +885,13 @@ impl SensorlessTracker {
             t.axial_mm -= my;
             t.roll -= if den > 0.0 { num / den } else { 0.0 };
         }
-        t.direction = s;
+        t.direction = direction;
         t
     }
 
     /// The images' plane fit of slot `cur` against slot `reference` into the patches of
     /// `made[h].fits[r]` and `made[h].own[r]`; false when the patches do not determine a plane.
-    fn fit(&mut self, cur: usize, reference: usize, h: usize, r: usize) -> bool {
+    fn fit(&mut self, cur: usize, reference: usize, h: usize, r: usize, back: usize) -> bool {
         let (nv, ns) = (self.vectors, self.samples);
         let (cx, cy) = (
             (nv - 1) as f64 * self.pitch_mm / 2.0,
@@ -666,7 +909,7 @@ impl SensorlessTracker {
         );
         let g = &self.grid;
         let fit = &mut self.made[h].fits[r];
-        fit.back = self.references[r];
+        fit.back = back;
         // Rotational decorrelation: a relative tilt Δθ turns the beam, so scatterers across the
         // elevational beam (σ_el) shift axially by z·sinΔθ and the intensity correlation falls by
         // exp(−(4π sinΔθ / λ)² σ_el² / 2) beyond what the separation explains. With compensation
@@ -680,6 +923,7 @@ impl SensorlessTracker {
         let mut solution = None;
         for _ in 0..passes {
             fit.patches.clear();
+            (fit.below_range, fit.beyond_range) = (0, 0);
             for m in &self.matches {
                 let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
                 let mut rho = m.correlation;
@@ -726,7 +970,12 @@ impl SensorlessTracker {
                 };
                 // Not fully developed speckle, or mostly noise: left out of the plane (see
                 // `with_speckle_selection`, `with_noise_compensation`).
-                if noisy || self.max_contrast.is_some_and(|limit| m.contrast > limit) {
+                fit.below_range += usize::from(rho > RHO_CEIL);
+                fit.beyond_range += usize::from(rho < RHO_FLOOR);
+                if noisy
+                    || !(RHO_FLOOR..=RHO_CEIL).contains(&rho)
+                    || self.max_contrast.is_some_and(|limit| m.contrast > limit)
+                {
                     sigma = EXCLUDED_SIGMA_MM;
                 }
                 fit.patches.push(PatchEstimate {
@@ -738,6 +987,26 @@ impl SensorlessTracker {
                     dx_mm: m.dv * self.pitch_mm,
                     dy_mm: m.ds * self.spacing_mm,
                 });
+            }
+            // A depth row with more than a third of its patches out of the curves' range is left
+            // out whole: keeping the rest of it would keep only the patches that happened inside
+            // (near the floor the better correlated ones, read too short; near the top the
+            // worse, too long) and bias the row's distance.
+            let first_s = depth_range(g, ns, self.spacing_mm).0;
+            for r in self.rows.iter_mut() {
+                *r = (0, 0);
+            }
+            let row_of = |m: &PatchMatch| (m.sample - first_s) / g.step_samples;
+            for (m, p) in self.matches.iter().zip(&fit.patches) {
+                let r = &mut self.rows[row_of(m)];
+                r.0 += 1;
+                r.1 += usize::from(!(RHO_FLOOR..=RHO_CEIL).contains(&p.correlation));
+            }
+            for (m, p) in self.matches.iter().zip(fit.patches.iter_mut()) {
+                let (total, out) = self.rows[row_of(m)];
+                if out * 3 > total {
+                    p.sigma_mm = EXCLUDED_SIGMA_MM;
+                }
             }
             // Weighted least squares d = a + b x + c y.
             let mut ata = Matrix3::zeros();
@@ -758,6 +1027,21 @@ impl SensorlessTracker {
         let Some((inv, sol)) = solution else {
             return false;
         };
+        // Mostly beyond the curves' range: the few patches left in are the uncorrelated ones
+        // that happened above the floor, read as too short a distance with too much confidence.
+        // Not f − 1: faster than the curves can follow, its deep patches are all there is.
+        // And a plane needs a few patches the curves read at all.
+        let fit = &self.made[h].fits[r];
+        let read = fit
+            .patches
+            .iter()
+            .filter(|p| p.sigma_mm < EXCLUDED_SIGMA_MM)
+            .count();
+        if read < MIN_READ_PATCHES
+            || back > 1 && fit.beyond_range * BEYOND_RANGE_DENOMINATOR > fit.patches.len()
+        {
+            return false;
+        }
         self.made[h].own[r] = OwnPlane {
             offset_mm: sol[0],
             offset_sigma_mm: inv[(0, 0)].max(0.0).sqrt(),
@@ -767,6 +1051,26 @@ impl SensorlessTracker {
             tilt: sol[2].atan(),
         };
         true
+    }
+}
+
+/// The median of `v` (reordered; not empty), without allocating.
+fn median_in_place(v: &mut [f64]) -> f64 {
+    let n = v.len();
+    let (_, m, _) = v.select_nth_unstable_by(n / 2, f64::total_cmp);
+    *m
+}
+
+/// The side (±1) of a reference at `base`, `distance` away, that a frame predicted at
+/// `predicted` is on: the one of base ± distance nearer the prediction — unless the prediction
+/// is too near the base to tell them apart (the probe leaving a place it was held at, where
+/// the prediction is the hold), then the direction of motion.
+fn side(predicted: f64, base: f64, distance: f64, direction: f64) -> f64 {
+    let ahead = predicted - base;
+    if ahead.abs() > 0.5 * distance {
+        ahead.signum()
+    } else {
+        direction
     }
 }
 

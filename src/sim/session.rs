@@ -96,17 +96,16 @@ pub fn run_with_progress(
     Ok(summary)
 }
 
-/// The frames: rendered one by one (bounded memory) into `rf.cap`, truth in `truth/frames.csv`.
-fn write_rf(
+/// Renders the scenario's frames one by one (bounded memory): `each(frame, acquired, pose, rf)`
+/// with the frame's virtual host time of acquisition and its true `phantom_from_bscan`. The
+/// same scenario gives the same frames, whether written to a session or used in memory.
+pub fn render_frames<E>(
     s: &Scenario,
-    dir: &SessionDir,
-    progress: &mut dyn FnMut(usize, usize),
-) -> Result<usize, SessionError> {
+    mut each: impl FnMut(usize, u64, &Isometry3<f64>, &RfFrame) -> Result<(), E>,
+) -> Result<usize, E> {
     let mut renderer = Renderer::new(s.probe.clone(), s.phantom.clone(), s.seed);
     renderer.add_noise = s.electronic_noise;
     let g = renderer.geometry();
-    let mut recorder = RfRecorder::create(&dir.rf_capture(), g)?;
-    let mut truth = TruthWriter::create(&dir.truth_frames())?;
     let mut rf = RfFrame::new(g);
     let n = s.frames();
     for f in 0..n {
@@ -122,14 +121,30 @@ fn write_rf(
         rf.frame_number = f as u64;
         rf.digitiser_ticks = (t * g.sample_rate_hz).round() as u64;
         rf.committed = HostTime::from_nanos(acquired + COMMIT_DELAY_NS);
-        recorder.append(&rf)?;
+        each(f, acquired, &pose, &rf)?;
+    }
+    Ok(n)
+}
+
+/// The frames into `rf.cap`, truth in `truth/frames.csv`.
+fn write_rf(
+    s: &Scenario,
+    dir: &SessionDir,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<usize, SessionError> {
+    let mut recorder = RfRecorder::create(&dir.rf_capture(), s.probe.geometry())?;
+    let mut truth = TruthWriter::create(&dir.truth_frames())?;
+    let n = s.frames();
+    render_frames(s, |f, acquired_ns, pose, rf| -> Result<(), SessionError> {
+        recorder.append(rf)?;
         truth.append(&TruthFrame {
             frame: f as u64,
-            acquired_ns: acquired,
-            pose,
+            acquired_ns,
+            pose: *pose,
         })?;
         progress(f + 1, n);
-    }
+        Ok(())
+    })?;
     recorder.finish()?;
     truth.finish()?;
     Ok(n)

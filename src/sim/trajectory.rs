@@ -38,6 +38,10 @@ pub enum TrajectorySpec {
         /// Axial jitter from probe pressure, mm, about 1.5 Hz.
         #[serde(default)]
         pressure_mm: f64,
+        /// Holds along the way: the probe stops (tremor and pressure go on) once it has
+        /// travelled `at_mm` of the legs' path, for `hold_s`.
+        #[serde(default)]
+        pauses: Vec<Pause>,
     },
     /// The mechanism experiment: a grid of tilts × yaws, each held still.
     Mechanism {
@@ -63,6 +67,39 @@ pub enum TrajectorySpec {
     },
 }
 
+/// A hold of a sweep: where along the path (mm travelled, every leg counted as positive) and
+/// how long.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pause {
+    pub at_mm: f64,
+    pub hold_s: f64,
+}
+
+/// The sweep's speed variation runs at this frequency.
+const SPEED_VARIATION_HZ: f64 = 0.4;
+
+/// Distance travelled after `moving_s` of motion: ∫ v(1 + a sin(2π f τ)) dτ.
+fn travelled_mm(speed_mm_s: f64, variation: f64, moving_s: f64) -> f64 {
+    let w = TAU * SPEED_VARIATION_HZ;
+    speed_mm_s * (moving_s + variation * (1.0 - (w * moving_s).cos()) / w)
+}
+
+/// The motion time at which `travelled_mm` reaches `at_mm` (it increases: the speed stays above
+/// 0.1 v since the variation is below 0.9), by bisection.
+fn moving_time_at(speed_mm_s: f64, variation: f64, at_mm: f64) -> f64 {
+    let (mut lo, mut hi) = (0.0, at_mm / (speed_mm_s * (1.0 - variation)).max(1e-9));
+    for _ in 0..64 {
+        let mid = 0.5 * (lo + hi);
+        if travelled_mm(speed_mm_s, variation, mid) < at_mm {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
 impl TrajectorySpec {
     /// The mechanism experiment of the paper: 11 tilts from −16.4° to +2.2°, 7 yaws from −5.5°
     /// to +5.5°.
@@ -79,8 +116,12 @@ impl TrajectorySpec {
             TrajectorySpec::Sweep {
                 legs_mm,
                 speed_mm_s,
+                pauses,
                 ..
-            } => legs_mm.iter().map(|l| l.abs()).sum::<f64>() / speed_mm_s.max(1e-9),
+            } => {
+                legs_mm.iter().map(|l| l.abs()).sum::<f64>() / speed_mm_s.max(1e-9)
+                    + pauses.iter().map(|p| p.hold_s).sum::<f64>()
+            }
             TrajectorySpec::Mechanism {
                 tilts_deg,
                 yaws_deg,
@@ -97,6 +138,7 @@ impl TrajectorySpec {
                 legs_mm,
                 speed_mm_s,
                 speed_variation,
+                pauses,
                 ..
             } => {
                 if legs_mm.is_empty()
@@ -107,6 +149,19 @@ impl TrajectorySpec {
                         "a sweep needs legs, a positive speed and a speed variation below 0.9"
                             .into(),
                     );
+                }
+                let path: f64 = legs_mm.iter().map(|l| l.abs()).sum();
+                for (i, p) in pauses.iter().enumerate() {
+                    if !(p.at_mm.is_finite()
+                        && (0.0..=path).contains(&p.at_mm)
+                        && positive(p.hold_s))
+                    {
+                        return Err(format!(
+                            "pause {i}: at_mm must lie on the path (0 to {path} mm) and hold_s \
+                             be positive, not {} mm, {} s",
+                            p.at_mm, p.hold_s
+                        ));
+                    }
                 }
             }
             TrajectorySpec::Mechanism {
@@ -158,11 +213,28 @@ impl TrajectorySpec {
                 tremor_mm,
                 tremor_deg,
                 pressure_mm,
+                pauses,
             } => {
-                // Distance travelled: ∫ v(1 + a sin(2π f t)) dt.
-                let f = 0.4;
-                let travelled =
-                    speed_mm_s * (t + speed_variation * (1.0 - (TAU * f * t).cos()) / (TAU * f));
+                // The motion clock stands still during a pause: the time moved so far is t less
+                // the holds begun, a hold under way counted up to now.
+                let mut moving = t;
+                let mut held = 0.0;
+                let mut starts: Vec<(f64, f64)> = pauses
+                    .iter()
+                    .map(|p| {
+                        let at = moving_time_at(*speed_mm_s, *speed_variation, p.at_mm);
+                        (at, p.hold_s)
+                    })
+                    .collect();
+                starts.sort_by(|a, b| a.0.total_cmp(&b.0));
+                for (at, hold) in starts {
+                    if t < at + held {
+                        break;
+                    }
+                    moving = (t - held - hold).max(at);
+                    held += hold;
+                }
+                let travelled = travelled_mm(*speed_mm_s, *speed_variation, moving);
                 let total: f64 = legs_mm.iter().map(|l| l.abs()).sum();
                 let travelled = travelled.clamp(0.0, total);
                 let mut z = 0.0;
@@ -237,17 +309,28 @@ impl TrajectorySpec {
 mod tests {
     use super::*;
 
-    #[test]
-    fn sweep_with_a_direction_change_goes_out_and_back() {
-        let t = TrajectorySpec::Sweep {
-            legs_mm: vec![10.0, -4.0],
-            speed_mm_s: 5.0,
-            speed_variation: 0.0,
+    /// A sweep without rotation, tremor or pressure.
+    fn sweep(
+        legs_mm: Vec<f64>,
+        speed_mm_s: f64,
+        speed_variation: f64,
+        pauses: Vec<Pause>,
+    ) -> TrajectorySpec {
+        TrajectorySpec::Sweep {
+            legs_mm,
+            speed_mm_s,
+            speed_variation,
             rotation_deg: [0.0; 3],
             tremor_mm: 0.0,
             tremor_deg: 0.0,
             pressure_mm: 0.0,
-        };
+            pauses,
+        }
+    }
+
+    #[test]
+    fn sweep_with_a_direction_change_goes_out_and_back() {
+        let t = sweep(vec![10.0, -4.0], 5.0, 0.0, vec![]);
         assert!((t.duration_s() - 2.8).abs() < 1e-12);
         let z = |time: f64| {
             t.pose(time, Vector3::zeros(), Vector3::new(19.0, 20.0, 0.0))
@@ -258,6 +341,44 @@ mod tests {
         assert!((z(1.0) - 5.0).abs() < 1e-9);
         assert!((z(2.0) - 10.0).abs() < 1e-9);
         assert!((z(2.8) - 6.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_pause_holds_the_probe_where_it_says_and_for_as_long() {
+        let t = sweep(
+            vec![6.0, -2.0],
+            2.0,
+            0.4,
+            vec![Pause {
+                at_mm: 5.0,
+                hold_s: 0.7,
+            }],
+        );
+        assert!(t.check().is_ok());
+        assert!((t.duration_s() - 4.7).abs() < 1e-12);
+        let z = |time: f64| {
+            t.pose(time, Vector3::zeros(), Vector3::zeros())
+                .translation
+                .vector
+                .z
+        };
+        let start = moving_time_at(2.0, 0.4, 5.0);
+        assert!((z(start) - 5.0).abs() < 1e-9);
+        assert!((z(start + 0.35) - 5.0).abs() < 1e-9);
+        assert!((z(start + 0.7) - 5.0).abs() < 1e-9);
+        assert!(z(start + 0.75) > 5.0 && z(start - 0.05) < 5.0);
+        // Past the turn, and the whole path done by the end.
+        assert!((z(t.duration_s()) - 4.0).abs() < 1e-9);
+        let bad = sweep(
+            vec![6.0],
+            2.0,
+            0.0,
+            vec![Pause {
+                at_mm: 7.0,
+                hold_s: 0.5,
+            }],
+        );
+        assert!(bad.check().unwrap_err().contains("pause 0"));
     }
 
     #[test]
