@@ -71,17 +71,22 @@ fn curves() -> DecorrelationCurves {
 
 #[test]
 fn the_running_pipeline_allocates_nothing_after_warm_up() {
-    const FPS: f64 = 100.0;
+    // 60 frames/s: this build is unoptimised (opt-level 1) and the tracker, with its adaptive
+    // references, no longer keeps up with 100 here every time (frames dropped, their
+    // refinements with them); the allocations are what is tested.
+    const FPS: f64 = 60.0;
     const FRAMES: u64 = 900;
     const WARM_UP: u64 = 420;
     let dir = tempfile::tempdir().unwrap();
     let ring = dir.path().join("ring");
     let geometry = Geometry::new(32, 2600, 14, 66.67e6, 0.3);
     let mut writer = RingWriter::create(&ring, geometry, 8).unwrap();
-    // Sweeps of 200 frames at most: several end while the allocations are counted.
+    // Sweeps of 200 frames at most: several end while the allocations are counted. Always
+    // moving (any speed, 0 included, is above −1): the test pattern is no sweep, and the
+    // tracker holds still on it where nothing is read, which would end sweeps by stillness.
     let tracking = TrackingConfig {
         max_sweep_frames: 200,
-        moving_mm_s: 0.0,
+        moving_mm_s: -1.0,
         ..Default::default()
     };
     let mut align =
