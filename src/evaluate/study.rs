@@ -421,8 +421,8 @@ pub fn score_reversals(turns: &[usize], flips: &[usize]) -> (usize, usize) {
     (taken.iter().filter(|t| !**t).count(), missed)
 }
 
-/// Runs every sweep of the grid on `workers` threads (each with its own tracker made by
-/// `tracker`), calling `done(results so far)` after each; results in the grid's order.
+/// Runs every sweep of the grid on `workers` threads (each with its own default tracker),
+/// calling `done(sweeps finished)` after each; results in the grid's order.
 pub fn run_study(
     sweeps: &[StudySweep],
     curves: &DecorrelationCurves,
@@ -545,16 +545,16 @@ impl Report {
         ];
         let mut marginals = Vec::new();
         for (axis, value_of) in axes {
-            let mut values: Vec<String> = cells.iter().map(value_of).collect();
-            values.dedup();
-            let mut seen = Vec::new();
-            for v in values {
-                if seen.contains(&v) {
-                    continue;
+            // The axis's values in the grid's order, each once.
+            let mut values: Vec<String> = Vec::new();
+            for v in cells.iter().map(value_of) {
+                if !values.contains(&v) {
+                    values.push(v);
                 }
+            }
+            for v in values {
                 let summary = summarise(results.iter().filter(|r| value_of(&cells[r.cell]) == v));
-                marginals.push((axis.to_string(), v.clone(), summary));
-                seen.push(v);
+                marginals.push((axis.to_string(), v, summary));
             }
         }
         Report {

@@ -117,11 +117,9 @@ pub struct TrackedFrame {
     pub roll: f64,
     /// +1 or −1: the direction of elevational motion believed.
     pub direction: f64,
-    /// Whether the frame is seen to move: its step beyond twice its uncertainty *and* the older
-    /// references telling the two directions apart (|`direction_evidence`| ≥
-    /// [`REVERSAL_EVIDENCE`]). Held still, the step is the distance of two noisy images — more
-    /// than its uncertainty says — but both directions explain the older references alike;
-    /// false too when there are no older references yet.
+    /// Whether the frame is seen to move: its references tell the two directions apart
+    /// (|`direction_evidence`| ≥ [`REVERSAL_EVIDENCE`]). Held still, both directions explain
+    /// the distances alike; false too when the references do not place it on both sides.
     pub moving: bool,
     /// The direction's confidence: how much worse (χ², in units of the distances' variances) the
     /// other direction explains the distances to the older references; 0 without them. A
@@ -567,7 +565,7 @@ impl SensorlessTracker {
     }
 
     /// Frame `index`'s references into `lags`: the fixed ones, then [`ADAPTIVE_REFERENCES`]
-    /// lags whose separation at the recent speed (over the last 8 frames' track) falls at
+    /// lags whose separation at the speed the last frame measured (`measure_speed`) falls at
     /// the thirds of the curves' informative window — the oldest frames when there is no
     /// speed yet or the probe is held — each distinct and at most [`MAX_LAG`] back.
     fn choose_lags(&mut self, index: usize) {
