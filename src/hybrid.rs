@@ -9,7 +9,12 @@
 //! 3. the incremental orientation-only correction ([`crate::drift::IncrementalOrientation`]) over
 //!    the current *segment*: a sweep, with the frames of the speed window that started it, or the
 //!    frames between sweeps;
-//! 4. a [`PoseUpdate`] at once (revision 0), and when the segment ends, a [`ClosedSweep`] whose
+//! 4. the MT9-B's heading checked against the images' own yaw ([`crate::drift::magnetic`]):
+//!    while a magnetic disturbance lasts, the frames are flagged (`MAGNETIC_DISTURBANCE`) and
+//!    their measured orientation goes into the correction with its heading repaired from the
+//!    images (the frames since the disturbance began too, once it is seen: their final revision
+//!    has the repair, their first pose had not);
+//! 5. a [`PoseUpdate`] at once (revision 0), and when the segment ends, a [`ClosedSweep`] whose
 //!    [`ClosedSweep::finish`] gives the final correction (revision 1) of every frame of it — on
 //!    the caller's thread or another (the daemon's finishing thread), so that the fit over a long
 //!    sweep never holds up the next frame.
@@ -30,6 +35,7 @@
 //! allocates nothing (tested over the daemon's pipeline, `tests/no_allocation.rs`).
 
 use crate::align::Aligned;
+use crate::drift::magnetic::{repaired, HeadingConfig, HeadingMonitor};
 use crate::drift::sweep::{SweepBoundaries, SweepConfig, SweepEvent};
 use crate::drift::IncrementalOrientation;
 use crate::publish::flags;
@@ -113,6 +119,19 @@ impl Record {
         let f = &mut self.update.flags;
         *f &= !(flags::ORIENTATION_EXTRAPOLATED | flags::ORIENTATION_MISSING);
         *f |= flags::ORIENTATION_INTERPOLATED;
+    }
+
+    /// A magnetic disturbance seen after the frame's first pose: flagged, and its measurement
+    /// (unless repaired already) with the heading error `error_rad` taken out — the repaired
+    /// one, when there was one to repair.
+    fn repair_heading(&mut self, error_rad: f64) -> Option<UnitQuaternion<f64>> {
+        let f = &mut self.update.flags;
+        if *f & flags::MAGNETIC_DISTURBANCE != 0 {
+            return None;
+        }
+        *f |= flags::MAGNETIC_DISTURBANCE;
+        self.measured = self.measured.map(|m| repaired(m, error_rad));
+        self.measured
     }
 }
 
@@ -231,6 +250,8 @@ pub struct HybridTracker {
     config: HybridConfig,
     tracker: Option<SensorlessTracker>,
     boundaries: SweepBoundaries,
+    /// The MT9-B's heading against the images' (with the images tracked): one push per frame.
+    heading: HeadingMonitor,
     /// The sweep being corrected, if one is on.
     segment: Option<Box<Segment>>,
     /// Segments ready for the next sweep (boxed: they travel as closed sweeps, through the
@@ -255,6 +276,7 @@ impl HybridTracker {
         spare.extend((0..SEGMENTS).map(|_| Segment::new(&config)));
         HybridTracker {
             boundaries: SweepBoundaries::new(config.sweep),
+            heading: HeadingMonitor::new(HeadingConfig::default()),
             segment: None,
             spare,
             pending: VecDeque::with_capacity(1024),
@@ -288,6 +310,7 @@ impl HybridTracker {
             tracker.restart();
         }
         self.boundaries.restart();
+        self.heading.restart();
         self.first_time = None;
         self.last_sensorless = Isometry3::identity();
         self.last_corrected = Isometry3::identity();
@@ -407,7 +430,7 @@ impl HybridTracker {
     pub fn push(&mut self, input: FrameInput<'_>, out: &mut impl FnMut(Output<'_>)) {
         let first = *self.first_time.get_or_insert(input.acquired);
         let time_s = input.acquired.signed_nanos_since(first) as f64 * 1e-9;
-        let measured = match (input.orientation.value(), self.config.r_sb) {
+        let mut measured = match (input.orientation.value(), self.config.r_sb) {
             (Some(q_gs), Some(r_sb)) => Some(q_gs * r_sb),
             _ => None,
         };
@@ -449,6 +472,18 @@ impl HybridTracker {
                 (self.last_sensorless, None, 0.0)
             }
         };
+        if let Some(t) = &tracked {
+            let check = self.heading.push(t.image_yaw, measured);
+            if let Some(since) = check.since {
+                flag |= flags::MAGNETIC_DISTURBANCE;
+                measured = measured.map(|m| {
+                    self.heading
+                        .heading_error(self.heading.frames() - 1)
+                        .map_or(m, |e| repaired(m, e))
+                });
+                self.repair_heading(since);
+            }
+        }
         // The motion the images saw since the last frame, applied to the last corrected pose.
         let predicted = self.last_corrected * (self.last_sensorless.inverse() * sensorless);
         self.last_sensorless = sensorless;
@@ -513,6 +548,40 @@ impl HybridTracker {
             None => {
                 self.pending.push_back(record);
                 self.flush_pending(time_s - self.config.sweep.window_s, out);
+            }
+        }
+    }
+
+    /// A magnetic disturbance since monitor frame `since` (the current frame, about to be pushed,
+    /// is the monitor's last): the frames before this one from `since` on, where they are not
+    /// final yet (in the sweep on, or between sweeps), are flagged and their measurements
+    /// repaired for the correction.
+    fn repair_heading(&mut self, since: usize) {
+        let current = self.heading.frames() - 1;
+        for back in 1..=current.saturating_sub(since) {
+            let frame = current - back;
+            let Some(error) = self.heading.heading_error(frame) else {
+                continue;
+            };
+            match self.segment.as_mut() {
+                Some(segment) => {
+                    let Some(k) = segment.records.len().checked_sub(back) else {
+                        break;
+                    };
+                    if let Some(fixed) = segment.records[k].repair_heading(error) {
+                        segment.corrector.set_measured(k, fixed);
+                    }
+                }
+                None => {
+                    let Some(k) = self.pending.len().checked_sub(back) else {
+                        break;
+                    };
+                    let r = &mut self.pending[k];
+                    if let Some(fixed) = r.repair_heading(error) {
+                        // Between sweeps the corrected rotation is the measured one.
+                        r.update.corrected.rotation = fixed;
+                    }
+                }
             }
         }
     }

@@ -6,29 +6,50 @@ mod common;
 use common::{freehand, run_ok, truth_calibration};
 use freehand::session_dir::SessionDir;
 use freehand::sim::{session, Scenario};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-#[test]
-fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
+/// The shipped scenarios `files` (under config/scenarios) simulated into `dir` under their
+/// names, the decorrelation curves from the shipped decorrelation-steps session beside them, and
+/// a calibration file with the truth's R_SB and offsets for the session `sweep` (the
+/// calibration commands that make one are tested in tests/calibration_cli.rs): the curves' and
+/// the calibration's paths.
+fn simulated(
+    dir: &Path,
+    files: &[(&str, &str)],
+    sweep: &str,
+    with_tracker: bool,
+) -> (PathBuf, PathBuf) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
-    let dir = tempfile::tempdir().unwrap();
-    for name in ["decorrelation-steps", "speckle-rotation"] {
-        let s = Scenario::load(&root.join(format!("{name}.toml"))).unwrap();
-        session::run(&s, &dir.path().join(name)).unwrap();
+    for (name, file) in [("decorrelation-steps", "decorrelation-steps.toml")]
+        .iter()
+        .chain(files)
+    {
+        let s = Scenario::load(&root.join(file)).unwrap();
+        session::run(&s, &dir.join(name)).unwrap();
     }
-    let curves = dir.path().join("curves.json");
+    let curves = dir.join("curves.json");
     run_ok(
         freehand()
             .args(["sensorless", "calibrate"])
-            .arg(dir.path().join("decorrelation-steps"))
+            .arg(dir.join("decorrelation-steps"))
             .arg("--out")
             .arg(&curves),
     );
-    // A calibration file with the session's R_SB and sensor offset (the calibration commands
-    // that make one are tested in tests/calibration_cli.rs).
+    let cal = dir.join("cal.toml");
+    truth_calibration(&SessionDir::new(dir.join(sweep)), &cal, with_tracker);
+    (curves, cal)
+}
+
+#[test]
+fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let (curves, cal) = simulated(
+        dir.path(),
+        &[("speckle-rotation", "speckle-rotation.toml")],
+        "speckle-rotation",
+        true,
+    );
     let sweep = SessionDir::new(dir.path().join("speckle-rotation"));
-    let cal = dir.path().join("cal.toml");
-    truth_calibration(&sweep, &cal, true);
     let out = run_ok(
         freehand()
             .args(["evaluate", "drift"])
@@ -112,4 +133,123 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
     }
     let tilt = |name: &str| method(name)["median_tilt_error_deg"].as_f64().unwrap();
     assert!(tilt("orientation") < tilt("sensorless"), "{v}");
+}
+
+/// The paper's magnetic data set (the MT9-B passes a ferromagnetic part mid-sweep: a 5° heading
+/// bump) against an undisturbed one: the disturbance is seen, the orientation methods take the
+/// heading from the images while it lasts and keep the sensor's tilt; the undisturbed sweep is
+/// not flagged. Then the same sweep through the daemon's tracking stage: its poses carry the
+/// flag, the first poses from where it is seen, the final revisions from where it began.
+#[test]
+fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
+    use freehand::align::Aligned;
+    use freehand::calibrate::streams::OrientationTrack;
+    use freehand::drift::sweep::SweepConfig;
+    use freehand::evaluate::drift::{measured_orientations, DriftInputs};
+    use freehand::hybrid::{FrameInput, HybridConfig, HybridTracker, Output};
+    use freehand::publish::flags;
+    use freehand::sensorless::{DecorrelationCurves, PatchGrid};
+
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
+    let dir = tempfile::tempdir().unwrap();
+    let (curves, cal) = simulated(
+        dir.path(),
+        &[("magnetic", "paper/magnetic.toml")],
+        "magnetic",
+        false,
+    );
+    let sweep = SessionDir::new(dir.path().join("magnetic"));
+    let out = run_ok(
+        freehand()
+            .args(["evaluate", "drift-table"])
+            .arg(sweep.root())
+            .arg(root.join("paper/linear-5.toml"))
+            .arg("--work")
+            .arg(dir.path().join("paper"))
+            .arg("--curves")
+            .arg(&curves)
+            .arg("--calibration")
+            .arg(&cal)
+            .arg("--json"),
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let sessions = v["sessions"].as_array().unwrap();
+    let flagged = |s: &serde_json::Value| s["heading_disturbed_frames"].as_array().unwrap().len();
+    let (magnetic, linear) = (&sessions[0], &sessions[1]);
+    assert!(flagged(magnetic) >= 10, "{magnetic}");
+    assert_eq!(flagged(linear), 0, "{linear}");
+    let m = &magnetic["parts"][0]["methods"];
+    let of = |method: &str, key: &str| m[method][key].as_f64().unwrap();
+    // Issue 13's goals for this sweep: tilt within 0.1° (the filtered method, the daemon's),
+    // yaw no worse than the images alone (0.25° for the sensor's noise). Left to the sensor,
+    // the heading would be 5° off.
+    assert!(
+        of("orientation_filtered", "tilt_error_deg").abs() < 0.1,
+        "{magnetic}"
+    );
+    for method in ["orientation", "orientation_filtered"] {
+        assert!(
+            of(method, "worst_yaw_error_deg") < of("sensorless", "worst_yaw_error_deg") + 0.25,
+            "{method}: {magnetic}"
+        );
+    }
+
+    // The daemon's tracking stage on the same frames, the MT9-B's q_GS from its serial capture.
+    let frames = freehand::evaluate::sensorless::load_session(&sweep).unwrap();
+    let calibration = freehand::calibrate::file::CalibrationFile::load(&cal).unwrap();
+    let r_sb = calibration.r_sb().unwrap();
+    let track = OrientationTrack::of_serial_capture(&sweep.sensor_capture()).unwrap();
+    let inputs = DriftInputs {
+        sensor: &track,
+        r_sb,
+        sensor_offset_s: calibration.sensor_offset_s().unwrap(),
+        tracker: None,
+    };
+    let measured =
+        measured_orientations(&frames, inputs.sensor, r_sb, inputs.sensor_offset_s).unwrap();
+    let mut hybrid = HybridTracker::new(
+        HybridConfig {
+            centre: frames.scenario.centre(),
+            r_sb: Some(r_sb),
+            sweep: SweepConfig::default(),
+            max_segment_frames: 400,
+            references: vec![1, 2, 3],
+            grid: PatchGrid::default(),
+            speed_range_mm_s: [0.5, 20.0],
+        },
+        Some(DecorrelationCurves::load(&curves).unwrap()),
+    );
+    let (mut first, mut last) = (Vec::new(), std::collections::BTreeMap::new());
+    let mut closed = Vec::new();
+    let mut sink = |o: Output<'_>| match o {
+        Output::Pose(u) if u.revision == 0 => first.push((u.frame, u.flags)),
+        Output::Pose(u) => {
+            last.insert(u.frame, u.flags);
+        }
+        Output::SweepEnded(c) => closed.push(c),
+    };
+    hybrid.request_start(&mut sink);
+    for (e, m) in frames.envelopes.iter().zip(&measured) {
+        let input = FrameInput {
+            envelope: e,
+            acquired: e.committed,
+            orientation: Aligned::Interpolated(m * r_sb.inverse()),
+            dropped_before: false,
+        };
+        hybrid.push(input, &mut sink);
+    }
+    hybrid.request_end(&mut sink);
+    for mut c in closed {
+        c.finish(&mut |u| {
+            last.insert(u.frame, u.flags);
+        });
+    }
+    let disturbed = |f: &u32| f & flags::MAGNETIC_DISTURBANCE != 0;
+    let seen = first
+        .iter()
+        .position(|(_, f)| disturbed(f))
+        .expect("seen live");
+    let began = last.values().position(disturbed).expect("flagged finally");
+    assert!(began <= seen, "began {began}, seen {seen}");
+    assert!(last.len() == frames.envelopes.len() && first.len() == last.len());
 }

@@ -102,10 +102,19 @@ fn truncated_capture_replays_up_to_its_last_complete_record() {
     record_live(&capture, &dir.path().join("mt9b-cut"), 1);
     let (full, _) = replayed(&capture);
     let bytes = std::fs::read(&capture).unwrap();
+    // Cut inside the record that spans two thirds of the file (docs/capture-format.md: a
+    // header of 20 + M bytes, records of 20 + L), not at a record boundary, where the file
+    // would simply be shorter.
+    let u32_at = |k: usize| u32::from_le_bytes(bytes[k..k + 4].try_into().unwrap()) as usize;
+    let mut record = 20 + u32_at(12);
+    while record + 20 + u32_at(record + 4) < bytes.len() * 2 / 3 {
+        record += 20 + u32_at(record + 4);
+    }
+    assert_eq!(bytes[record..record + 2], [0xB5, 0x52], "a record's marker");
     let cut = dir.path().join("cut-short.cap");
-    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3 + 3]).unwrap();
+    std::fs::write(&cut, &bytes[..record + (20 + u32_at(record + 4)) / 2]).unwrap();
     let (partial, summary) = replayed(&cut);
-    assert!(summary.truncated_at.is_some());
+    assert_eq!(summary.truncated_at, Some(record as u64));
     assert!(
         partial.len() > 10 && partial.len() < full.len(),
         "{} of {}",

@@ -116,21 +116,24 @@ fn drift_of(
     o: &DriftOptions,
 ) -> anyhow::Result<freehand::evaluate::drift::DriftEvaluation> {
     let (frames, methods) = drift_methods_of(dir, o)?;
-    Ok(freehand::evaluate::drift::compare(
+    let mut evaluation = freehand::evaluate::drift::compare(
         &frames.scenario.name,
         &frames.truth,
         frames.scenario.centre(),
-        &methods,
-    ))
+        &methods.poses,
+    );
+    evaluation.set_heading_disturbed(&methods.heading_disturbed);
+    Ok(evaluation)
 }
 
-/// The session's frames and every drift-correction method's poses of them.
+/// The session's frames, every drift-correction method's poses of them and the frames whose
+/// measured heading was found disturbed.
 pub fn drift_methods_of(
     dir: &SessionDir,
     o: &DriftOptions,
 ) -> anyhow::Result<(
     sensorless::SessionFrames,
-    Vec<freehand::evaluate::drift::MethodPoses>,
+    freehand::evaluate::drift::DriftMethods,
 )> {
     let curves = DecorrelationCurves::load(&o.curves)?;
     let frames = sensorless::load_session(dir)?;

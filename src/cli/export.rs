@@ -49,7 +49,7 @@ pub fn run(a: ExportArgs) -> anyhow::Result<()> {
                 a.calibration.clone(),
                 a.true_calibration,
             );
-            Some(super::evaluate::drift_methods_of(&dir, &o)?.1)
+            Some(super::evaluate::drift_methods_of(&dir, &o)?.1.poses)
         }
         _ => None,
     };

@@ -9,14 +9,16 @@
 //!   (tracker), cubic correction curves fitted by Levenberg–Marquardt;
 //! - [`incremental`]: the orientation-only correction during the sweep, with revisions, whose
 //!   final revision is the batch result;
+//! - [`magnetic`]: magnetic disturbance of the sensor's heading, seen against the images' own
+//!   yaw; the disturbed measurements repaired (heading from the images, tilt and roll kept);
 //! - [`sweep`]: sweep boundaries — motion starts a sweep, stillness ends it, requests override.
 //!
 //! The tracker feeds the filter itself (`SensorlessTracker::push_oriented`); the evaluation is
-//! `crate::evaluate::drift`. Not yet here (issue 13): the incremental 6-DOF correction and
-//! magnetic-disturbance handling.
+//! `crate::evaluate::drift`. Not yet here (issue 13): the incremental 6-DOF correction.
 
 pub mod correction;
 pub mod incremental;
+pub mod magnetic;
 pub mod ransac;
 pub mod sweep;
 

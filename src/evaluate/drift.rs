@@ -7,6 +7,12 @@
 //! samples replayed from the serial capture on the same clock, shifted by the calibration file's
 //! temporal offset and interpolated at each frame's time (a local linear fit over ± one frame),
 //! turned into the B-scan's orientation M_f = R_GS(f) · R_SB with the calibration's R_SB.
+//!
+//! Where the MT9-B's heading disagrees with the images' ([`crate::drift::magnetic`]) the
+//! orientation methods take it from the images instead (the batch methods with the repairs over
+//! the finished sweep, the incremental one with the repairs as they came live). Each part reports, besides
+//! length and tilt, the worst yaw error over its frames: a heading disturbance that comes and
+//! goes within a part leaves its end unchanged.
 
 use super::sensorless::{
     elevation_and_tilt, part_error, sweep_parts, tracker as tracker_for, BiasReduction, PartError,
@@ -14,7 +20,9 @@ use super::sensorless::{
 };
 use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
+use crate::drift::magnetic::{heading_errors, repaired, HeadingConfig, HeadingMonitor};
 use crate::drift::{correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation};
+use crate::orientation::tilt_yaw_roll;
 use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -39,18 +47,33 @@ pub struct MethodResult {
     pub length_error_percent: f64,
     pub tilt_deg: f64,
     pub tilt_error_deg: f64,
+    /// The largest |yaw error| over the part's frames, each frame's yaw accumulated from the
+    /// part's first (degrees).
+    pub worst_yaw_error_deg: f64,
 }
 
-impl From<&PartError> for MethodResult {
-    fn from(p: &PartError) -> MethodResult {
+impl MethodResult {
+    fn new(p: &PartError, worst_yaw_error_deg: f64) -> MethodResult {
         MethodResult {
             length_mm: p.length_mm,
             length_error_mm: p.length_error_mm,
             length_error_percent: p.length_error_percent,
             tilt_deg: p.tilt_deg,
             tilt_error_deg: p.tilt_error_deg,
+            worst_yaw_error_deg,
         }
     }
+}
+
+/// Every frame's yaw (about the B-scan's y; degrees) against the part's first frame `a`, worst
+/// over frames a..=b against the truth's.
+fn worst_yaw_error(truth: &[Isometry3<f64>], poses: &[Isometry3<f64>], a: usize, b: usize) -> f64 {
+    let yaw = |p: &[Isometry3<f64>], f: usize| {
+        tilt_yaw_roll(&(p[a].rotation.inverse() * p[f].rotation))[1].to_degrees()
+    };
+    (a..=b)
+        .map(|f| (yaw(poses, f) - yaw(truth, f)).abs())
+        .fold(0.0, f64::max)
 }
 
 /// A part of the sweep with every method's result.
@@ -68,6 +91,9 @@ pub struct DriftPart {
 pub struct DriftEvaluation {
     pub session: String,
     pub parts: Vec<DriftPart>,
+    /// The frames whose measured heading was found disturbed (a magnetic disturbance) and left
+    /// out of the orientation methods.
+    pub heading_disturbed_frames: Vec<usize>,
     /// Per frame, the truth's and every method's accumulated elevation at the frame centre (mm)
     /// and tilt (degrees): the figure's traces ([`DriftEvaluation::figure_svg`]).
     #[serde(skip)]
@@ -175,6 +201,13 @@ pub struct DriftInputs<'a> {
 /// A method's name and its pose of every frame.
 pub type MethodPoses = (&'static str, Vec<Isometry3<f64>>);
 
+/// What [`drift_methods`] gives: every method's poses, and the frames whose measured heading was
+/// found disturbed (a magnetic disturbance) and taken from the images.
+pub struct DriftMethods {
+    pub poses: Vec<MethodPoses>,
+    pub heading_disturbed: Vec<bool>,
+}
+
 /// The methods of [`drift_methods`], by name.
 pub const METHODS: [&str; 5] = [
     "sensorless",
@@ -194,25 +227,27 @@ pub fn evaluate_drift(
     reduction: BiasReduction,
 ) -> Result<DriftEvaluation, DriftEvaluationError> {
     let methods = drift_methods(session, inputs, curves, grid, reduction)?;
-    Ok(compare(
+    let mut evaluation = compare(
         &session.scenario.name,
         &session.truth,
         session.scenario.centre(),
-        &methods,
-    ))
+        &methods.poses,
+    );
+    evaluation.set_heading_disturbed(&methods.heading_disturbed);
+    Ok(evaluation)
 }
 
 /// Every method's pose of every frame (`recon_from_bscan`, the reconstruction's frame each):
 /// the images alone, corrected with the MT9-B (batch, filtered, incremental as first
 /// published) and, with a tracker, 6-DOF — in the order of [`METHODS`] (six_dof only with a
-/// tracker).
+/// tracker); and the frames whose measured heading was found disturbed over the whole sweep.
 pub fn drift_methods(
     session: &SessionFrames,
     inputs: &DriftInputs<'_>,
     curves: &DecorrelationCurves,
     grid: &PatchGrid,
     reduction: BiasReduction,
-) -> Result<Vec<MethodPoses>, DriftEvaluationError> {
+) -> Result<DriftMethods, DriftEvaluationError> {
     let centre = session.scenario.centre();
     let mut tracker = tracker_for(session, curves, grid, reduction);
     let sensorless: Vec<Isometry3<f64>> = session
@@ -222,25 +257,58 @@ pub fn drift_methods(
         .collect();
     let measured =
         measured_orientations(session, inputs.sensor, inputs.r_sb, inputs.sensor_offset_s)?;
-    let corrected = correct_orientation(&sensorless, &measured, centre)?;
     // The same sweep tracked with the measured orientation: tilt and yaw from the sensor, the
-    // distance estimates through the RANSAC filter; then corrected.
-    let mut oriented = tracker_for(session, curves, grid, reduction);
-    let filtered: Vec<Isometry3<f64>> = session
-        .envelopes
+    // distance estimates through the RANSAC filter; the images' own yaw beside, to check the
+    // sensor's heading with. Where it is disturbed the measurement is repaired (the heading
+    // from the images) and the sweep tracked again with it.
+    let track = |measured: &[UnitQuaternion<f64>]| {
+        let mut oriented = tracker_for(session, curves, grid, reduction);
+        session
+            .envelopes
+            .iter()
+            .zip(measured)
+            .map(|(e, m)| oriented.push_oriented(e, *m))
+            .collect::<Vec<_>>()
+    };
+    let mut tracked = track(&measured);
+    let image_yaw: Vec<f64> = tracked.iter().map(|t| t.image_yaw).collect();
+    let errors = heading_errors(&image_yaw, &measured, HeadingConfig::default());
+    let fixed: Vec<UnitQuaternion<f64>> = measured
         .iter()
-        .zip(&measured)
-        .map(|(e, m)| SensorlessTracker::pose(&oriented.push_oriented(e, *m), centre))
+        .zip(&errors)
+        .map(|(m, e)| e.map_or(*m, |e| repaired(*m, e)))
+        .collect();
+    if errors.iter().any(Option::is_some) {
+        tracked = track(&fixed);
+    }
+    let filtered: Vec<Isometry3<f64>> = tracked
+        .iter()
+        .map(|t| SensorlessTracker::pose(t, centre))
         .collect();
     // The filtered sweep corrected incrementally, each frame's pose as first published (what
-    // a subscriber saw live).
+    // a subscriber saw live): the heading checked frame by frame, the frames of a disturbance
+    // repaired once it is seen (late measurements, as the daemon gives them).
     let mut incremental = IncrementalOrientation::new(centre);
-    let published: Vec<Isometry3<f64>> = filtered
-        .iter()
-        .zip(&measured)
-        .map(|(s, m)| incremental.push(*s, *m))
-        .collect();
-    let filtered = correct_orientation(&filtered, &measured, centre)?;
+    let mut monitor = HeadingMonitor::new(HeadingConfig::default());
+    let mut published = Vec::with_capacity(tracked.len());
+    for (f, ((s, m), yaw)) in filtered.iter().zip(&measured).zip(&image_yaw).enumerate() {
+        let check = monitor.push(*yaw, Some(*m));
+        let now = match check.since {
+            Some(since) => {
+                for (k, m) in measured.iter().enumerate().take(f).skip(since) {
+                    if let Some(e) = monitor.heading_error(k) {
+                        incremental.set_measured(k, repaired(*m, e));
+                    }
+                }
+                monitor.heading_error(f).map_or(*m, |e| repaired(*m, e))
+            }
+            None => *m,
+        };
+        published.push(incremental.push(*s, now));
+    }
+    let corrected = correct_orientation(&sensorless, &fixed, centre)?;
+    let filtered = correct_orientation(&filtered, &fixed, centre)?;
+    let disturbed = errors.iter().map(Option::is_some).collect();
     let six_dof = match inputs.tracker {
         Some((samples, offset)) => {
             let p = tracker_poses(session, samples, offset)?;
@@ -262,7 +330,10 @@ pub fn drift_methods(
     if let Some(six_dof) = six_dof {
         methods.push(("six_dof", six_dof.poses));
     }
-    Ok(methods)
+    Ok(DriftMethods {
+        poses: methods,
+        heading_disturbed: disturbed,
+    })
 }
 
 /// Every method's poses (one per frame, any reference frame) against the true poses, per part
@@ -273,8 +344,9 @@ pub fn compare(
     centre: Vector3<f64>,
     methods: &[MethodPoses],
 ) -> DriftEvaluation {
+    let true_poses = truth;
     let truth = elevation_and_tilt(truth, centre);
-    let methods: Vec<_> = methods
+    let series: Vec<_> = methods
         .iter()
         .map(|(name, poses)| (*name, elevation_and_tilt(poses, centre)))
         .collect();
@@ -288,12 +360,16 @@ pub fn compare(
                 frames: reference.frames,
                 true_length_mm: reference.true_length_mm,
                 true_tilt_deg: reference.true_tilt_deg,
-                methods: methods
+                methods: series
                     .iter()
-                    .map(|(name, (e, t))| {
+                    .zip(methods)
+                    .map(|((name, (e, t)), (_, poses))| {
                         (
                             *name,
-                            MethodResult::from(&part_error(span, (&truth.0, &truth.1), (e, t))),
+                            MethodResult::new(
+                                &part_error(span, (&truth.0, &truth.1), (e, t)),
+                                worst_yaw_error(true_poses, poses, span.1, span.2),
+                            ),
                         )
                     })
                     .collect(),
@@ -301,7 +377,7 @@ pub fn compare(
         })
         .collect();
     let series = std::iter::once(("truth", &truth))
-        .chain(methods.iter().map(|(name, s)| (*name, s)))
+        .chain(series.iter().map(|(name, s)| (*name, s)))
         .map(|(name, (e, t))| Series {
             name,
             elevation_mm: e.clone(),
@@ -311,11 +387,17 @@ pub fn compare(
     DriftEvaluation {
         session: session.to_string(),
         parts,
+        heading_disturbed_frames: Vec::new(),
         series,
     }
 }
 
 impl DriftEvaluation {
+    /// The frames found disturbed, from one flag per frame.
+    pub fn set_heading_disturbed(&mut self, disturbed: &[bool]) {
+        self.heading_disturbed_frames = (0..disturbed.len()).filter(|&f| disturbed[f]).collect();
+    }
+
     /// The paper's Figure 6 for this sweep (SVG): accumulated elevation and tilt, every method
     /// against the truth.
     pub fn figure_svg(&self) -> String {
@@ -334,11 +416,11 @@ impl DriftEvaluation {
     /// The paper's table form: one row per part and method.
     pub fn table(&self) -> String {
         let mut s = format!("{}\n", self.session);
-        s += "part      frames     method                    length (mm)  true (mm)  error (%)   tilt (°)  true (°)  tilt error (°)\n";
+        s += "part      frames     method                    length (mm)  true (mm)  error (%)   tilt (°)  true (°)  tilt error (°)  worst yaw error (°)\n";
         for p in &self.parts {
             for (name, m) in &p.methods {
                 s += &format!(
-                    "{:<9} {:>4}–{:<4}  {:<24} {:>11.2}  {:>9.2}  {:>9.1}  {:>9.2}  {:>8.2}  {:>14.2}\n",
+                    "{:<9} {:>4}–{:<4}  {:<24} {:>11.2}  {:>9.2}  {:>9.1}  {:>9.2}  {:>8.2}  {:>14.2}  {:>19.2}\n",
                     p.part,
                     p.frames[0],
                     p.frames[1],
@@ -348,9 +430,18 @@ impl DriftEvaluation {
                     m.length_error_percent,
                     m.tilt_deg,
                     p.true_tilt_deg,
-                    m.tilt_error_deg
+                    m.tilt_error_deg,
+                    m.worst_yaw_error_deg
                 );
             }
+        }
+        if !self.heading_disturbed_frames.is_empty() {
+            s += &format!(
+                "heading disturbed (magnetic) at {} frames, {}–{}: the heading from the images there, tilt and roll from the MT9-B\n",
+                self.heading_disturbed_frames.len(),
+                self.heading_disturbed_frames[0],
+                self.heading_disturbed_frames[self.heading_disturbed_frames.len() - 1]
+            );
         }
         s
     }
@@ -366,6 +457,9 @@ pub struct MethodSummary {
     pub worst_length_error_percent: f64,
     pub median_tilt_error_deg: f64,
     pub worst_tilt_error_deg: f64,
+    /// Of the parts' worst yaw errors.
+    pub median_yaw_error_deg: f64,
+    pub worst_yaw_error_deg: f64,
 }
 
 /// Every method's medians and worst cases over the parts of `evaluations`.
@@ -385,6 +479,7 @@ pub fn summary(evaluations: &[DriftEvaluation]) -> Vec<MethodSummary> {
                 .map(|m| m.length_error_percent.abs())
                 .collect();
             let tilt: Vec<f64> = results.iter().map(|m| m.tilt_error_deg.abs()).collect();
+            let yaw: Vec<f64> = results.iter().map(|m| m.worst_yaw_error_deg).collect();
             MethodSummary {
                 method,
                 parts: results.len(),
@@ -392,6 +487,8 @@ pub fn summary(evaluations: &[DriftEvaluation]) -> Vec<MethodSummary> {
                 worst_tilt_error_deg: tilt.iter().copied().fold(0.0, f64::max),
                 median_length_error_percent: super::quantile(&length, 0.5),
                 median_tilt_error_deg: super::quantile(&tilt, 0.5),
+                worst_yaw_error_deg: yaw.iter().copied().fold(0.0, f64::max),
+                median_yaw_error_deg: super::quantile(&yaw, 0.5),
             }
         })
         .collect()
@@ -400,17 +497,19 @@ pub fn summary(evaluations: &[DriftEvaluation]) -> Vec<MethodSummary> {
 /// The summary as a table.
 pub fn summary_table(summary: &[MethodSummary]) -> String {
     let mut s = String::from(
-        "method                    parts  |length error| median (%)  worst (%)  |tilt error| median (°)  worst (°)\n",
+        "method                    parts  |length error| median (%)  worst (%)  |tilt error| median (°)  worst (°)  yaw error median (°)  worst (°)\n",
     );
     for m in summary {
         s += &format!(
-            "{:<24}  {:>5}  {:>25.1}  {:>9.1}  {:>23.3}  {:>9.3}\n",
+            "{:<24}  {:>5}  {:>25.1}  {:>9.1}  {:>23.3}  {:>9.3}  {:>20.3}  {:>9.3}\n",
             m.method,
             m.parts,
             m.median_length_error_percent,
             m.worst_length_error_percent,
             m.median_tilt_error_deg,
-            m.worst_tilt_error_deg
+            m.worst_tilt_error_deg,
+            m.median_yaw_error_deg,
+            m.worst_yaw_error_deg
         );
     }
     s
@@ -437,6 +536,7 @@ mod tests {
                             length_error_percent: length,
                             tilt_deg: tilt,
                             tilt_error_deg: tilt,
+                            worst_yaw_error_deg: tilt.abs(),
                         },
                     )
                 })
@@ -453,6 +553,7 @@ mod tests {
                 part(&[("a", 2.0, -0.2), ("b", -3.0, 0.05)]),
                 part(&[("a", 4.0, 0.1), ("b", 0.5, 0.0)]),
             ],
+            heading_disturbed_frames: Vec::new(),
             series: Vec::new(),
         };
         let s = summary(&[e]);

@@ -17,7 +17,10 @@ pub mod flags {
     /// The images could not be tracked (no decorrelation curves, or the frame did not match its
     /// references): the sensorless pose did not move.
     pub const SENSORLESS_LOST: u32 = 1 << 3;
-    /// Reserved for the magnetic-disturbance detection (not set yet).
+    /// The MT9-B's heading disagrees with the images' (a magnetic disturbance,
+    /// `crate::drift::magnetic`): the correction takes the heading from the images here, tilt
+    /// and roll from the sensor. Set on the first pose from the frame the disturbance is seen
+    /// at, and on the final revision of the frames since it began.
     pub const MAGNETIC_DISTURBANCE: u32 = 1 << 4;
     /// The first frame of a sweep.
     pub const SWEEP_START: u32 = 1 << 5;

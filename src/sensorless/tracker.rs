@@ -136,6 +136,12 @@ pub struct TrackedFrame {
     pub elevation_var: f64,
     pub tilt_var: f64,
     pub yaw_var: f64,
+    /// The yaw the images say on their own (rad), accumulated as `yaw` is but from each pair's
+    /// own plane: `yaw` itself when the frames come without an orientation
+    /// ([`SensorlessTracker::push`]); with one ([`SensorlessTracker::push_oriented`]), where
+    /// `yaw` takes the sensor's, what the images saw independently of it — the check of the
+    /// sensor's magnetic heading ([`crate::drift::magnetic`]).
+    pub image_yaw: f64,
 }
 
 /// Where a frame's elevational speed stands against what the references can read.
@@ -147,6 +153,10 @@ pub enum StepRange {
     Within,
     Above,
 }
+
+/// What a reference proposes for a quantity of the frame (value and variance) from its base's
+/// state, its fit, its own plane and the side of it the frame is on (`combine`).
+type Proposal = dyn Fn(&TrackedFrame, &ReferenceFit, &OwnPlane, f64) -> (f64, f64);
 
 /// A frame's image kept for use as a reference.
 struct Slot {
@@ -817,41 +827,48 @@ impl SensorlessTracker {
         // base's accumulated variance plus the step's; inverse-variance fusion then favours long
         // baselines for slowly changing quantities (tilt and yaw), where short ones add up their
         // errors frame after frame.
-        let fuse = |pick: &dyn Fn(&TrackedFrame, &ReferenceFit, f64) -> (f64, f64)| {
+        let owns = &made.own[..made.used];
+        let fuse = |pick: &Proposal| {
             let (mut w_sum, mut v_sum) = (0.0, 0.0);
-            for f in fits {
+            for (f, own) in fits.iter().zip(owns) {
                 let b = self.state_of(index - f.back);
                 let s = if f.back == 1 {
                     direction
                 } else {
                     side(predicted, b.elevation_mm, f.offset_mm, direction)
                 };
-                let (value, var) = pick(&b, f, s);
+                let (value, var) = pick(&b, f, own, s);
                 let w = 1.0 / var.max(1e-12);
                 w_sum += w;
                 v_sum += w * value;
             }
             (w_sum > 0.0).then(|| (v_sum / w_sum, 1.0 / w_sum))
         };
-        let z = fuse(&|b, f, s| {
+        let z = fuse(&|b, f, _, s| {
             (
                 b.elevation_mm + s * f.offset_mm,
                 b.elevation_var + f.offset_sigma_mm.powi(2),
             )
         });
-        let tilt = fuse(&|b, f, s| (b.tilt + s * f.tilt, b.tilt_var + f.tilt_sigma.powi(2)));
-        let yaw = fuse(&|b, f, s| (b.yaw + s * f.yaw, b.yaw_var + f.yaw_sigma.powi(2)));
-        match (z, tilt, yaw) {
-            (Some(z), Some(tilt), Some(yaw)) => {
+        let tilt = fuse(&|b, f, _, s| (b.tilt + s * f.tilt, b.tilt_var + f.tilt_sigma.powi(2)));
+        let yaw = fuse(&|b, f, _, s| (b.yaw + s * f.yaw, b.yaw_var + f.yaw_sigma.powi(2)));
+        // The images' own yaw, weighted as the pairs' own planes are (the variance is only the
+        // weight: `yaw_var` is the one reported).
+        let image_yaw =
+            fuse(&|b, _, own, s| (b.image_yaw + s * own.yaw, b.yaw_var + own.yaw_sigma.powi(2)));
+        match (z, tilt, yaw, image_yaw) {
+            (Some(z), Some(tilt), Some(yaw), Some((image_yaw, _))) => {
                 (t.elevation_mm, t.elevation_var) = z;
                 (t.tilt, t.tilt_var) = tilt;
                 (t.yaw, t.yaw_var) = yaw;
+                t.image_yaw = image_yaw;
             }
             // No reference read well (the probe faster than the curves can follow, or held
             // longer than the references reach back): on at the recent speed, the orientation
             // held, the elevation as uncertain as a step.
             _ => {
                 (t.elevation_mm, t.tilt, t.yaw) = (predicted, prev.tilt, prev.yaw);
+                t.image_yaw = prev.image_yaw;
                 let step = predicted - prev.elevation_mm;
                 (t.elevation_var, t.tilt_var, t.yaw_var) = (
                     prev.elevation_var + step * step,

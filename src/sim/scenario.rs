@@ -22,6 +22,9 @@ pub struct SensorSpec {
     pub heading_walk_deg_per_sqrt_s: f64,
     pub magnetic_peak_deg: f64,
     pub magnetic_at_s: f64,
+    /// The disturbance's time scale: the heading error is a Gaussian bump of this standard
+    /// deviation (s) about `magnetic_at_s`.
+    pub magnetic_width_s: f64,
     /// The sensor reports the orientation of this long ago (its lag behind the frames), ms.
     pub latency_ms: f64,
     pub clock_drift_ppm: f64,
@@ -38,6 +41,7 @@ impl Default for SensorSpec {
             heading_walk_deg_per_sqrt_s: 0.02,
             magnetic_peak_deg: 0.0,
             magnetic_at_s: 0.0,
+            magnetic_width_s: 1.0,
             latency_ms: 12.0,
             clock_drift_ppm: 300.0,
         }
@@ -52,7 +56,7 @@ impl SensorSpec {
             heading_walk_deg_per_sqrt_s: self.heading_walk_deg_per_sqrt_s,
             magnetic_peak_deg: self.magnetic_peak_deg,
             magnetic_at_s: self.magnetic_at_s,
-            magnetic_width_s: 1.0,
+            magnetic_width_s: self.magnetic_width_s,
             seed,
         }
     }

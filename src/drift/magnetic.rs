@@ -1,0 +1,337 @@
+//! Magnetic disturbance of the MT9-B's heading. The sensor's yaw comes from its magnetometer and
+//! fails near ferromagnetic parts (the paper's roll–yaw experiment); its tilt and roll come from
+//! gravity and do not. A disturbance shows as a disagreement between the heading change the sensor
+//! measures and the yaw change the images see on their own (`TrackedFrame::image_yaw`: each frame
+//! pair's own plane, never the sensor's): slow, over a window, or a jump from one frame to the
+//! next.
+//!
+//! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; a push allocates
+//! nothing). While a disturbance lasts, the heading error of each frame is estimated as the
+//! disagreement since the last frame trusted before it, and the measurement is repaired
+//! ([`repaired`]): its heading then follows the images from that frame, its tilt and roll stay
+//! the sensor's. So the correction takes tilt and roll from the sensor and the heading from the
+//! images while the disturbance lasts; the daemon flags the frames (`MAGNETIC_DISTURBANCE`). A
+//! disturbance is seen only once the window's disagreement has grown past the onset threshold,
+//! so the frames since the last one trusted are repaired and flagged after the fact
+//! ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live path's first poses of
+//! those frames carry the disturbed heading, their final revision does not.
+//!
+//! The thresholds are set above what the undisturbed sweeps show: the sensor's noise (0.3° per
+//! axis per sample) and the images' own yaw drift, up to about 2° over half a second on the
+//! paper's tissue sweeps and 3° on the speckle sweep with deliberate rotation
+//! (docs/drift-correction.md, "Magnetic disturbance").
+
+use crate::orientation::tilt_yaw_roll;
+use nalgebra::UnitQuaternion;
+
+/// When a disagreement is a disturbance.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HeadingConfig {
+    /// The window over which the sensor's heading change is compared with the images' (frames).
+    pub window_frames: usize,
+    /// A disagreement over the window beyond this starts a disturbance (rad).
+    pub onset_rad: f64,
+    /// A disagreement from one frame to the next beyond this starts one at once (rad).
+    pub jump_rad: f64,
+    /// A disturbance ends when the sensor agrees again with the images since the last frame
+    /// trusted before it, within this (rad) ...
+    pub release_rad: f64,
+    /// ... and this much more per frame since that frame (the images' own yaw drift; rad per
+    /// frame).
+    pub drift_rad_per_frame: f64,
+}
+
+impl Default for HeadingConfig {
+    fn default() -> HeadingConfig {
+        HeadingConfig {
+            window_frames: 15,
+            onset_rad: 3.5f64.to_radians(),
+            jump_rad: 1.5f64.to_radians(),
+            release_rad: 1.0f64.to_radians(),
+            drift_rad_per_frame: 0.02f64.to_radians(),
+        }
+    }
+}
+
+/// One frame's verdict.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct HeadingCheck {
+    /// The sensor's heading change minus the images' yaw change over the window (or, during a
+    /// disturbance, since the last frame trusted), rad; 0 until the window has filled.
+    pub disagreement_rad: f64,
+    /// The frame's measured heading is disturbed.
+    pub disturbed: bool,
+    /// During a disturbance, its first frame (counted from the monitor's first push or
+    /// restart): the frames from there on are disturbed, including ones already pushed.
+    pub since: Option<usize>,
+}
+
+/// The measured B-scan orientation with a heading error `error_rad` (as the monitor measures it:
+/// yaw about the B-scan's y) taken out.
+pub fn repaired(measured: UnitQuaternion<f64>, error_rad: f64) -> UnitQuaternion<f64> {
+    measured * crate::orientation::rotation(0.0, -error_rad, 0.0)
+}
+
+/// The sensor's yaw change from `then` to `now` minus the images'.
+fn disagreement(then: Seen, now: Seen) -> Option<f64> {
+    match (then.measured, now.measured) {
+        (Some(a), Some(b)) => {
+            Some(tilt_yaw_roll(&(a.inverse() * b))[1] - (now.image_yaw - then.image_yaw))
+        }
+        _ => None,
+    }
+}
+
+/// A frame as the monitor keeps it.
+#[derive(Clone, Copy)]
+struct Seen {
+    measured: Option<UnitQuaternion<f64>>,
+    image_yaw: f64,
+    /// Judged disturbed: not a reference for the window's comparison.
+    disturbed: bool,
+}
+
+/// The frame-by-frame decision. See the module documentation.
+pub struct HeadingMonitor {
+    config: HeadingConfig,
+    /// The last `size` frames (`window_frames + 1`), oldest overwritten.
+    ring: Vec<Seen>,
+    size: usize,
+    frames: usize,
+    /// During a disturbance: its first frame, the last frame trusted before it and that frame's
+    /// number.
+    disturbance: Option<(usize, Seen, usize)>,
+}
+
+impl HeadingMonitor {
+    pub fn new(config: HeadingConfig) -> HeadingMonitor {
+        let window = config.window_frames.max(1);
+        HeadingMonitor {
+            config: HeadingConfig {
+                window_frames: window,
+                ..config
+            },
+            ring: Vec::with_capacity(window + 1),
+            size: window + 1,
+            frames: 0,
+            disturbance: None,
+        }
+    }
+
+    /// Ready for a new track (its buffer kept).
+    pub fn restart(&mut self) {
+        self.ring.clear();
+        self.frames = 0;
+        self.disturbance = None;
+    }
+
+    /// Frames pushed since the start or the last restart.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// During a disturbance, frame `frame`'s heading error: the disagreement since the last
+    /// frame trusted (for the frames of the disturbance still kept: the last `window_frames`);
+    /// `None` otherwise.
+    pub fn heading_error(&self, frame: usize) -> Option<f64> {
+        let (since, trusted, _) = self.disturbance?;
+        if frame < since || frame >= self.frames {
+            return None;
+        }
+        disagreement(trusted, self.back(self.frames - 1 - frame)?)
+    }
+
+    /// Frame `frames() - 1 - back`, if still kept.
+    fn back(&self, back: usize) -> Option<Seen> {
+        let n = self.size;
+        (back < self.frames.min(n)).then(|| self.ring[(self.frames - 1 - back) % n])
+    }
+
+    /// The next frame: the images' own accumulated yaw (`TrackedFrame::image_yaw`) and the
+    /// B-scan's measured orientation M_f, when the sensor gave one.
+    pub fn push(&mut self, image_yaw: f64, measured: Option<UnitQuaternion<f64>>) -> HeadingCheck {
+        let seen = Seen {
+            measured,
+            image_yaw,
+            disturbed: false,
+        };
+        let n = self.size;
+        if self.ring.len() < n {
+            self.ring.push(seen);
+        } else {
+            self.ring[self.frames % n] = seen;
+        }
+        let f = self.frames;
+        self.frames += 1;
+        let check = self.judge(f, image_yaw, measured);
+        self.ring[f % n].disturbed = check.disturbed;
+        check
+    }
+
+    fn judge(
+        &mut self,
+        f: usize,
+        image_yaw: f64,
+        measured: Option<UnitQuaternion<f64>>,
+    ) -> HeadingCheck {
+        let c = self.config;
+        let now = Seen {
+            measured,
+            image_yaw,
+            disturbed: false,
+        };
+        let disagreement = |then: Seen| disagreement(then, now);
+        let over_window = self
+            .back(c.window_frames)
+            .filter(|then| !then.disturbed)
+            .and_then(disagreement);
+        match self.disturbance {
+            None => {
+                let jump = self
+                    .back(1)
+                    .and_then(disagreement)
+                    .filter(|d| d.abs() > c.jump_rad);
+                let onset = over_window.filter(|d| d.abs() > c.onset_rad);
+                // A jump is at this frame; a slow disturbance began within the window.
+                let start = match (jump, onset) {
+                    (Some(_), _) => Some((f, 1)),
+                    (None, Some(_)) => Some((f + 1 - c.window_frames, c.window_frames)),
+                    (None, None) => None,
+                };
+                if let Some((since, back)) = start {
+                    let trusted = self.back(back).expect("kept");
+                    self.disturbance = Some((since, trusted, since - 1));
+                    return HeadingCheck {
+                        disagreement_rad: disagreement(trusted).unwrap_or(0.0),
+                        disturbed: true,
+                        since: Some(since),
+                    };
+                }
+                HeadingCheck {
+                    disagreement_rad: over_window.unwrap_or(0.0),
+                    disturbed: false,
+                    since: None,
+                }
+            }
+            Some((since, trusted, trusted_frame)) => {
+                let from_trusted = disagreement(trusted);
+                let allowed = c.release_rad + c.drift_rad_per_frame * (f - trusted_frame) as f64;
+                let agrees = from_trusted.is_some_and(|d| d.abs() < allowed)
+                    && over_window.is_none_or(|d| d.abs() < c.onset_rad);
+                if agrees {
+                    self.disturbance = None;
+                }
+                HeadingCheck {
+                    disagreement_rad: from_trusted.unwrap_or(0.0),
+                    disturbed: !agrees,
+                    since: (!agrees).then_some(since),
+                }
+            }
+        }
+    }
+}
+
+/// The heading error of every frame of a finished sweep: the monitor over them in order, each
+/// disturbance's frames with their estimated error (`None`: undisturbed).
+pub fn heading_errors(
+    image_yaw: &[f64],
+    measured: &[UnitQuaternion<f64>],
+    config: HeadingConfig,
+) -> Vec<Option<f64>> {
+    let mut monitor = HeadingMonitor::new(config);
+    let mut errors = vec![None; image_yaw.len()];
+    for (f, (&yaw, m)) in image_yaw.iter().zip(measured).enumerate() {
+        if let Some(since) = monitor.push(yaw, Some(*m)).since {
+            for (k, e) in errors.iter_mut().enumerate().take(f + 1).skip(since) {
+                *e = monitor.heading_error(k).or(*e);
+            }
+        }
+    }
+    errors
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::orientation::rotation;
+
+    /// A sweep turning slowly in yaw (the images see it exactly), the sensor's heading
+    /// disturbed by `bump(f)` (rad) on top.
+    fn sweep(frames: usize, bump: impl Fn(usize) -> f64) -> (Vec<f64>, Vec<UnitQuaternion<f64>>) {
+        let base = rotation(-90f64.to_radians(), 0.0, 0.0);
+        (0..frames)
+            .map(|f| {
+                let yaw = 0.02f64.to_radians() * f as f64;
+                // Sensor noise, deterministic: about 0.2° per axis.
+                let noise = rotation(
+                    0.0035 * (f as f64 * 1.7).sin(),
+                    0.0035 * (f as f64 * 2.3).cos(),
+                    0.0,
+                );
+                (yaw, base * rotation(0.0, yaw + bump(f), 0.0) * noise)
+            })
+            .unzip()
+    }
+
+    #[test]
+    fn an_undisturbed_sweep_is_never_flagged() {
+        let (yaw, measured) = sweep(200, |_| 0.0);
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        assert!(errors.iter().all(Option::is_none));
+    }
+
+    /// A 6° bump of heading error (0.3 s standard deviation at 30 frames/s) mid-sweep: flagged
+    /// while it lasts, from before its steep flank to after it, and nowhere else; the repaired
+    /// headings within 1° of the truth (the error is up to 6°).
+    #[test]
+    fn a_heading_bump_is_flagged_while_it_lasts() {
+        let bump = |f: usize| {
+            let u = (f as f64 - 100.0) / 9.0;
+            6f64.to_radians() * (-0.5 * u * u).exp()
+        };
+        let (yaw, measured) = sweep(200, bump);
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        let flagged: Vec<bool> = errors.iter().map(Option::is_some).collect();
+        let first = flagged.iter().position(|&d| d).expect("flagged");
+        let last = flagged.iter().rposition(|&d| d).expect("flagged");
+        // Where the error exceeds half a degree: about frames 80–120.
+        assert!((70..=85).contains(&first), "first flagged {first}");
+        assert!((108..=125).contains(&last), "last flagged {last}");
+        assert!(flagged[first..=last].iter().all(|&d| d));
+        let (_, truth) = sweep(200, |_| 0.0);
+        for (f, e) in errors.iter().enumerate() {
+            let m = e.map_or(measured[f], |e| repaired(measured[f], e));
+            let off = m.angle_to(&truth[f]).to_degrees();
+            // Repaired: the images' heading; released once within the release threshold.
+            let allowed = if e.is_some() { 1.0 } else { 2.5 };
+            assert!(off < allowed, "frame {f}: {off}° off ({e:?})");
+        }
+    }
+
+    /// A 3° step of the heading that the images do not see: flagged from its frame at once,
+    /// and for as long as the sensor stays off.
+    #[test]
+    fn a_jump_the_images_do_not_see_is_flagged_from_its_frame() {
+        let step = |f: usize| if (60..120).contains(&f) { 0.05 } else { 0.0 };
+        let (yaw, measured) = sweep(200, step);
+        let mut monitor = HeadingMonitor::new(HeadingConfig::default());
+        let checks: Vec<HeadingCheck> = yaw
+            .iter()
+            .zip(&measured)
+            .map(|(&y, m)| monitor.push(y, Some(*m)))
+            .collect();
+        assert!(checks[..60].iter().all(|c| !c.disturbed));
+        assert_eq!(checks[60].since, Some(60));
+        assert!(checks[60..120].iter().all(|c| c.disturbed));
+        assert!(checks[121..].iter().all(|c| !c.disturbed), "released");
+    }
+
+    #[test]
+    fn frames_without_a_measurement_neither_start_nor_end_a_disturbance() {
+        let mut monitor = HeadingMonitor::new(HeadingConfig::default());
+        for f in 0..40 {
+            assert!(!monitor.push(0.001 * f as f64, None).disturbed);
+        }
+        assert_eq!(monitor.frames(), 40);
+    }
+}
