@@ -40,6 +40,27 @@ fn simulated(
     (curves, cal)
 }
 
+/// `freehand evaluate COMMAND INPUTS… [--work WORK] --curves CURVES --calibration CAL --json`,
+/// its output.
+fn evaluated(
+    command: &str,
+    inputs: &[PathBuf],
+    work: Option<&Path>,
+    (curves, cal): (&Path, &Path),
+) -> serde_json::Value {
+    let mut c = freehand();
+    c.args(["evaluate", command]).args(inputs);
+    if let Some(work) = work {
+        c.arg("--work").arg(work);
+    }
+    c.arg("--curves")
+        .arg(curves)
+        .arg("--calibration")
+        .arg(cal)
+        .arg("--json");
+    serde_json::from_slice(&run_ok(&mut c).stdout).unwrap()
+}
+
 #[test]
 fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
     let dir = tempfile::tempdir().unwrap();
@@ -50,17 +71,12 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         true,
     );
     let sweep = SessionDir::new(dir.path().join("speckle-rotation"));
-    let out = run_ok(
-        freehand()
-            .args(["evaluate", "drift"])
-            .arg(sweep.root())
-            .arg("--curves")
-            .arg(&curves)
-            .arg("--calibration")
-            .arg(&cal)
-            .arg("--json"),
+    let v = evaluated(
+        "drift",
+        &[sweep.root().to_path_buf()],
+        None,
+        (&curves, &cal),
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let part = &v["parts"][0];
     assert_eq!(part["part"], "forward");
     let error = |method: &str| part["methods"][method]["tilt_error_deg"].as_f64().unwrap();
@@ -105,20 +121,15 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
 
     // Two of the paper's data sets, simulated by drift-table itself, with the same calibration.
     let paper = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios/paper");
-    let out = run_ok(
-        freehand()
-            .args(["evaluate", "drift-table"])
-            .arg(paper.join("linear-5.toml"))
-            .arg(paper.join("direction-change-5.toml"))
-            .arg("--work")
-            .arg(dir.path().join("paper"))
-            .arg("--curves")
-            .arg(&curves)
-            .arg("--calibration")
-            .arg(&cal)
-            .arg("--json"),
+    let v = evaluated(
+        "drift-table",
+        &[
+            paper.join("linear-5.toml"),
+            paper.join("direction-change-5.toml"),
+        ],
+        Some(&dir.path().join("paper")),
+        (&curves, &cal),
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["sessions"].as_array().unwrap().len(), 2);
     let summary = v["summary"].as_array().unwrap();
     let method = |name: &str| summary.iter().find(|m| m["method"] == name).unwrap();
@@ -159,20 +170,12 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
         false,
     );
     let sweep = SessionDir::new(dir.path().join("magnetic"));
-    let out = run_ok(
-        freehand()
-            .args(["evaluate", "drift-table"])
-            .arg(sweep.root())
-            .arg(root.join("paper/linear-5.toml"))
-            .arg("--work")
-            .arg(dir.path().join("paper"))
-            .arg("--curves")
-            .arg(&curves)
-            .arg("--calibration")
-            .arg(&cal)
-            .arg("--json"),
+    let v = evaluated(
+        "drift-table",
+        &[sweep.root().to_path_buf(), root.join("paper/linear-5.toml")],
+        Some(&dir.path().join("paper")),
+        (&curves, &cal),
     );
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let sessions = v["sessions"].as_array().unwrap();
     let flagged = |s: &serde_json::Value| s["heading_disturbed_frames"].as_array().unwrap().len();
     let (magnetic, linear) = (&sessions[0], &sessions[1]);
