@@ -107,15 +107,18 @@ pub enum Output<'a> {
 struct Record {
     update: PoseUpdate,
     measured: Option<UnitQuaternion<f64>>,
+    /// The heading error taken out of `measured` (a magnetic disturbance), rad.
+    heading_error_rad: Option<f64>,
     time_s: f64,
     tracked: Option<usize>,
 }
 
 impl Record {
     /// The interpolated q_GS of the frame has come: M = q_GS · R_SB.
+    /// A frame found magnetically disturbed keeps its repair.
     fn refine(&mut self, q_gs: UnitQuaternion<f64>, r_sb: UnitQuaternion<f64>) {
         let m = q_gs * r_sb;
-        self.measured = Some(m);
+        self.measured = Some(self.heading_error_rad.map_or(m, |e| repaired(m, e)));
         let f = &mut self.update.flags;
         *f &= !(flags::ORIENTATION_EXTRAPOLATED | flags::ORIENTATION_MISSING);
         *f |= flags::ORIENTATION_INTERPOLATED;
@@ -130,6 +133,7 @@ impl Record {
             return None;
         }
         *f |= flags::MAGNETIC_DISTURBANCE;
+        self.heading_error_rad = Some(error_rad);
         self.measured = self.measured.map(|m| repaired(m, error_rad));
         self.measured
     }
@@ -165,6 +169,7 @@ impl Segment {
             Record {
                 update: blank,
                 measured: None,
+                heading_error_rad: None,
                 time_s: 0.0,
                 tracked: None,
             },
@@ -472,15 +477,15 @@ impl HybridTracker {
                 (self.last_sensorless, None, 0.0)
             }
         };
+        let mut heading_error_rad = None;
         if let Some(t) = &tracked {
             let check = self.heading.push(t.image_yaw, measured);
             if let Some(since) = check.since {
                 flag |= flags::MAGNETIC_DISTURBANCE;
-                measured = measured.map(|m| {
-                    self.heading
-                        .heading_error(self.heading.frames() - 1)
-                        .map_or(m, |e| repaired(m, e))
-                });
+                heading_error_rad = self.heading.heading_error(self.heading.frames() - 1);
+                if let Some(e) = heading_error_rad {
+                    measured = measured.map(|m| repaired(m, e));
+                }
                 self.repair_heading(since);
             }
         }
@@ -528,6 +533,7 @@ impl HybridTracker {
         let record = Record {
             update,
             measured,
+            heading_error_rad,
             time_s,
             tracked: index,
         };
@@ -695,6 +701,40 @@ mod tests {
                 h.recycle(c);
             }
         }
+    }
+
+    /// A frame repaired for a magnetic disturbance, then its orientation refined (it had been
+    /// extrapolated): the refined measurement keeps the repair, and a second repair is none.
+    #[test]
+    fn a_refined_orientation_keeps_the_heading_repair() {
+        let mut record = Record {
+            update: PoseUpdate {
+                frame: 7,
+                acquired: HostTime::from_nanos(0),
+                revision: 0,
+                sweep: 1,
+                flags: flags::ORIENTATION_EXTRAPOLATED,
+                sensorless: Isometry3::identity(),
+                corrected: Isometry3::identity(),
+                elevation_sd_mm: 0.0,
+                tilt_sd_rad: 0.0,
+                yaw_sd_rad: 0.0,
+                quality: 1.0,
+            },
+            measured: Some(q(7)),
+            heading_error_rad: None,
+            time_s: 0.2,
+            tracked: Some(7),
+        };
+        let error = 0.05;
+        assert_eq!(record.repair_heading(error), Some(repaired(q(7), error)));
+        assert_ne!(record.update.flags & flags::MAGNETIC_DISTURBANCE, 0);
+        assert_eq!(record.repair_heading(error), None, "repaired once");
+        let r_sb = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.3);
+        record.refine(q(8), r_sb);
+        let expected = repaired(q(8) * r_sb, error);
+        assert!(record.measured.unwrap().angle_to(&expected) < 1e-12);
+        assert_ne!(record.update.flags & flags::ORIENTATION_INTERPOLATED, 0);
     }
 
     #[test]
