@@ -138,6 +138,7 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         "orientation",
         "orientation_filtered",
         "six_dof",
+        "six_dof_incremental",
     ] {
         // One linear part, a forward and a reverse part.
         assert_eq!(method(name)["parts"], 3, "{name}");

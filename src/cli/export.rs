@@ -19,7 +19,8 @@ pub struct ExportArgs {
     #[arg(long)]
     pub compress: bool,
     /// Also write each frame's ImageToReferenceTransform from this drift-correction method's
-    /// poses (sensorless, orientation, orientation_filtered, orientation_incremental, six_dof),
+    /// poses (sensorless, orientation, orientation_filtered, orientation_incremental, six_dof,
+    /// six_dof_incremental),
     /// computed as `freehand evaluate drift` computes them: needs --curves and --calibration (or
     /// --true-calibration).
     #[arg(long, requires = "curves")]

@@ -47,6 +47,18 @@ fn relative_motions(sensorless: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
         .collect()
 }
 
+/// The sweep grew from `frames` to `frames + 1` frames: the cubics (a, b, c, d each, t = f /
+/// (F − 1)) rescaled so that they keep their shape in frames — a coefficient of tᵏ scales by
+/// (F / (F − 1))ᵏ.
+pub(super) fn keep_cubics_in_frames(cubics: &mut [f64], frames: usize) {
+    let scale = frames as f64 / (frames - 1) as f64;
+    for curve in cubics.chunks_mut(4) {
+        curve[0] *= scale.powi(3);
+        curve[1] *= scale.powi(2);
+        curve[2] *= scale;
+    }
+}
+
 fn t_of(f: usize, frames: usize) -> f64 {
     f as f64 / (frames - 1).max(1) as f64
 }
@@ -222,16 +234,35 @@ pub fn correct_orientation(
     })
 }
 
-struct SixDofProblem<'a> {
-    relative: &'a [Isometry3<f64>],
-    tracker: &'a [Isometry3<f64>],
-    corners: [Point3<f64>; 4],
+pub(super) struct SixDofProblem<'a> {
+    pub(super) relative: &'a [Isometry3<f64>],
+    pub(super) tracker: &'a [Isometry3<f64>],
+    pub(super) corners: [Point3<f64>; 4],
+}
+
+/// The image's corners w_1..w_4 (B-scan mm) for an image `width_mm` × `depth_mm`.
+pub(super) fn corners(width_mm: f64, depth_mm: f64) -> [Point3<f64>; 4] {
+    [
+        Point3::new(0.0, 0.0, 0.0),
+        Point3::new(width_mm, 0.0, 0.0),
+        Point3::new(0.0, depth_mm, 0.0),
+        Point3::new(width_mm, depth_mm, 0.0),
+    ]
+}
+
+/// The 6-DOF fit's start: no correction, O the first tracker pose relative to S_0.
+pub(super) fn six_dof_start(s0: &Isometry3<f64>, p0: &Isometry3<f64>) -> Vec<f64> {
+    let mut start = vec![0.0; 30];
+    let o = p0 * s0.inverse();
+    start[24..27].copy_from_slice(o.translation.vector.as_slice());
+    start[27..30].copy_from_slice(o.rotation.scaled_axis().as_slice());
+    start
 }
 
 impl SixDofProblem<'_> {
     /// Parameters: 24 cubic coefficients (x, y, z, tilt, yaw, roll), then O as translation and
     /// rotation vector.
-    fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
+    pub(super) fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
         let n = self.relative.len();
         let correction = |f: usize| {
             let t = t_of(f, n);
@@ -284,30 +315,27 @@ pub fn correct_six_dof(
     width_mm: f64,
     depth_mm: f64,
 ) -> Result<CorrectedSweep, CorrectionError> {
-    check(sensorless.len(), tracker.len(), 8)?;
+    check(sensorless.len(), tracker.len(), SIX_DOF_MIN_FRAMES)?;
     let relative = relative_motions(sensorless);
     let problem = SixDofProblem {
         relative: &relative,
         tracker,
-        corners: [
-            Point3::new(0.0, 0.0, 0.0),
-            Point3::new(width_mm, 0.0, 0.0),
-            Point3::new(0.0, depth_mm, 0.0),
-            Point3::new(width_mm, depth_mm, 0.0),
-        ],
+        corners: corners(width_mm, depth_mm),
     };
-    // Start: no correction, O the first tracker pose (relative to S_0).
-    let mut start = vec![0.0; 30];
-    let o = tracker[0] * sensorless[0].inverse();
-    start[24..27].copy_from_slice(o.translation.vector.as_slice());
-    start[27..30].copy_from_slice(o.rotation.scaled_axis().as_slice());
-    let (p, cost) = levenberg_marquardt(&problem, start, 100);
+    let start = six_dof_start(&sensorless[0], &tracker[0]);
+    let (p, cost) = levenberg_marquardt(&problem, start, SIX_DOF_ITERATIONS);
     Ok(CorrectedSweep {
         poses: problem.poses(&p),
         residual_rms: (cost / (4 * sensorless.len()) as f64).sqrt(),
         parameters: p,
     })
 }
+
+/// Levenberg–Marquardt iterations of the batch 6-DOF fit.
+pub(super) const SIX_DOF_ITERATIONS: usize = 100;
+
+/// Frames a 6-DOF correction needs (30 parameters, 12 residuals a frame).
+pub(super) const SIX_DOF_MIN_FRAMES: usize = 8;
 
 fn check(poses: usize, measurements: usize, needed: usize) -> Result<(), CorrectionError> {
     if poses != measurements {
@@ -326,14 +354,14 @@ fn check(poses: usize, measurements: usize, needed: usize) -> Result<(), Correct
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
 
-    const CENTRE: Vector3<f64> = Vector3::new(19.0, 22.0, 0.0);
+    pub(in crate::drift) const CENTRE: Vector3<f64> = Vector3::new(19.0, 22.0, 0.0);
 
     /// A true sweep: 15 mm in elevation over 120 frames with a slow tilt and yaw and a wobble,
     /// rotations about the frame centre (`recon_from_bscan`, frame 0 at the identity).
-    fn truth() -> Vec<Isometry3<f64>> {
+    pub(in crate::drift) fn truth() -> Vec<Isometry3<f64>> {
         (0..120)
             .map(|f| {
                 let t = f as f64 / 119.0;
@@ -351,7 +379,7 @@ mod tests {
 
     /// The sensorless reconstruction with drift: every relative motion stretched by 12 % in
     /// elevation and turned by a small biased tilt and yaw, plus frame-to-frame jitter.
-    fn drifted(truth: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
+    pub(in crate::drift) fn drifted(truth: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
         let mut s = vec![Isometry3::identity()];
         for (f, w) in truth.windows(2).enumerate() {
             let r = w[0].inverse() * w[1];
@@ -363,6 +391,31 @@ mod tests {
             s.push(s[f] * drifted);
         }
         s
+    }
+
+    /// A 6-DOF tracker's poses of the true sweep: its frame somewhere else, 0.25 mm of noise
+    /// per axis; and its frame.
+    pub(in crate::drift) fn tracked(
+        truth: &[Isometry3<f64>],
+    ) -> (Vec<Isometry3<f64>>, Isometry3<f64>) {
+        let tracker_from_recon = Isometry3::from_parts(
+            Translation3::new(100.0, -40.0, 250.0),
+            rotation(0.3, -0.2, 1.0),
+        );
+        let tracker = truth
+            .iter()
+            .enumerate()
+            .map(|(f, p)| {
+                let n = 0.25;
+                Isometry3::translation(
+                    n * (f as f64 * 1.9).sin(),
+                    n * (f as f64 * 0.9).cos(),
+                    n * (f as f64 * 2.7).sin(),
+                ) * tracker_from_recon
+                    * p
+            })
+            .collect();
+        (tracker, tracker_from_recon)
     }
 
     fn angle_deg(a: &UnitQuaternion<f64>, b: &UnitQuaternion<f64>) -> f64 {
@@ -418,24 +471,7 @@ mod tests {
     fn six_dof_correction_removes_stretch_and_drift() {
         let truth = truth();
         let sensorless = drifted(&truth);
-        // The tracker's frame: somewhere else, 0.25 mm of noise per axis.
-        let tracker_from_recon = Isometry3::from_parts(
-            Translation3::new(100.0, -40.0, 250.0),
-            rotation(0.3, -0.2, 1.0),
-        );
-        let tracker: Vec<Isometry3<f64>> = truth
-            .iter()
-            .enumerate()
-            .map(|(f, p)| {
-                let n = 0.25;
-                Isometry3::translation(
-                    n * (f as f64 * 1.9).sin(),
-                    n * (f as f64 * 0.9).cos(),
-                    n * (f as f64 * 2.7).sin(),
-                ) * tracker_from_recon
-                    * p
-            })
-            .collect();
+        let (tracker, tracker_from_recon) = tracked(&truth);
         let length = |poses: &[Isometry3<f64>]| {
             let c = Point3::from(CENTRE);
             (poses[poses.len() - 1] * c - poses[0] * c).norm()

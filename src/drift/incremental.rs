@@ -16,7 +16,8 @@
 //! ready for the next sweep with its buffers kept.
 
 use super::correction::{
-    orientation_start, CorrectionError, OrientationParameters, OrientationProblem,
+    keep_cubics_in_frames, orientation_start, CorrectionError, OrientationParameters,
+    OrientationProblem,
 };
 use crate::optimize::{levenberg_marquardt_in, Workspace};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -147,13 +148,7 @@ impl IncrementalOrientation {
         }
         if n + 1 >= MIN_FRAMES {
             if n >= MIN_FRAMES {
-                // The sweep grew from n to n + 1 frames: keep the curves' shape in frames.
-                let scale = n as f64 / (n - 1) as f64;
-                for curve in self.parameters[..12].chunks_mut(4) {
-                    curve[0] *= scale.powi(3);
-                    curve[1] *= scale.powi(2);
-                    curve[2] *= scale;
-                }
+                keep_cubics_in_frames(&mut self.parameters[..12], n);
             }
             let problem = OrientationProblem {
                 relative: &self.relative,

@@ -9,19 +9,23 @@
 //!   (tracker), cubic correction curves fitted by Levenberg–Marquardt;
 //! - [`incremental`]: the orientation-only correction during the sweep, with revisions, whose
 //!   final revision is the batch result;
+//! - [`incremental_six_dof`]: the 6-DOF correction during the sweep, the same way (for the
+//!   evaluation: the daemon has no tracker stream yet);
 //! - [`magnetic`]: magnetic disturbance of the sensor's heading, seen against the images' own
 //!   yaw; the disturbed measurements repaired (heading from the images, tilt and roll kept);
 //! - [`sweep`]: sweep boundaries — motion starts a sweep, stillness ends it, requests override.
 //!
 //! The tracker feeds the filter itself (`SensorlessTracker::push_oriented`); the evaluation is
-//! `crate::evaluate::drift`. Not yet here (issue 13): the incremental 6-DOF correction.
+//! `crate::evaluate::drift`.
 
 pub mod correction;
 pub mod incremental;
+pub mod incremental_six_dof;
 pub mod magnetic;
 pub mod ransac;
 pub mod sweep;
 
 pub use correction::{correct_orientation, correct_six_dof, CorrectedSweep, CorrectionError};
 pub use incremental::IncrementalOrientation;
+pub use incremental_six_dof::IncrementalSixDof;
 pub use ransac::{filter, DistanceEstimate, FilteredPlane};

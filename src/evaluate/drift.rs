@@ -21,7 +21,10 @@ use super::sensorless::{
 use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
 use crate::drift::magnetic::{heading_errors, repaired, HeadingConfig, HeadingMonitor};
-use crate::drift::{correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation};
+use crate::drift::{
+    correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation,
+    IncrementalSixDof,
+};
 use crate::orientation::tilt_yaw_roll;
 use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
@@ -209,12 +212,13 @@ pub struct DriftMethods {
 }
 
 /// The methods of [`drift_methods`], by name.
-pub const METHODS: [&str; 5] = [
+pub const METHODS: [&str; 6] = [
     "sensorless",
     "orientation",
     "orientation_filtered",
     "orientation_incremental",
     "six_dof",
+    "six_dof_incremental",
 ];
 
 /// Tracks the session, corrects it with the MT9-B (and the tracker, when given) and compares
@@ -239,8 +243,8 @@ pub fn evaluate_drift(
 
 /// Every method's pose of every frame (`recon_from_bscan`, the reconstruction's frame each):
 /// the images alone, corrected with the MT9-B (batch, filtered, incremental as first
-/// published) and, with a tracker, 6-DOF — in the order of [`METHODS`] (six_dof only with a
-/// tracker); and the frames whose measured heading was found disturbed over the whole sweep.
+/// published) and, with a tracker, 6-DOF (batch, and incremental as first published) — in the
+/// order of [`METHODS`] (the six_dof methods only with a tracker); and the frames whose measured heading was found disturbed over the whole sweep.
 pub fn drift_methods(
     session: &SessionFrames,
     inputs: &DriftInputs<'_>,
@@ -312,12 +316,14 @@ pub fn drift_methods(
     let six_dof = match inputs.tracker {
         Some((samples, offset)) => {
             let p = tracker_poses(session, samples, offset)?;
-            Some(correct_six_dof(
-                &sensorless,
-                &p,
-                2.0 * centre.x,
-                2.0 * centre.y,
-            )?)
+            let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
+            let mut incremental = IncrementalSixDof::new(width, depth);
+            let published: Vec<Isometry3<f64>> = sensorless
+                .iter()
+                .zip(&p)
+                .map(|(s, p)| incremental.push(*s, *p))
+                .collect();
+            Some((correct_six_dof(&sensorless, &p, width, depth)?, published))
         }
         None => None,
     };
@@ -327,8 +333,9 @@ pub fn drift_methods(
         ("orientation_filtered", filtered.poses),
         ("orientation_incremental", published),
     ];
-    if let Some(six_dof) = six_dof {
-        methods.push(("six_dof", six_dof.poses));
+    if let Some((batch, published)) = six_dof {
+        methods.push(("six_dof", batch.poses));
+        methods.push(("six_dof_incremental", published));
     }
     Ok(DriftMethods {
         poses: methods,
