@@ -157,7 +157,7 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
     use freehand::align::Aligned;
     use freehand::calibrate::streams::OrientationTrack;
     use freehand::drift::sweep::SweepConfig;
-    use freehand::evaluate::drift::{measured_orientations, DriftInputs};
+    use freehand::evaluate::drift::measured_orientations;
     use freehand::hybrid::{FrameInput, HybridConfig, HybridTracker, Output};
     use freehand::publish::flags;
     use freehand::sensorless::{DecorrelationCurves, PatchGrid};
@@ -203,14 +203,8 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
     let calibration = freehand::calibrate::file::CalibrationFile::load(&cal).unwrap();
     let r_sb = calibration.r_sb().unwrap();
     let track = OrientationTrack::of_serial_capture(&sweep.sensor_capture()).unwrap();
-    let inputs = DriftInputs {
-        sensor: &track,
-        r_sb,
-        sensor_offset_s: calibration.sensor_offset_s().unwrap(),
-        tracker: None,
-    };
-    let measured =
-        measured_orientations(&frames, inputs.sensor, r_sb, inputs.sensor_offset_s).unwrap();
+    let offset = calibration.sensor_offset_s().unwrap();
+    let measured = measured_orientations(&frames, &track, r_sb, offset).unwrap();
     let mut hybrid = HybridTracker::new(
         HybridConfig {
             centre: frames.scenario.centre(),

@@ -116,14 +116,7 @@ fn drift_of(
     o: &DriftOptions,
 ) -> anyhow::Result<freehand::evaluate::drift::DriftEvaluation> {
     let (frames, methods) = drift_methods_of(dir, o)?;
-    let mut evaluation = freehand::evaluate::drift::compare(
-        &frames.scenario.name,
-        &frames.truth,
-        frames.scenario.centre(),
-        &methods.poses,
-    );
-    evaluation.set_heading_disturbed(&methods.heading_disturbed);
-    Ok(evaluation)
+    Ok(methods.evaluation(&frames))
 }
 
 /// The session's frames, every drift-correction method's poses of them and the frames whose

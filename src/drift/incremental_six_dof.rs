@@ -93,18 +93,16 @@ impl IncrementalSixDof {
     /// Ends the sweep: the fit to convergence from the batch's start, the batch result; every
     /// frame's final revision.
     pub fn finish(&mut self) -> Result<Vec<Isometry3<f64>>, CorrectionError> {
-        let (Some(first), Some(p0)) = (self.first, self.tracker.first()) else {
-            return Err(CorrectionError::TooFewFrames {
-                frames: 0,
-                needed: SIX_DOF_MIN_FRAMES,
-            });
-        };
-        if self.relative.len() < SIX_DOF_MIN_FRAMES {
+        let (Some(first), Some(p0), true) = (
+            self.first,
+            self.tracker.first(),
+            self.relative.len() >= SIX_DOF_MIN_FRAMES,
+        ) else {
             return Err(CorrectionError::TooFewFrames {
                 frames: self.relative.len(),
                 needed: SIX_DOF_MIN_FRAMES,
             });
-        }
+        };
         let start = six_dof_start(&first, p0);
         let problem = SixDofProblem {
             relative: &self.relative,

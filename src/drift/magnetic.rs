@@ -56,14 +56,16 @@ impl Default for HeadingConfig {
 /// One frame's verdict.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct HeadingCheck {
-    /// The sensor's heading change minus the images' yaw change over the window (or, during a
-    /// disturbance, since the last frame trusted), rad; 0 until the window has filled.
-    pub disagreement_rad: f64,
-    /// The frame's measured heading is disturbed.
-    pub disturbed: bool,
     /// During a disturbance, its first frame (counted from the monitor's first push or
     /// restart): the frames from there on are disturbed, including ones already pushed.
     pub since: Option<usize>,
+}
+
+impl HeadingCheck {
+    /// The frame's measured heading is disturbed.
+    pub fn disturbed(&self) -> bool {
+        self.since.is_some()
+    }
 }
 
 /// The measured B-scan orientation with a heading error `error_rad` (as the monitor measures it:
@@ -98,9 +100,8 @@ pub struct HeadingMonitor {
     ring: Vec<Seen>,
     size: usize,
     frames: usize,
-    /// During a disturbance: its first frame, the last frame trusted before it and that frame's
-    /// number.
-    disturbance: Option<(usize, Seen, usize)>,
+    /// During a disturbance: its first frame and the last frame trusted, the one before it.
+    disturbance: Option<(usize, Seen)>,
 }
 
 impl HeadingMonitor {
@@ -134,7 +135,7 @@ impl HeadingMonitor {
     /// frame trusted (for the frames of the disturbance still kept: the last `window_frames`);
     /// `None` otherwise.
     pub fn heading_error(&self, frame: usize) -> Option<f64> {
-        let (since, trusted, _) = self.disturbance?;
+        let (since, trusted) = self.disturbance?;
         if frame < since || frame >= self.frames {
             return None;
         }
@@ -163,23 +164,14 @@ impl HeadingMonitor {
         }
         let f = self.frames;
         self.frames += 1;
-        let check = self.judge(f, image_yaw, measured);
-        self.ring[f % n].disturbed = check.disturbed;
+        let check = self.judge(f, seen);
+        self.ring[f % n].disturbed = check.disturbed();
         check
     }
 
-    fn judge(
-        &mut self,
-        f: usize,
-        image_yaw: f64,
-        measured: Option<UnitQuaternion<f64>>,
-    ) -> HeadingCheck {
+    /// Frame `f`, seen as `now` (already in the ring).
+    fn judge(&mut self, f: usize, now: Seen) -> HeadingCheck {
         let c = self.config;
-        let now = Seen {
-            measured,
-            image_yaw,
-            disturbed: false,
-        };
         let disagreement = |then: Seen| disagreement(then, now);
         let over_window = self
             .back(c.window_frames)
@@ -199,31 +191,21 @@ impl HeadingMonitor {
                     (None, None) => None,
                 };
                 if let Some((since, back)) = start {
-                    let trusted = self.back(back).expect("kept");
-                    self.disturbance = Some((since, trusted, since - 1));
-                    return HeadingCheck {
-                        disagreement_rad: disagreement(trusted).unwrap_or(0.0),
-                        disturbed: true,
-                        since: Some(since),
-                    };
+                    self.disturbance = Some((since, self.back(back).expect("kept")));
                 }
                 HeadingCheck {
-                    disagreement_rad: over_window.unwrap_or(0.0),
-                    disturbed: false,
-                    since: None,
+                    since: start.map(|(since, _)| since),
                 }
             }
-            Some((since, trusted, trusted_frame)) => {
-                let from_trusted = disagreement(trusted);
-                let allowed = c.release_rad + c.drift_rad_per_frame * (f - trusted_frame) as f64;
-                let agrees = from_trusted.is_some_and(|d| d.abs() < allowed)
+            Some((since, trusted)) => {
+                let frames_since_trusted = f + 1 - since;
+                let allowed = c.release_rad + c.drift_rad_per_frame * frames_since_trusted as f64;
+                let agrees = disagreement(trusted).is_some_and(|d| d.abs() < allowed)
                     && over_window.is_none_or(|d| d.abs() < c.onset_rad);
                 if agrees {
                     self.disturbance = None;
                 }
                 HeadingCheck {
-                    disagreement_rad: from_trusted.unwrap_or(0.0),
-                    disturbed: !agrees,
                     since: (!agrees).then_some(since),
                 }
             }
@@ -320,17 +302,17 @@ mod tests {
             .zip(&measured)
             .map(|(&y, m)| monitor.push(y, Some(*m)))
             .collect();
-        assert!(checks[..60].iter().all(|c| !c.disturbed));
+        assert!(checks[..60].iter().all(|c| !c.disturbed()));
         assert_eq!(checks[60].since, Some(60));
-        assert!(checks[60..120].iter().all(|c| c.disturbed));
-        assert!(checks[121..].iter().all(|c| !c.disturbed), "released");
+        assert!(checks[60..120].iter().all(|c| c.disturbed()));
+        assert!(checks[121..].iter().all(|c| !c.disturbed()), "released");
     }
 
     #[test]
     fn frames_without_a_measurement_neither_start_nor_end_a_disturbance() {
         let mut monitor = HeadingMonitor::new(HeadingConfig::default());
         for f in 0..40 {
-            assert!(!monitor.push(0.001 * f as f64, None).disturbed);
+            assert!(!monitor.push(0.001 * f as f64, None).disturbed());
         }
         assert_eq!(monitor.frames(), 40);
     }

@@ -10,9 +10,9 @@
 //!
 //! Where the MT9-B's heading disagrees with the images' ([`crate::drift::magnetic`]) the
 //! orientation methods take it from the images instead (the batch methods with the repairs over
-//! the finished sweep, the incremental one with the repairs as they came live). Each part reports, besides
-//! length and tilt, the worst yaw error over its frames: a heading disturbance that comes and
-//! goes within a part leaves its end unchanged.
+//! the finished sweep, the incremental one with the repairs as they came live). Each part
+//! reports, besides length and tilt, the worst yaw error over its frames: a heading disturbance
+//! that comes and goes within a part leaves its end unchanged.
 
 use super::sensorless::{
     elevation_and_tilt, part_error, sweep_parts, tracker as tracker_for, BiasReduction, PartError,
@@ -20,7 +20,7 @@ use super::sensorless::{
 };
 use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
-use crate::drift::magnetic::{heading_errors, repaired, HeadingConfig, HeadingMonitor};
+use crate::drift::magnetic::{self, heading_errors, HeadingConfig, HeadingMonitor};
 use crate::drift::{
     correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation,
     IncrementalSixDof,
@@ -94,8 +94,8 @@ pub struct DriftPart {
 pub struct DriftEvaluation {
     pub session: String,
     pub parts: Vec<DriftPart>,
-    /// The frames whose measured heading was found disturbed (a magnetic disturbance) and left
-    /// out of the orientation methods.
+    /// The frames whose measured heading was found disturbed (a magnetic disturbance): the
+    /// orientation methods took their heading from the images.
     pub heading_disturbed_frames: Vec<usize>,
     /// Per frame, the truth's and every method's accumulated elevation at the frame centre (mm)
     /// and tilt (degrees): the figure's traces ([`DriftEvaluation::figure_svg`]).
@@ -211,6 +211,22 @@ pub struct DriftMethods {
     pub heading_disturbed: Vec<bool>,
 }
 
+impl DriftMethods {
+    /// Every method against the session's truth ([`compare`]), with the disturbed frames.
+    pub fn evaluation(&self, session: &SessionFrames) -> DriftEvaluation {
+        let mut evaluation = compare(
+            &session.scenario.name,
+            &session.truth,
+            session.scenario.centre(),
+            &self.poses,
+        );
+        evaluation.heading_disturbed_frames = (0..self.heading_disturbed.len())
+            .filter(|&f| self.heading_disturbed[f])
+            .collect();
+        evaluation
+    }
+}
+
 /// The methods of [`drift_methods`], by name.
 pub const METHODS: [&str; 6] = [
     "sensorless",
@@ -230,21 +246,14 @@ pub fn evaluate_drift(
     grid: &PatchGrid,
     reduction: BiasReduction,
 ) -> Result<DriftEvaluation, DriftEvaluationError> {
-    let methods = drift_methods(session, inputs, curves, grid, reduction)?;
-    let mut evaluation = compare(
-        &session.scenario.name,
-        &session.truth,
-        session.scenario.centre(),
-        &methods.poses,
-    );
-    evaluation.set_heading_disturbed(&methods.heading_disturbed);
-    Ok(evaluation)
+    Ok(drift_methods(session, inputs, curves, grid, reduction)?.evaluation(session))
 }
 
 /// Every method's pose of every frame (`recon_from_bscan`, the reconstruction's frame each):
 /// the images alone, corrected with the MT9-B (batch, filtered, incremental as first
 /// published) and, with a tracker, 6-DOF (batch, and incremental as first published) — in the
-/// order of [`METHODS`] (the six_dof methods only with a tracker); and the frames whose measured heading was found disturbed over the whole sweep.
+/// order of [`METHODS`] (the six_dof methods only with a tracker); and the frames whose
+/// measured heading was found disturbed over the whole sweep.
 pub fn drift_methods(
     session: &SessionFrames,
     inputs: &DriftInputs<'_>,
@@ -280,7 +289,7 @@ pub fn drift_methods(
     let fixed: Vec<UnitQuaternion<f64>> = measured
         .iter()
         .zip(&errors)
-        .map(|(m, e)| e.map_or(*m, |e| repaired(*m, e)))
+        .map(|(m, e)| e.map_or(*m, |e| magnetic::repaired(*m, e)))
         .collect();
     if errors.iter().any(Option::is_some) {
         tracked = track(&fixed);
@@ -295,16 +304,25 @@ pub fn drift_methods(
     let mut incremental = IncrementalOrientation::new(centre);
     let mut monitor = HeadingMonitor::new(HeadingConfig::default());
     let mut published = Vec::with_capacity(tracked.len());
+    // A disturbance's frames before this one are repaired once, when it is first seen.
+    let mut repaired: Option<(usize, usize)> = None;
     for (f, ((s, m), yaw)) in filtered.iter().zip(&measured).zip(&image_yaw).enumerate() {
         let check = monitor.push(*yaw, Some(*m));
         let now = match check.since {
             Some(since) => {
-                for (k, m) in measured.iter().enumerate().take(f).skip(since) {
+                let first = match repaired {
+                    Some((of, before)) if of == since => before,
+                    _ => since,
+                };
+                for (k, m) in measured.iter().enumerate().take(f).skip(first) {
                     if let Some(e) = monitor.heading_error(k) {
-                        incremental.set_measured(k, repaired(*m, e));
+                        incremental.set_measured(k, magnetic::repaired(*m, e));
                     }
                 }
-                monitor.heading_error(f).map_or(*m, |e| repaired(*m, e))
+                repaired = Some((since, f + 1));
+                monitor
+                    .heading_error(f)
+                    .map_or(*m, |e| magnetic::repaired(*m, e))
             }
             None => *m,
         };
@@ -400,11 +418,6 @@ pub fn compare(
 }
 
 impl DriftEvaluation {
-    /// The frames found disturbed, from one flag per frame.
-    pub fn set_heading_disturbed(&mut self, disturbed: &[bool]) {
-        self.heading_disturbed_frames = (0..disturbed.len()).filter(|&f| disturbed[f]).collect();
-    }
-
     /// The paper's Figure 6 for this sweep (SVG): accumulated elevation and tilt, every method
     /// against the truth.
     pub fn figure_svg(&self) -> String {
