@@ -6,7 +6,8 @@
 //! - algorithms, plain inputs, no files: [`signal`] (bandpass and envelope of RF frames),
 //!   [`sensorless`] (tracking by speckle decorrelation), [`calibrate`] (line detection, spatial
 //!   and temporal calibration of the orientation sensor, and the calibration inputs read from
-//!   recordings), [`orientation`] (tilt, yaw and roll about B-scan axes);
+//!   recordings), [`orientation`] (tilt, yaw and roll about B-scan axes), [`reconstruct`]
+//!   (volume reconstruction, its files and its inputs from sessions and sequence files);
 //! - formats: [`capture`] (append-only capture files, sequence files), [`session_dir`] (the
 //!   session-directory format and its export to sequence files), [`toml_file`] (the TOML files'
 //!   reader), [`config`] (the typed configuration);
@@ -32,6 +33,7 @@ pub mod memory;
 pub mod optimize;
 pub mod orientation;
 pub mod publish;
+pub mod reconstruct;
 pub mod sensorless;
 pub mod session_dir;
 pub mod shutdown;

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{freehand, python, run_ok};
+use common::{freehand, run_ok};
 use std::path::Path;
 
 fn info(file: &Path) -> serde_json::Value {
@@ -84,17 +84,7 @@ fn every_kind_the_project_writes_reads_back_the_same() {
 #[test]
 fn files_written_by_simpleitk_and_pynrrd_are_read() {
     let dir = tempfile::tempdir().unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/write_sequences.py");
-    let out = std::process::Command::new(python())
-        .arg(&script)
-        .arg(dir.path())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let written = common::run_python("write_sequences.py", &[dir.path().as_os_str()]);
     // The colour video is held as its luma (BT.601): pixel i of the stack is i mod 251 in red,
     // half that in green, 255 minus it in blue.
     for name in ["sitk-rgb.mha", "pynrrd-rgb.nrrd"] {
@@ -105,7 +95,7 @@ fn files_written_by_simpleitk_and_pynrrd_are_read() {
             assert_eq!(p as f64, luma, "{name}: pixel {i}");
         }
     }
-    for name in String::from_utf8_lossy(&out.stdout).lines() {
+    for name in written.lines() {
         let v = info(&dir.path().join(name));
         assert_eq!(v["frames"], 5, "{name}: {v}");
         assert_eq!(v["dim_size"], serde_json::json!([12, 20, 5]), "{name}: {v}");
@@ -190,16 +180,8 @@ fn a_corrected_sweep_exported_opens_in_simpleitk_and_pynrrd() {
         .to_string(),
     )
     .unwrap();
-    let out = std::process::Command::new(python())
-        .arg(root.join("tests/python/read_corrected.py"))
-        .args([&mha, &nrrd, &expected])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+    common::run_python(
+        "read_corrected.py",
+        &[mha.as_os_str(), nrrd.as_os_str(), expected.as_os_str()],
     );
-    eprintln!("{}", String::from_utf8_lossy(&out.stdout).trim());
 }

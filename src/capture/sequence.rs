@@ -68,7 +68,7 @@ impl Element {
         }
     }
 
-    fn bytes(self) -> usize {
+    pub fn bytes(self) -> usize {
         match self {
             Element::U8 => 1,
             Element::U16 => 2,

@@ -34,6 +34,9 @@ pub enum EvaluateCommand {
     /// Drift correction over many sessions (or scenarios): every part, then the median and worst
     /// error of every method.
     DriftTable(DriftTableArgs),
+    /// Volume reconstruction against the truth: each method's volume of a session on the
+    /// truth's grid, its normalised cross-correlation with the truth's volume.
+    Reconstruction(ReconstructionArgs),
 }
 
 pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
@@ -44,6 +47,7 @@ pub fn run(command: EvaluateCommand) -> anyhow::Result<()> {
         EvaluateCommand::OrientationAccuracy(a) => accuracy(a),
         EvaluateCommand::Drift(a) => drift(a),
         EvaluateCommand::DriftTable(a) => drift_table(a),
+        EvaluateCommand::Reconstruction(a) => reconstruction(a),
     }
 }
 
@@ -110,6 +114,82 @@ pub struct DriftTableArgs {
     options: DriftOptions,
 }
 
+#[derive(Args)]
+pub struct ReconstructionArgs {
+    /// Session directories, or scenarios (.toml) simulated into --work.
+    #[arg(required = true)]
+    inputs: Vec<PathBuf>,
+    /// Where simulated sessions go (kept, and reused when already there; default: a
+    /// temporary directory).
+    #[arg(long)]
+    work: Option<PathBuf>,
+    /// The voxels' edge, mm.
+    #[arg(long, default_value_t = 0.2)]
+    spacing: f64,
+    #[command(flatten)]
+    options: DriftOptions,
+}
+
+fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
+    use freehand::evaluate::reconstruction::evaluate_reconstruction;
+    use freehand::reconstruct::{Compounding, Interpolation, ReconstructOptions};
+    let (work, _keep) = work_dir(a.work)?;
+    let dirs = sessions(&a.inputs, 1, &work)?;
+    let options = ReconstructOptions {
+        spacing_mm: a.spacing,
+        interpolation: Interpolation::Linear,
+        compounding: Compounding::Mean,
+        fill_holes: false,
+    };
+    let bar = super::progress(dirs.len(), "sessions", "reconstructing".into());
+    let mut evaluations = Vec::new();
+    for dir in &dirs {
+        let (frames, methods) = drift_methods_of(dir, &a.options)?;
+        let c = frames.scenario.centre();
+        let (w, d) = (2.0 * c.x, 2.0 * c.y);
+        let corners =
+            [(0.0, 0.0), (w, 0.0), (0.0, d), (w, d)].map(|(x, y)| nalgebra::Point3::new(x, y, 0.0));
+        let truth = frames.truth;
+        drop(frames.envelopes);
+        evaluations.push(evaluate_reconstruction(
+            dir,
+            &truth,
+            &methods.poses,
+            &corners,
+            &options,
+        )?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let summary = freehand::evaluate::reconstruction::summary(&evaluations);
+    if a.options.json {
+        println!(
+            "{}",
+            serde_json::json!({ "sessions": evaluations, "summary": summary })
+        );
+    } else {
+        println!(
+            "normalised cross-correlation with the truth's volume ({} mm voxels)",
+            a.spacing
+        );
+        for e in &evaluations {
+            let cells: Vec<String> = e
+                .methods
+                .iter()
+                .map(|m| format!("{} {:.3}", m.method, m.ncc.unwrap_or(f64::NAN)))
+                .collect();
+            println!("  {}: {}", e.session, cells.join(", "));
+        }
+        for s in &summary {
+            println!(
+                "  {:<24} median {:.3}  worst {:.3}  ({} sessions)",
+                s.method, s.median_ncc, s.worst_ncc, s.sessions
+            );
+        }
+    }
+    Ok(())
+}
+
 /// One session's drift evaluation.
 fn drift_of(
     dir: &SessionDir,
@@ -117,6 +197,61 @@ fn drift_of(
 ) -> anyhow::Result<freehand::evaluate::drift::DriftEvaluation> {
     let (frames, methods) = drift_methods_of(dir, o)?;
     Ok(methods.evaluation(&frames))
+}
+
+/// Where a command takes a session's poses from: its truth, or a drift-correction method
+/// computed as `freehand evaluate drift` computes it (no bias reductions).
+#[derive(Args)]
+pub struct MethodSource {
+    /// Decorrelation curves (from `freehand sensorless calibrate`), for a method's poses.
+    #[arg(long)]
+    pub curves: Option<PathBuf>,
+    /// The calibration file (R_SB, the sensor offset; the tracker's offset for six_dof), for a
+    /// method's poses.
+    #[arg(long, conflicts_with = "true_calibration")]
+    pub calibration: Option<PathBuf>,
+    /// The simulator's true calibration instead (ablations only), for a method's poses.
+    #[arg(long)]
+    pub true_calibration: bool,
+}
+
+impl MethodSource {
+    /// Every frame's pose by `method` (`truth`: `phantom_from_bscan`; a method: its
+    /// `recon_from_bscan`); `flag` names the option that chose it, in messages.
+    pub fn poses(
+        &self,
+        dir: &SessionDir,
+        method: &str,
+        flag: &str,
+    ) -> anyhow::Result<Vec<nalgebra::Isometry3<f64>>> {
+        if method == "truth" {
+            return Ok(dir
+                .read_truth_frames()?
+                .into_iter()
+                .map(|t| t.pose)
+                .collect());
+        }
+        let curves = self
+            .curves
+            .clone()
+            .ok_or_else(|| anyhow!("{flag} {method}: needs --curves"))?;
+        if self.calibration.is_none() && !self.true_calibration {
+            return Err(anyhow!(
+                "{flag} {method}: needs --calibration (or --true-calibration)"
+            ));
+        }
+        let o = DriftOptions::new(curves, self.calibration.clone(), self.true_calibration);
+        let methods = drift_methods_of(dir, &o)?.1.poses;
+        let known: Vec<&str> = methods.iter().map(|(n, _)| *n).collect();
+        let found = methods.iter().position(|(n, _)| *n == method);
+        match found {
+            Some(i) => Ok(methods.into_iter().nth(i).expect("found").1),
+            None => Err(anyhow!(
+                "{flag} {method}: not a method of this session (it has truth, {})",
+                known.join(", ")
+            )),
+        }
+    }
 }
 
 /// The session's frames, every drift-correction method's poses of them and the frames whose

@@ -1,6 +1,5 @@
 //! `freehand export`: a session directory as sequence files for 3D Slicer / PLUS.
 
-use anyhow::anyhow;
 use clap::Args;
 use freehand::session_dir::{export::export_session, SessionDir};
 use std::path::PathBuf;
@@ -18,55 +17,23 @@ pub struct ExportArgs {
     /// Compress the pixel data (zlib; gzip in NRRD).
     #[arg(long)]
     pub compress: bool,
-    /// Also write each frame's ImageToReferenceTransform from this drift-correction method's
-    /// poses (sensorless, orientation, orientation_filtered, orientation_incremental, six_dof,
-    /// six_dof_incremental),
-    /// computed as `freehand evaluate drift` computes them: needs --curves and --calibration (or
-    /// --true-calibration).
-    #[arg(long, requires = "curves")]
+    /// Also write each frame's ImageToReferenceTransform from these poses: truth, or a
+    /// drift-correction method's (sensorless, orientation, orientation_filtered,
+    /// orientation_incremental, six_dof, six_dof_incremental), computed as `freehand evaluate
+    /// drift` computes them: a method needs --curves and --calibration (or --true-calibration).
+    #[arg(long)]
     pub poses: Option<String>,
-    /// Decorrelation curves, for --poses.
-    #[arg(long, requires = "poses")]
-    pub curves: Option<PathBuf>,
-    /// The calibration file (R_SB, the sensor offset), for --poses.
-    #[arg(long, requires = "poses", conflicts_with = "true_calibration")]
-    pub calibration: Option<PathBuf>,
-    /// The simulator's true calibration instead (ablations only), for --poses.
-    #[arg(long, requires = "poses")]
-    pub true_calibration: bool,
+    #[command(flatten)]
+    pub source: super::evaluate::MethodSource,
 }
 
 pub fn run(a: ExportArgs) -> anyhow::Result<()> {
     let dir = SessionDir::new(&a.session);
-    let methods = match (&a.poses, &a.curves) {
-        (Some(m), Some(curves)) => {
-            if a.calibration.is_none() && !a.true_calibration {
-                return Err(anyhow!(
-                    "--poses {m}: needs --calibration (or --true-calibration)"
-                ));
-            }
-            let o = super::evaluate::DriftOptions::new(
-                curves.clone(),
-                a.calibration.clone(),
-                a.true_calibration,
-            );
-            Some(super::evaluate::drift_methods_of(&dir, &o)?.1.poses)
-        }
-        _ => None,
+    let poses = match &a.poses {
+        Some(m) => Some((m.as_str(), a.source.poses(&dir, m, "--poses")?)),
+        None => None,
     };
-    let corrected = match (&a.poses, &methods) {
-        (Some(m), Some(methods)) => {
-            let (name, poses) = methods.iter().find(|(n, _)| n == m).ok_or_else(|| {
-                let known: Vec<&str> = methods.iter().map(|(n, _)| *n).collect();
-                anyhow!(
-                    "--poses {m}: not a method of this session (it has {})",
-                    known.join(", ")
-                )
-            })?;
-            Some((*name, poses.as_slice()))
-        }
-        _ => None,
-    };
+    let corrected = poses.as_ref().map(|(m, p)| (*m, p.as_slice()));
     let s = export_session(
         &dir,
         &a.out,

@@ -8,6 +8,7 @@ pub mod demo;
 pub mod digitiser;
 pub mod evaluate;
 pub mod export;
+pub mod reconstruct;
 pub mod sensor;
 pub mod sensorless;
 pub mod seq;
@@ -60,6 +61,8 @@ pub enum Command {
     Calibrate(calibrate::CalibrateCommand),
     /// Export a session (images and poses) as sequence files for 3D Slicer / PLUS.
     Export(export::ExportArgs),
+    /// Reconstruct a volume from a session or a sequence file (as PLUS does).
+    Reconstruct(reconstruct::ReconstructArgs),
     /// Sequence files (PLUS / 3D Slicer).
     #[command(subcommand)]
     Seq(seq::SeqCommand),
@@ -100,6 +103,7 @@ impl Command {
             Command::Sensorless(c) => sensorless::run(c),
             Command::Calibrate(c) => calibrate::run(c),
             Command::Export(args) => export::run(args),
+            Command::Reconstruct(args) => reconstruct::run(args),
             Command::Seq(c) => seq::run(c),
             Command::Evaluate(c) => evaluate::run(c),
             Command::Subscribe(args) => subscribe::run(config, args),

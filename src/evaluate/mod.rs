@@ -11,6 +11,7 @@
 pub mod calibration;
 pub mod drift;
 pub mod figure;
+pub mod reconstruction;
 pub mod sensorless;
 pub mod study;
 

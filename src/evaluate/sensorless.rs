@@ -211,7 +211,8 @@ pub fn sweep_parts(true_elevation: &[f64]) -> Vec<(&'static str, usize, usize)> 
         .collect()
 }
 
-/// Length and tilt of frames `a..=b` of a reconstruction against the truth.
+/// Length (along the true direction of motion) and tilt of frames `a..=b` of a reconstruction
+/// against the truth.
 pub fn part_error(
     (part, a, b): (&'static str, usize, usize),
     truth: (&[f64], &[f64]),
@@ -219,8 +220,11 @@ pub fn part_error(
 ) -> PartError {
     let (true_elevation, true_tilt) = truth;
     let (elevation, tilt) = reconstruction;
-    let true_length = (true_elevation[b] - true_elevation[a]).abs();
-    let length = (elevation[b] - elevation[a]).abs();
+    let true_step = true_elevation[b] - true_elevation[a];
+    let true_length = true_step.abs();
+    // Along the part's true direction: a part tracked the wrong way has a negative length
+    // (an error below −100 %), not the length of its mirror image.
+    let length = (elevation[b] - elevation[a]) * if true_step < 0.0 { -1.0 } else { 1.0 };
     let tt = true_tilt[b] - true_tilt[a];
     let tr = tilt[b] - tilt[a];
     PartError {

@@ -1,15 +1,11 @@
 //! A session directory as sequence files that 3D Slicer and PLUS open (docs/sequence-files.md):
 //! the frames as a B-mode video with their poses, and the tracker's own stream.
 
+use super::bmode::BModeFrames;
 use super::SessionDir;
-use crate::capture::rf::{RfReader, RfRecord};
-use crate::capture::sequence::{
-    Element, ImageGeometry, ImageOrientation, Sequence, SequenceError, SequenceFrame,
-    BMODE_DYNAMIC_RANGE_DB,
-};
+use crate::capture::sequence::{Sequence, SequenceError, SequenceFrame};
 use crate::capture::{tracker, CaptureError};
-use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
-use freehand_digitiser::RfFrame;
+use crate::signal::EnvelopeError;
 use nalgebra::Matrix4;
 use std::path::{Path, PathBuf};
 
@@ -54,28 +50,9 @@ pub fn export_session(
     compress: bool,
     corrected: Option<(&str, &[nalgebra::Isometry3<f64>])>,
 ) -> Result<ExportSummary, ExportError> {
-    let rf_path = dir.rf_capture();
-    let mut reader = RfReader::open(&rf_path)?;
-    let g = *reader.geometry();
-    let config = EnvelopeConfig {
-        log_compression: true,
-        dynamic_range_db: BMODE_DYNAMIC_RANGE_DB as f64,
-        ..EnvelopeConfig::default()
-    };
-    let mut envelope =
-        EnvelopeDetector::new(g, &config).map_err(|source| ExportError::Envelope {
-            file: rf_path.clone(),
-            source,
-        })?;
-    let mut e = envelope.new_frame();
-    let eg = e.geometry;
-    let image = ImageGeometry {
-        width: eg.vectors as usize,
-        height: eg.samples as usize,
-        element: Element::U8,
-        spacing: [eg.vector_pitch_mm, eg.axial_spacing_mm, 1.0],
-        orientation: ImageOrientation::parse("MF").expect("MF"),
-    };
+    let mut bmode = BModeFrames::open(dir)?;
+    let image = bmode.image().clone();
+    let image_to_probe = bmode.image_to_probe();
     let mut video = Sequence::new(video_out, Some(image));
     if let Some((method, _)) = corrected {
         video
@@ -94,21 +71,9 @@ pub fn export_session(
             .map(|w| seconds(w[1].at.as_nanos()) - seconds(w[0].at.as_nanos()))
             .reduce(f64::min)
     });
-    let mut image_to_probe = Matrix4::identity();
-    image_to_probe[(0, 0)] = eg.vector_pitch_mm;
-    image_to_probe[(1, 1)] = eg.axial_spacing_mm;
-    let mut rf = RfFrame::new(g);
-    let mut scaled = vec![0.0f32; e.data.len()];
     let mut k = 0usize;
-    while let Some(r) = reader.next(&mut rf) {
-        if r? != RfRecord::Frame {
-            continue;
-        }
-        envelope.process(&rf, &mut e);
-        for (s, v) in scaled.iter_mut().zip(&e.data) {
-            *s = v * 255.0;
-        }
-        let t = seconds(e.committed.as_nanos());
+    while let Some(frame) = bmode.next() {
+        let (t, pixels) = frame?;
         let mut f = SequenceFrame::default();
         f.set("FrameNumber", k.to_string());
         f.set("Timestamp", format!("{t:.6}"));
@@ -139,7 +104,7 @@ pub fn export_session(
                 seen.map(|s| s.pose.to_homogeneous()).as_ref(),
             );
         }
-        video.push_frame(f, Some(&scaled));
+        video.push_frame(f, Some(pixels));
         k += 1;
     }
     video.write(video_out, compress)?;

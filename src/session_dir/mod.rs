@@ -13,6 +13,7 @@
 //! DIR/truth/tracker.csv   each tracker sample's true pose and times
 //! ```
 
+pub mod bmode;
 pub mod export;
 mod truth;
 

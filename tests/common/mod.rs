@@ -161,6 +161,26 @@ pub fn toml_with(path: &std::path::Path, key: &str, value: impl Into<toml::Value
 
 /// `freehand sensorless calibrate STEPS --out CURVES`: decorrelation curves from a session of
 /// known steps.
+/// Runs `tests/python/SCRIPT` with `args` in the tests' Python; fails the test with its output
+/// when it fails; returns (and shows) what it printed.
+pub fn run_python(script: &str, args: &[&std::ffi::OsStr]) -> String {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new(python())
+        .arg(root.join("tests/python").join(script))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{script}: {}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    eprintln!("{}", stdout.trim());
+    stdout
+}
+
 pub fn calibrate_curves(steps: &std::path::Path, curves: &std::path::Path) {
     run_ok(
         freehand()

@@ -1,0 +1,74 @@
+//! Volumes as files 3D Slicer, ITK and PLUS open (docs/reconstruction.md): MetaImage (`.mha`,
+//! header and voxels in one file) and NRRD (`.nrrd`, raw encoding), 8- or 16-bit, x fastest;
+//! the origin is voxel (0, 0, 0)'s centre, the direction the identity, in the reference
+//! frame's millimetres — as ITK reads both (NRRD's `space` is left-posterior-superior, ITK's
+//! physical space, so the two files place the volume alike).
+
+use super::Volume;
+use crate::capture::sequence::Element;
+use std::path::{Path, PathBuf};
+
+/// Why a volume could not be written; every error names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum VolumeFileError {
+    #[error("{file}: expected a .mha or .nrrd file name")]
+    Kind { file: PathBuf },
+    #[error("{file}: {source}")]
+    Io {
+        file: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// Writes `volume` as `.mha` or `.nrrd` (by the name), its values rounded and clamped to
+/// `element`'s range (voxels nothing reached are 0).
+pub fn write_volume(file: &Path, volume: &Volume, element: Element) -> Result<(), VolumeFileError> {
+    let name = file.to_string_lossy().to_ascii_lowercase();
+    let g = &volume.grid;
+    let [nx, ny, nz] = g.dims;
+    let (o, s) = (g.origin, g.spacing_mm);
+    let mut bytes = if name.ends_with(".mha") {
+        format!(
+            "ObjectType = Image\nNDims = 3\nBinaryData = True\nBinaryDataByteOrderMSB = False\n\
+             CompressedData = False\nTransformMatrix = 1 0 0 0 1 0 0 0 1\nOffset = {} {} {}\n\
+             CenterOfRotation = 0 0 0\nAnatomicalOrientation = RAI\nElementSpacing = {s} {s} {s}\n\
+             DimSize = {nx} {ny} {nz}\nElementNumberOfChannels = 1\nElementType = {}\n\
+             ElementDataFile = LOCAL\n",
+            o.x,
+            o.y,
+            o.z,
+            element.metaio_name()
+        )
+    } else if name.ends_with(".nrrd") {
+        format!(
+            "NRRD0004\n# Complete NRRD file format specification at:\n\
+             # http://teem.sourceforge.net/nrrd/format.html\ntype: {}\ndimension: 3\n\
+             space: left-posterior-superior\nsizes: {nx} {ny} {nz}\n\
+             space directions: ({s},0,0) (0,{s},0) (0,0,{s})\nkinds: domain domain domain\n\
+             endian: little\nencoding: raw\nspace origin: ({},{},{})\n\n",
+            match element {
+                Element::U8 => "unsigned char",
+                Element::U16 => "unsigned short",
+            },
+            o.x,
+            o.y,
+            o.z
+        )
+    } else {
+        return Err(VolumeFileError::Kind { file: file.into() });
+    }
+    .into_bytes();
+    bytes.reserve(volume.values.len() * element.bytes());
+    for &v in &volume.values {
+        match element {
+            Element::U8 => bytes.push(v.round().clamp(0.0, 255.0) as u8),
+            Element::U16 => {
+                bytes.extend_from_slice(&(v.round().clamp(0.0, 65535.0) as u16).to_le_bytes())
+            }
+        }
+    }
+    std::fs::write(file, bytes).map_err(|source| VolumeFileError::Io {
+        file: file.into(),
+        source,
+    })
+}
