@@ -218,8 +218,26 @@ fn drift_corrected_volumes_are_closer_to_the_truth_than_the_images_alone() {
             .args(["evaluate", "reconstruction"])
             .args(&sweeps)
             .args(["--true-calibration", "--json", "--curves"])
-            .arg(&curves),
+            .arg(&curves)
+            .arg("--volumes")
+            .arg(dir.path().join("volumes")),
     );
+    // The volumes compared, on the truth's grid: the same header (size, origin, spacing).
+    for sweep in &sweeps {
+        let d = dir.path().join("volumes").join(sweep.file_name().unwrap());
+        let header = |m: &str| {
+            let bytes = std::fs::read(d.join(format!("{m}.mha"))).unwrap();
+            let end = bytes.windows(6).position(|w| w == b"LOCAL\n").unwrap();
+            (
+                String::from_utf8_lossy(&bytes[..end]).into_owned(),
+                bytes.len(),
+            )
+        };
+        let truth = header("truth");
+        for m in ["sensorless", "orientation_filtered", "six_dof"] {
+            assert_eq!(header(m), truth, "{}: {m}", d.display());
+        }
+    }
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     for session in v["sessions"].as_array().unwrap() {
         let ncc = |method: &str| {

@@ -126,6 +126,10 @@ pub struct ReconstructionArgs {
     /// The voxels' edge, mm.
     #[arg(long, default_value_t = 0.2)]
     spacing: f64,
+    /// Also write every volume compared, on the truth's grid: DIR/<session>/<method>.mha
+    /// (truth.mha, sensorless.mha, …), to reslice side by side (e.g. in 3D Slicer).
+    #[arg(long)]
+    volumes: Option<PathBuf>,
     #[command(flatten)]
     options: DriftOptions,
 }
@@ -151,13 +155,31 @@ fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
             [(0.0, 0.0), (w, 0.0), (0.0, d), (w, d)].map(|(x, y)| nalgebra::Point3::new(x, y, 0.0));
         let truth = frames.truth;
         drop(frames.envelopes);
-        evaluations.push(evaluate_reconstruction(
-            dir,
-            &truth,
-            &methods.poses,
-            &corners,
-            &options,
-        )?);
+        let keep = match &a.volumes {
+            Some(root) => {
+                let name = dir.root().file_name().unwrap_or_default();
+                let d = root.join(name);
+                std::fs::create_dir_all(&d).with_context(|| d.display().to_string())?;
+                Some(d)
+            }
+            None => None,
+        };
+        let mut written: anyhow::Result<()> = Ok(());
+        let mut write = |method: &str, v: &freehand::reconstruct::Volume| {
+            if let (Some(d), Ok(())) = (&keep, &written) {
+                let file = d.join(format!("{method}.mha"));
+                written = freehand::reconstruct::file::write_volume(
+                    &file,
+                    v,
+                    freehand::capture::sequence::Element::U8,
+                )
+                .map_err(anyhow::Error::from);
+            }
+        };
+        let e =
+            evaluate_reconstruction(dir, &truth, &methods.poses, &corners, &options, &mut write)?;
+        written?;
+        evaluations.push(e);
         bar.inc(1);
     }
     bar.finish_and_clear();

@@ -4,7 +4,7 @@
 
 use super::drift::MethodPoses;
 use crate::reconstruct::inputs::{reconstruct_session, InputError};
-use crate::reconstruct::{normalised_cross_correlation, ReconstructOptions};
+use crate::reconstruct::{normalised_cross_correlation, ReconstructOptions, Volume};
 use crate::session_dir::SessionDir;
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -66,20 +66,24 @@ pub fn aligned(
 
 /// Reconstructs the session by its truth (`phantom_from_bscan` of every frame) and by each
 /// method, [`aligned`] on the truth, on the truth's grid, and compares them; `corners` are the
-/// image's corners in B-scan millimetres.
+/// image's corners in B-scan millimetres. Each volume (`truth`, then each method's) is shown
+/// to `each_volume` as it is made, to be kept (the evaluation keeps none).
 pub fn evaluate_reconstruction(
     dir: &SessionDir,
     truth: &[Isometry3<f64>],
     methods: &[MethodPoses],
     corners: &[Point3<f64>; 4],
     options: &ReconstructOptions,
+    each_volume: &mut dyn FnMut(&str, &Volume),
 ) -> Result<ReconstructionEvaluation, InputError> {
     let reference = reconstruct_session(dir, truth, options, None, None)?;
+    each_volume("truth", &reference.volume);
     let grid = reference.volume.grid;
     let mut out = Vec::new();
     for (method, poses) in methods {
         let placed = aligned(truth, poses, corners);
         let r = reconstruct_session(dir, &placed, options, None, Some(grid))?;
+        each_volume(method, &r.volume);
         let ncc = normalised_cross_correlation(&reference.volume, &r.volume);
         let shared = reference
             .volume
