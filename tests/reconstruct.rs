@@ -222,6 +222,7 @@ fn drift_corrected_volumes_are_closer_to_the_truth_than_the_images_alone() {
             .arg("--volumes")
             .arg(dir.path().join("volumes")),
     );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     // The volumes compared, on the truth's grid: the same header (size, origin, spacing).
     for sweep in &sweeps {
         let d = dir.path().join("volumes").join(sweep.file_name().unwrap());
@@ -238,7 +239,26 @@ fn drift_corrected_volumes_are_closer_to_the_truth_than_the_images_alone() {
             assert_eq!(header(m), truth, "{}: {m}", d.display());
         }
     }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // The reslices (Figure 7): depth down, elevation across, as big as the truth's grid.
+    for session in v["sessions"].as_array().unwrap() {
+        let name = Path::new(session["session"].as_str().unwrap())
+            .file_name()
+            .unwrap();
+        let file = dir
+            .path()
+            .join("volumes")
+            .join(name)
+            .join("truth-reslice.png");
+        let decoder = png::Decoder::new(std::fs::File::open(&file).unwrap());
+        let info = decoder.read_info().unwrap().info().clone();
+        let dims = &session["dims"];
+        assert_eq!(
+            (info.width as u64, info.height as u64),
+            (dims[2].as_u64().unwrap(), dims[1].as_u64().unwrap()),
+            "{}",
+            file.display()
+        );
+    }
     for session in v["sessions"].as_array().unwrap() {
         let ncc = |method: &str| {
             session["methods"]

@@ -127,7 +127,8 @@ pub struct ReconstructionArgs {
     #[arg(long, default_value_t = 0.2)]
     spacing: f64,
     /// Also write every volume compared, on the truth's grid: DIR/<session>/<method>.mha
-    /// (truth.mha, sensorless.mha, …), to reslice side by side (e.g. in 3D Slicer).
+    /// (truth.mha, sensorless.mha, …), and its reslice through the lateral middle (depth down,
+    /// elevation across: the paper's Figure 7) as <method>-reslice.png.
     #[arg(long)]
     volumes: Option<PathBuf>,
     #[command(flatten)]
@@ -167,12 +168,14 @@ fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
         let mut written: anyhow::Result<()> = Ok(());
         let mut write = |method: &str, v: &freehand::reconstruct::Volume| {
             if let (Some(d), Ok(())) = (&keep, &written) {
-                let file = d.join(format!("{method}.mha"));
-                written = freehand::reconstruct::file::write_volume(
-                    &file,
+                use freehand::reconstruct::file::{write_png, write_volume};
+                let (w, h, reslice) = v.elevation_reslice(v.grid.dims[0] / 2);
+                written = write_volume(
+                    &d.join(format!("{method}.mha")),
                     v,
                     freehand::capture::sequence::Element::U8,
                 )
+                .and_then(|()| write_png(&d.join(format!("{method}-reslice.png")), w, h, &reslice))
                 .map_err(anyhow::Error::from);
             }
         };

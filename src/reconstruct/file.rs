@@ -18,6 +18,38 @@ pub enum VolumeFileError {
         file: PathBuf,
         source: std::io::Error,
     },
+    #[error("{file}: {source}")]
+    Png {
+        file: PathBuf,
+        source: png::EncodingError,
+    },
+}
+
+/// Writes a `width` × `height` slice (row after row, 0–255) as an 8-bit grey PNG.
+pub fn write_png(
+    file: &Path,
+    width: usize,
+    height: usize,
+    values: &[f32],
+) -> Result<(), VolumeFileError> {
+    let failed = |source| VolumeFileError::Png {
+        file: file.into(),
+        source,
+    };
+    let out = std::fs::File::create(file).map_err(|source| VolumeFileError::Io {
+        file: file.into(),
+        source,
+    })?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(out), width as u32, height as u32);
+    encoder.set_color(png::ColorType::Grayscale);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(failed)?;
+    let bytes: Vec<u8> = values
+        .iter()
+        .map(|v| v.round().clamp(0.0, 255.0) as u8)
+        .collect();
+    writer.write_image_data(&bytes).map_err(failed)?;
+    writer.finish().map_err(failed)
 }
 
 /// Writes `volume` as `.mha` or `.nrrd` (by the name), its values rounded and clamped to

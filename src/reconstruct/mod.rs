@@ -307,6 +307,22 @@ pub struct Volume {
     pub filled: Vec<bool>,
 }
 
+impl Volume {
+    /// The reslice through lateral column `i` (x): depth (y) down the rows, elevation (z) along
+    /// the columns — the plane the paper's Figure 7 shows. `(width = nz, height = ny, values)`,
+    /// row after row; voxels nothing reached are 0.
+    pub fn elevation_reslice(&self, i: usize) -> (usize, usize, Vec<f32>) {
+        let [_, ny, nz] = self.grid.dims;
+        let mut out = Vec::with_capacity(ny * nz);
+        for j in 0..ny {
+            for k in 0..nz {
+                out.push(self.values[self.grid.index(i, j, k)]);
+            }
+        }
+        (nz, ny, out)
+    }
+}
+
 impl Reconstructor {
     /// An empty volume on `grid`; `clip` (checked against each image) limits the pixels pasted.
     pub fn new(grid: Grid, options: ReconstructOptions, clip: Option<ClipRect>) -> Reconstructor {

@@ -295,3 +295,25 @@ fn cross_correlation_is_one_for_the_same_volume_and_minus_one_for_its_negative()
     other.grid.spacing_mm = 2.0;
     assert_eq!(normalised_cross_correlation(&a, &other), None);
 }
+
+#[test]
+fn the_elevation_reslice_has_depth_down_and_elevation_across() {
+    let grid = Grid {
+        origin: Vector3::zeros(),
+        spacing_mm: 1.0,
+        dims: [3, 4, 5],
+    };
+    let values: Vec<f32> = (0..grid.voxels()).map(|n| n as f32).collect();
+    let v = Volume {
+        grid,
+        filled: vec![true; values.len()],
+        values,
+    };
+    let (w, h, slice) = v.elevation_reslice(1);
+    assert_eq!((w, h), (5, 4));
+    for j in 0..4 {
+        for k in 0..5 {
+            assert_eq!(slice[j * 5 + k], grid.index(1, j, k) as f32);
+        }
+    }
+}
