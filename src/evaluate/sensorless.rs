@@ -311,6 +311,19 @@ impl Evaluation {
 #[cfg(test)]
 mod tests {
     #[test]
+    fn a_part_tracked_the_wrong_way_has_a_negative_length() {
+        // Out 2 mm and back; the reconstruction goes on instead of coming back.
+        let truth = [0.0, 1.0, 2.0, 1.0, 0.0];
+        let tracked = [0.0, 1.0, 2.0, 3.0, 4.0];
+        let tilt = [0.0; 5];
+        let back = super::part_error(("reverse", 2, 4), (&truth, &tilt), (&tracked, &tilt));
+        assert_eq!((back.true_length_mm, back.length_mm), (2.0, -2.0));
+        assert_eq!(back.length_error_percent, -200.0);
+        let forward = super::part_error(("forward", 0, 2), (&truth, &tilt), (&tracked, &tilt));
+        assert_eq!(forward.length_error_percent, 0.0);
+    }
+
+    #[test]
     fn turns_are_the_furthest_points_of_legs_that_come_back_more_than_half_a_millimetre() {
         let tremor = |i: usize| 0.02 * (i as f64 * 2.1).sin();
         // Out to 5 at frame 50, back to 2 at frame 80, out again to 4 at frame 100.
