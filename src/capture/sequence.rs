@@ -508,25 +508,42 @@ impl Sequence {
         Ok(Some(Matrix4::from_row_slice(&numbers)))
     }
 
+    /// Frame `k`'s pixel values as stored, row after row (x fastest), into `out`; false (and
+    /// `out` empty) when the file holds no image `k`.
+    pub fn frame_pixels(&self, k: usize, out: &mut Vec<f32>) -> bool {
+        out.clear();
+        let Some(g) = self.image.as_ref() else {
+            return false;
+        };
+        let n = g.width * g.height * g.element.bytes();
+        let Some(bytes) = self.pixels.get(k * n..(k + 1) * n) else {
+            return false;
+        };
+        match g.element {
+            Element::U8 => out.extend(bytes.iter().map(|&b| b as f32)),
+            Element::U16 => out.extend(
+                bytes
+                    .chunks_exact(2)
+                    .map(|b| u16::from_le_bytes([b[0], b[1]]) as f32),
+            ),
+        }
+        true
+    }
+
     /// Frame `k`'s image in the B-scan layout: `(values, vectors, samples)`, vector after
     /// vector (columns of the image in MF order).
     pub fn bscan(&self, k: usize) -> Option<(Vec<f32>, usize, usize)> {
         let g = self.image.as_ref()?;
         let (w, h) = (g.width, g.height);
-        let n = w * h * g.element.bytes();
-        let bytes = self.pixels.get(k * n..(k + 1) * n)?;
-        let value = |x: usize, y: usize| -> f32 {
-            let i = y * w + x;
-            match g.element {
-                Element::U8 => bytes[i] as f32,
-                Element::U16 => u16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]) as f32,
-            }
-        };
+        let mut stored = Vec::with_capacity(w * h);
+        if !self.frame_pixels(k, &mut stored) {
+            return None;
+        }
         let mut out = Vec::with_capacity(w * h);
         for v in 0..w {
             for s in 0..h {
                 let (x, y) = g.pixel_of(v, s);
-                out.push(value(x, y));
+                out.push(stored[y * w + x]);
             }
         }
         Some((out, w, h))

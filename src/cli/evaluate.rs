@@ -150,10 +150,7 @@ fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
     let mut evaluations = Vec::new();
     for dir in &dirs {
         let (frames, methods) = drift_methods_of(dir, &a.options)?;
-        let c = frames.scenario.centre();
-        let (w, d) = (2.0 * c.x, 2.0 * c.y);
-        let corners =
-            [(0.0, 0.0), (w, 0.0), (0.0, d), (w, d)].map(|(x, y)| nalgebra::Point3::new(x, y, 0.0));
+        let centre = frames.scenario.centre();
         let truth = frames.truth;
         drop(frames.envelopes);
         let keep = match &a.volumes {
@@ -179,8 +176,7 @@ fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
                 .map_err(anyhow::Error::from);
             }
         };
-        let e =
-            evaluate_reconstruction(dir, &truth, &methods.poses, &corners, &options, &mut write)?;
+        let e = evaluate_reconstruction(dir, &truth, &methods.poses, centre, &options, &mut write)?;
         written?;
         evaluations.push(e);
         bar.inc(1);
@@ -267,15 +263,17 @@ impl MethodSource {
         }
         let o = DriftOptions::new(curves, self.calibration.clone(), self.true_calibration);
         let methods = drift_methods_of(dir, &o)?.1.poses;
-        let known: Vec<&str> = methods.iter().map(|(n, _)| *n).collect();
-        let found = methods.iter().position(|(n, _)| *n == method);
-        match found {
-            Some(i) => Ok(methods.into_iter().nth(i).expect("found").1),
-            None => Err(anyhow!(
-                "{flag} {method}: not a method of this session (it has truth, {})",
-                known.join(", ")
-            )),
-        }
+        let known: Vec<&'static str> = methods.iter().map(|(n, _)| *n).collect();
+        methods
+            .into_iter()
+            .find(|(n, _)| *n == method)
+            .map(|(_, poses)| poses)
+            .ok_or_else(|| {
+                anyhow!(
+                    "{flag} {method}: not a method of this session (it has truth, {})",
+                    known.join(", ")
+                )
+            })
     }
 }
 

@@ -241,7 +241,7 @@ pub(super) struct SixDofProblem<'a> {
 }
 
 /// The image's corners w_1..w_4 (B-scan mm) for an image `width_mm` × `depth_mm`.
-pub(super) fn corners(width_mm: f64, depth_mm: f64) -> [Point3<f64>; 4] {
+pub fn corners(width_mm: f64, depth_mm: f64) -> [Point3<f64>; 4] {
     [
         Point3::new(0.0, 0.0, 0.0),
         Point3::new(width_mm, 0.0, 0.0),

@@ -3,6 +3,7 @@
 //! cross-correlation with the truth's reconstruction over the voxels both reached.
 
 use super::drift::MethodPoses;
+use crate::drift::correction::corners;
 use crate::reconstruct::inputs::{reconstruct_session, InputError};
 use crate::reconstruct::{normalised_cross_correlation, ReconstructOptions, Volume};
 use crate::session_dir::SessionDir;
@@ -65,23 +66,24 @@ pub fn aligned(
 }
 
 /// Reconstructs the session by its truth (`phantom_from_bscan` of every frame) and by each
-/// method, [`aligned`] on the truth, on the truth's grid, and compares them; `corners` are the
-/// image's corners in B-scan millimetres. Each volume (`truth`, then each method's) is shown
+/// method, [`aligned`] on the truth (by the image's corners, `centre` being the frame centre
+/// in B-scan millimetres), on the truth's grid, and compares them. Each volume (`truth`, then each method's) is shown
 /// to `each_volume` as it is made, to be kept (the evaluation keeps none).
 pub fn evaluate_reconstruction(
     dir: &SessionDir,
     truth: &[Isometry3<f64>],
     methods: &[MethodPoses],
-    corners: &[Point3<f64>; 4],
+    centre: Vector3<f64>,
     options: &ReconstructOptions,
     each_volume: &mut dyn FnMut(&str, &Volume),
 ) -> Result<ReconstructionEvaluation, InputError> {
+    let corners = corners(2.0 * centre.x, 2.0 * centre.y);
     let reference = reconstruct_session(dir, truth, options, None, None)?;
     each_volume("truth", &reference.volume);
     let grid = reference.volume.grid;
     let mut out = Vec::new();
     for (method, poses) in methods {
-        let placed = aligned(truth, poses, corners);
+        let placed = aligned(truth, poses, &corners);
         let r = reconstruct_session(dir, &placed, options, None, Some(grid))?;
         each_volume(method, &r.volume);
         let ncc = normalised_cross_correlation(&reference.volume, &r.volume);

@@ -62,10 +62,7 @@ pub fn reconstruct_session(
     let mut frames = BModeFrames::open(dir)?;
     let image = frames.image().clone();
     let image_to_probe = frames.image_to_probe();
-    let region = clip
-        .unwrap_or(ClipRect::whole(image.width, image.height))
-        .inside(image.width, image.height)
-        .map_err(failed)?;
+    let region = ClipRect::of_image(clip, image.width, image.height).map_err(failed)?;
     let place = |p: &Isometry3<f64>| p.to_homogeneous() * image_to_probe;
     let grid = match grid {
         Some(g) => g,
@@ -111,10 +108,7 @@ pub fn reconstruct_sequence(
     let g = seq.image.as_ref().ok_or_else(|| InputError::NoImages {
         file: seq.file.clone(),
     })?;
-    let region = clip
-        .unwrap_or(ClipRect::whole(g.width, g.height))
-        .inside(g.width, g.height)
-        .map_err(failed)?;
+    let region = ClipRect::of_image(clip, g.width, g.height).map_err(failed)?;
     let mut placed: Vec<(usize, Matrix4<f64>)> = Vec::new();
     for k in 0..seq.frames.len() {
         if !seq.image_ok(k) {
@@ -127,22 +121,9 @@ pub fn reconstruct_sequence(
     let grid = Grid::bounding(placed.iter().map(|(_, m)| *m), region, options.spacing_mm)
         .map_err(failed)?;
     let mut r = Reconstructor::new(grid, *options, Some(region));
-    let n = g.width * g.height;
-    let mut pixels = vec![0.0f32; n];
+    let mut pixels = Vec::with_capacity(g.width * g.height);
     for &(k, m) in &placed {
-        let bytes = &seq.pixels[k * n * g.element.bytes()..(k + 1) * n * g.element.bytes()];
-        match g.element {
-            Element::U8 => {
-                for (p, &b) in pixels.iter_mut().zip(bytes) {
-                    *p = b as f32;
-                }
-            }
-            Element::U16 => {
-                for (p, b) in pixels.iter_mut().zip(bytes.chunks_exact(2)) {
-                    *p = u16::from_le_bytes([b[0], b[1]]) as f32;
-                }
-            }
-        }
+        seq.frame_pixels(k, &mut pixels);
         r.insert(&m, &Image::rows(&pixels, g.width, g.height))
             .map_err(failed)?;
     }

@@ -111,6 +111,16 @@ impl ClipRect {
         }
     }
 
+    /// `clip` checked against a `width` × `height` image, or the whole image without one.
+    pub fn of_image(
+        clip: Option<ClipRect>,
+        width: usize,
+        height: usize,
+    ) -> Result<ClipRect, ReconstructError> {
+        clip.unwrap_or(ClipRect::whole(width, height))
+            .inside(width, height)
+    }
+
     /// This rectangle, checked to lie inside a `width` × `height` image and to hold a pixel.
     pub fn inside(self, width: usize, height: usize) -> Result<ClipRect, ReconstructError> {
         let fits = |start: usize, len: usize, size: usize| {
@@ -258,14 +268,6 @@ impl<'a> Image<'a> {
             y_stride: 1,
         }
     }
-
-    pub fn width(&self) -> usize {
-        self.width
-    }
-
-    pub fn height(&self) -> usize {
-        self.height
-    }
 }
 
 /// A reconstruction under way: frames are inserted one by one, then [`Reconstructor::finish`].
@@ -344,10 +346,6 @@ impl Reconstructor {
         }
     }
 
-    pub fn grid(&self) -> &Grid {
-        &self.grid
-    }
-
     /// Pastes one frame: its image and `image_to_reference` (pixel column and row to reference
     /// millimetres). Pixels outside the grid are counted and left out.
     pub fn insert(
@@ -359,10 +357,7 @@ impl Reconstructor {
         if !affine(image_to_reference) {
             return Err(ReconstructError::Transform { frame });
         }
-        let clip = self
-            .clip
-            .unwrap_or(ClipRect::whole(image.width, image.height))
-            .inside(image.width, image.height)?;
+        let clip = ClipRect::of_image(self.clip, image.width, image.height)?;
         self.frames += 1;
         // Pixel (x, y) in voxel coordinates: o + x·a + y·b.
         let s = self.grid.spacing_mm;
@@ -408,8 +403,9 @@ impl Reconstructor {
         let [nx, ny, nz] = self.grid.dims;
         let (fi, fj, fk) = (u.floor(), v.floor(), w.floor());
         // Inside when the pixel lies within the grid's centres (the box of the voxels).
-        let last = |f: f64, n: usize, c: f64| f >= 0.0 && (f as usize) < n && (c <= (n - 1) as f64);
-        if !(last(fi, nx, u) && last(fj, ny, v) && last(fk, nz, w)) {
+        let within =
+            |f: f64, n: usize, c: f64| f >= 0.0 && (f as usize) < n && (c <= (n - 1) as f64);
+        if !(within(fi, nx, u) && within(fj, ny, v) && within(fk, nz, w)) {
             return false;
         }
         let (i, j, k) = (fi as usize, fj as usize, fk as usize);
@@ -463,12 +459,8 @@ impl Reconstructor {
     pub fn finish(self) -> (Volume, ReconstructSummary) {
         let filled: Vec<bool> = self.weight.iter().map(|&w| w > 0.0).collect();
         let mut values: Vec<f32> = match self.options.compounding {
-            Compounding::Maximum => self
-                .sum
-                .iter()
-                .zip(&filled)
-                .map(|(&s, &f)| if f { s } else { 0.0 })
-                .collect(),
+            // The largest value where reached; 0 (as it started) where not.
+            Compounding::Maximum => self.sum,
             Compounding::Mean | Compounding::Latest => self
                 .sum
                 .iter()
@@ -511,15 +503,14 @@ pub const STICK_REACH: usize = 3;
 /// [`STICK_REACH`] on either side; where both sides have one, the value interpolated between
 /// them by distance; the hole takes the mean over those lines, weighted by how short each is.
 /// A voxel beside the outermost B-scan has a reached voxel on one side only and stays empty,
-/// so the swept region does not grow; only reached voxels are sources (the result does not
-/// depend on the order). Returns the number filled.
+/// so the swept region does not grow; only reached voxels are sources, and only holes are
+/// written (the result does not depend on the order). Returns the number filled.
 fn fill_holes(grid: &Grid, reached: &[bool], values: &mut [f32], filled: &mut [bool]) -> usize {
     let [nx, ny, nz] = grid.dims;
     let directions: Vec<[isize; 3]> = (-1isize..=1)
         .flat_map(|k| (-1isize..=1).flat_map(move |j| (-1isize..=1).map(move |i| [i, j, k])))
         .filter(|d| *d > [0, 0, 0])
         .collect();
-    let source = values.to_vec();
     let at = |p: [isize; 3]| -> Option<usize> {
         let inside = p
             .iter()
@@ -542,7 +533,7 @@ fn fill_holes(grid: &Grid, reached: &[bool], values: &mut [f32], filled: &mut [b
                         let p = [0, 1, 2].map(|c| centre[c] + sign * step * d[c]);
                         at(p)
                             .filter(|&m| reached[m])
-                            .map(|m| (step as f64, source[m] as f64))
+                            .map(|m| (step as f64, values[m] as f64))
                     })
                 };
                 let (mut sum, mut weight) = (0.0f64, 0.0f64);
