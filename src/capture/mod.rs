@@ -6,6 +6,7 @@
 //! incomplete record at the end; the reader stops cleanly before it and says so. A damaged
 //! record is reported with its offset and the reader resynchronises on the next record marker.
 
+pub mod journal;
 pub mod rf;
 pub mod sequence;
 pub mod serial;
@@ -35,6 +36,8 @@ pub enum StreamKind {
     Rf = 2,
     /// Poses from a 6-DOF tracker.
     Tracker = 3,
+    /// The daemon's tracking stage's steps (a recording's journal).
+    Journal = 4,
 }
 
 impl StreamKind {
@@ -43,6 +46,7 @@ impl StreamKind {
             1 => Some(StreamKind::Serial),
             2 => Some(StreamKind::Rf),
             3 => Some(StreamKind::Tracker),
+            4 => Some(StreamKind::Journal),
             _ => None,
         }
     }

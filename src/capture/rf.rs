@@ -4,6 +4,8 @@
 //! ring index, digitiser frame number and digitiser ticks (u64 LE each), then the samples (int16
 //! LE, vector after vector); the record's host time is the frame's commit time. Kind 2 records a
 //! loss: first ring index and count (u64 LE each), so a replay knows what the recording missed.
+//! A daemon's recording adds kind 3, the producer restarted (its epoch, u64 LE: the frame clock
+//! starts afresh), and kind 4, frames the daemon read but could not record (count, u64 LE).
 
 use super::{CaptureError, CaptureReader, CaptureWriter, StreamKind};
 use freehand_clock::HostTime;
@@ -12,6 +14,8 @@ use std::path::{Path, PathBuf};
 
 const FRAME: u8 = 1;
 const LOSS: u8 = 2;
+const REATTACHED: u8 = 3;
+const UNRECORDED: u8 = 4;
 const FRAME_HEADER: usize = 24;
 
 /// Writes RF frames to a capture.
@@ -50,6 +54,18 @@ impl RfRecorder {
         self.writer.append(LOSS, at.as_nanos(), &p)
     }
 
+    /// The producer restarted (a new ring epoch) at `at`.
+    pub fn append_reattached(&mut self, at: HostTime, epoch: u64) -> Result<(), CaptureError> {
+        self.writer
+            .append(REATTACHED, at.as_nanos(), &epoch.to_le_bytes())
+    }
+
+    /// `count` frames were read but not recorded, before the next one.
+    pub fn append_unrecorded(&mut self, at: HostTime, count: u64) -> Result<(), CaptureError> {
+        self.writer
+            .append(UNRECORDED, at.as_nanos(), &count.to_le_bytes())
+    }
+
     pub fn geometry(&self) -> &Geometry {
         &self.geometry
     }
@@ -64,6 +80,10 @@ impl RfRecorder {
 pub enum RfRecord {
     Frame,
     Loss(Lost),
+    /// The producer restarted with this epoch.
+    Reattached(u64),
+    /// Frames read but not recorded.
+    Unrecorded(u64),
 }
 
 /// Reads RF frames from a capture.
@@ -120,6 +140,8 @@ impl RfReader {
                 first: u64_at(0),
                 count: u64_at(8),
             })),
+            REATTACHED if p.len() == 8 => Ok(RfRecord::Reattached(u64_at(0))),
+            UNRECORDED if p.len() == 8 => Ok(RfRecord::Unrecorded(u64_at(0))),
             _ => Err(CaptureError::Corrupt {
                 file: self.reader.path().to_path_buf(),
                 offset: record.offset,
@@ -152,7 +174,7 @@ impl freehand_digitiser::emulator::FrameSource for RfCaptureSource {
             match self.reader.next(out) {
                 None => return false,
                 Some(Ok(RfRecord::Frame)) => return true,
-                Some(Ok(RfRecord::Loss(_))) => {}
+                Some(Ok(_)) => {}
                 Some(Err(e)) => tracing::warn!(%e, "RF capture record skipped"),
             }
         }
@@ -200,6 +222,7 @@ mod tests {
                     got.push((out.frame_number, out.samples()[6], out.committed.as_nanos()))
                 }
                 RfRecord::Loss(l) => got.push((l.first, l.count as i16, 0)),
+                other => panic!("{other:?}"),
             }
         }
         assert_eq!(got[3], (3, 2, 0));

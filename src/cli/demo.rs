@@ -162,7 +162,7 @@ pub fn run(config: &Config, args: DemoArgs) -> anyhow::Result<()> {
     let daemon_shutdown = Shutdown::new();
     let daemon = {
         let (c, s) = (c.clone(), daemon_shutdown.clone());
-        std::thread::spawn(move || freehand::daemon::run(&c, &s))
+        std::thread::spawn(move || freehand::daemon::run(&c, None, &s))
     };
     let player = SessionPlayer::start(&sweep, &ring, &link, Duration::from_secs(3))?;
     println!(

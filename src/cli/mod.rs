@@ -38,7 +38,10 @@ pub struct Cli {
 #[derive(Subcommand)]
 pub enum Command {
     /// Run the daemon: stream the orientation sensor named in the configuration.
-    Run,
+    Run(daemon::RunArgs),
+    /// Drive the daemon's pipeline from a recording (run --record) or a simulator's session,
+    /// publishing the same services.
+    Replay(daemon::ReplayArgs),
     /// Run the whole chain on simulated hardware and print what it does.
     Demo(demo::DemoArgs),
     /// The MT9-B orientation sensor.
@@ -94,7 +97,8 @@ impl Command {
 
     pub fn run(self, config: &Config) -> anyhow::Result<()> {
         match self {
-            Command::Run => daemon::run(config),
+            Command::Run(args) => daemon::run(config, args),
+            Command::Replay(args) => daemon::replay(config, args),
             Command::Demo(args) => demo::run(config, args),
             Command::Sensor(c) => sensor::run(config, c),
             Command::Xbus(c) => xbus::run(c),

@@ -6,13 +6,19 @@
 //!   iceoryx2;
 //! - [`SensorDriver`]: the MT9-B driver started on the tokio runtime, with its event stream and
 //!   counters;
+//! - [`track`]: the tracking stage's logic, I/O-free (the live stage and a replay drive it);
+//! - [`record`] and [`replay`]: what the daemon receives, recorded; a recording replayed
+//!   through the same stages to the same output;
 //! - [`service`]: readiness, status and the watchdog for systemd;
 //! - [`run`]: the daemon itself, until its [`Shutdown`] is triggered.
 
 mod instrument;
 pub mod pipeline;
+pub mod record;
+pub mod replay;
 pub mod rf_stage;
 pub mod service;
+pub mod track;
 
 use crate::align::AlignConfig;
 use crate::calibrate::file::CalibrationFile;
@@ -23,7 +29,7 @@ use crate::shutdown::Shutdown;
 use crate::toml_file::TomlFileError;
 use freehand_xbus::{Driver, DriverStats, Event, LinkObserver, Session};
 use pipeline::{OrientationSample, Pipeline, PipelineConfig, StageError};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
 
@@ -40,6 +46,8 @@ pub enum DaemonError {
     Curves { file: PathBuf, reason: String },
     #[error(transparent)]
     Stage(#[from] StageError),
+    #[error(transparent)]
+    Record(#[from] record::RecordError),
 }
 
 /// Loads the calibration file that `[sensor] calibration` names, if any; errors name the file
@@ -188,8 +196,14 @@ fn lock_memory() {
 /// pipeline, counters logged every 10 s; under systemd, READY=1 once the publishers are up, a
 /// STATUS= line every 10 s and on the devices' changes, and the watchdog fed from the
 /// pipeline's liveness ([`service`]).
-pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
+///
+/// With `record`, everything the daemon receives is recorded into that directory
+/// ([`record::Recording`]); `freehand replay` drives the same stages from it.
+pub fn run(config: &Config, record: Option<&Path>, shutdown: &Shutdown) -> Result<(), DaemonError> {
     let pipeline_config = pipeline_config(config)?;
+    let mut recording = record
+        .map(|dir| record::Recording::start(dir, config))
+        .transpose()?;
     if config.realtime.lock_memory {
         lock_memory();
     }
@@ -197,8 +211,13 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
     rt.block_on(async {
         tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), services = %config.publish.prefix, "freehand daemon starting");
         let mut service = service::Service::from_environment();
-        let mut sensor = SensorDriver::start(config, None, shutdown)?;
-        let (pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), shutdown)?;
+        let observer = recording.as_ref().map(|r| r.serial_observer());
+        let mut sensor = SensorDriver::start(config, observer, shutdown)?;
+        let taps = recording.as_mut().map(|r| pipeline::RecordTaps {
+            rf: r.rf.take().expect("a new recording"),
+            journal: r.journal.take().expect("a new recording"),
+        });
+        let (pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), taps, shutdown)?;
         let mut report = tokio::time::interval(Duration::from_secs(10));
         let mut watchdog = tokio::time::interval(service.ping_interval().unwrap_or(Duration::from_secs(1)));
         let mut ready = false;
@@ -274,6 +293,13 @@ pub fn run(config: &Config, shutdown: &Shutdown) -> Result<(), DaemonError> {
             refined = n(&c.orientation_refined), sweeps_finished_inline = n(&c.sweeps_finished_inline),
             poses = n(&c.poses_published), "pipeline counters");
         let result = pipeline.finish();
+        if let Some(r) = recording {
+            let dir = r.dir().to_path_buf();
+            let meta = r.finish()?;
+            tracing::info!(dir = %dir.display(), rf_frames = meta.rf_frames, steps = meta.steps,
+                serial_records = meta.serial_records, exact = meta.exact(),
+                write_error = meta.write_error.as_deref().unwrap_or("none"), "recording finished");
+        }
         tracing::info!("freehand daemon stopped");
         Ok(result?)
     })

@@ -28,9 +28,11 @@
 
 use super::instrument::instrumented;
 pub use super::instrument::Instrument;
-use super::rf_stage::{run_rf_stage, RfStageError};
-use crate::align::{Aligned, Aligner, Decision};
-use crate::hybrid::{ClosedSweep, FrameInput, HybridConfig, HybridTracker, Output, PoseUpdate};
+use super::record::{JournalTap, RfTap};
+use super::rf_stage::{run_rf_stage, RfEvent, RfStageError};
+use super::track::{Step, TrackCore, TrackSink};
+use crate::align::Decision;
+use crate::hybrid::{ClosedSweep, PoseUpdate};
 use crate::publish::payload::to_wire;
 use crate::publish::{
     self, control, ControlListener, EnvelopeHeader, EnvelopePublisher, PosePublisher, PoseSample,
@@ -41,8 +43,7 @@ use crate::shutdown::Shutdown;
 use crate::signal::{EnvelopeConfig, EnvelopeFrame, EnvelopeGeometry};
 use freehand_clock::HostTime;
 use freehand_xbus::DriverStats;
-use nalgebra::{UnitQuaternion, Vector3};
-use std::collections::VecDeque;
+use nalgebra::UnitQuaternion;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -64,12 +65,10 @@ const POSE_QUEUE: usize = 4096;
 const IDLE: Duration = Duration::from_millis(20);
 /// Closed sweeps queued for the finish thread (a sweep is seconds long, its fit a fraction of
 /// a second: more means the finish thread cannot keep up, and the tracking stage finishes it).
-const CLOSED_QUEUE: usize = 4;
+const CLOSED_QUEUE: usize = super::track::CLOSING;
 /// Final revisions the publisher sends between two looks at the first poses' queue (a send
 /// takes tens of microseconds; a sweep's final revisions come 1800 at once).
 const FINALS_PER_TURN: usize = 16;
-/// Frames whose orientation waits for its refinement (2 s at 30 frames/s).
-const REFINE_QUEUE: usize = 64;
 
 /// Why a stage stopped.
 #[derive(Debug, thiserror::Error)]
@@ -129,9 +128,17 @@ fn get(counter: &AtomicU64) -> u64 {
 
 /// An envelope frame in flight with its acquisition time.
 pub struct FrameSlot {
-    envelope: EnvelopeFrame,
-    acquired: HostTime,
-    dropped_before: bool,
+    pub(super) envelope: EnvelopeFrame,
+    pub(super) acquired: HostTime,
+    pub(super) dropped_before: bool,
+    /// The n-th frame the RF stage read (its place in a recording's RF capture).
+    pub(super) seq: u64,
+}
+
+/// What a recording taps: the frames the RF stage reads and the steps the tracking stage takes.
+pub struct RecordTaps {
+    pub rf: RfTap,
+    pub journal: JournalTap,
 }
 
 /// A request to the tracking stage.
@@ -179,18 +186,21 @@ pub struct OrientationSample {
     pub q_gs: UnitQuaternion<f64>,
 }
 
-/// The sensor side's handle: push samples from the driver's task; never blocks.
+/// The sensor side's handle: push samples from the driver's task; never blocks. Each sample is
+/// numbered in the order the driver gave them (the n-th sample of a recording's serial capture).
 pub struct SampleSink {
-    queue: rtrb::Producer<OrientationSample>,
+    queue: rtrb::Producer<(u64, OrientationSample)>,
+    next: u64,
     consumer: Thread,
     counters: Arc<Counters>,
 }
 
 impl SampleSink {
     pub fn push(&mut self, sample: OrientationSample) {
-        if self.queue.push(sample).is_err() {
+        if self.queue.push((self.next, sample)).is_err() {
             add(&self.counters.sensor_queue_dropped);
         }
+        self.next += 1;
         self.consumer.unpark();
     }
 
@@ -213,11 +223,13 @@ impl Pipeline {
         self.counters.turns.each_ref().map(get)
     }
 
-    /// Starts the three stage threads; `sensor_stats` are the driver's counters for the status
-    /// stream. Returns the pipeline and the sink for the MT9-B's samples.
+    /// Starts the stage threads; `sensor_stats` are the driver's counters for the status
+    /// stream; with `taps`, the RF stage and the tracking stage record what they take (a
+    /// [`super::record::Recording`]'s). Returns the pipeline and the sink for the MT9-B's samples.
     pub fn start(
         config: PipelineConfig,
         sensor_stats: watch::Receiver<DriverStats>,
+        taps: Option<RecordTaps>,
         shutdown: &Shutdown,
     ) -> std::io::Result<(Pipeline, SampleSink)> {
         let counters = Arc::new(Counters::default());
@@ -225,58 +237,18 @@ impl Pipeline {
         let (free_tx, free_rx) = rtrb::RingBuffer::<Box<FrameSlot>>::new(FRAME_SLOTS);
         let (samples_tx, samples_rx) = resident_queue(
             SAMPLE_QUEUE,
-            OrientationSample {
-                acquired: HostTime::from_nanos(0),
-                q_gs: UnitQuaternion::identity(),
-            },
-        );
-        let (poses_tx, poses_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
-        let (requests_tx, requests_rx) = rtrb::RingBuffer::new(16);
-
-        let (finals_tx, finals_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
-        let (closed_tx, closed_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE);
-        let (recycled_tx, recycled_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE + 2);
-
-        let publish = {
-            let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
-            stage(
-                "publish",
-                config.realtime_priority,
-                shutdown.clone(),
-                move || {
-                    publish_stage(
-                        &config,
-                        [poses_rx, finals_rx],
-                        requests_tx,
-                        sensor_stats,
-                        &counters,
-                        &shutdown,
-                    )
+            (
+                0,
+                OrientationSample {
+                    acquired: HostTime::from_nanos(0),
+                    q_gs: UnitQuaternion::identity(),
                 },
-            )?
-        };
-        let finish = {
-            let (counters, shutdown) = (counters.clone(), shutdown.clone());
-            let publisher = publish.thread().clone();
-            let instrument = config.instrument;
-            stage("finish", None, shutdown.clone(), move || {
-                let _finished = SetOnDrop(&counters.finishing_finished);
-                finish_stage(
-                    closed_rx,
-                    recycled_tx,
-                    finals_tx,
-                    publisher,
-                    instrument,
-                    &counters,
-                    &shutdown,
-                );
-                Ok(())
-            })?
-        };
+            ),
+        );
+        let (mut threads, back) = start_back(&config, &counters, sensor_stats, shutdown)?;
+        let (rf_tap, journal) = taps.map_or((None, None), |t| (Some(t.rf), Some(t.journal)));
         let track = {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
-            let publisher = publish.thread().clone();
-            let finisher = finish.thread().clone();
             stage(
                 "track",
                 config.realtime_priority,
@@ -289,13 +261,9 @@ impl Pipeline {
                             frames: frames_rx,
                             free: free_tx,
                             samples: samples_rx,
-                            poses: poses_tx,
-                            requests: requests_rx,
-                            closed: closed_tx,
-                            recycled: recycled_rx,
-                            publisher,
-                            finisher,
+                            back,
                         },
+                        journal,
                         &counters,
                         &shutdown,
                     );
@@ -311,27 +279,43 @@ impl Pipeline {
                 config.realtime_priority,
                 shutdown.clone(),
                 move || {
-                    rf_stage_thread(&config, frames_tx, free_rx, consumer, &counters, &shutdown)
+                    rf_stage_thread(
+                        &config, frames_tx, free_rx, consumer, rf_tap, &counters, &shutdown,
+                    )
                 },
             )?
         };
         let sink = SampleSink {
             queue: samples_tx,
+            next: 0,
             consumer: track.thread().clone(),
             counters: counters.clone(),
         };
-        Ok((
-            Pipeline {
-                counters,
-                threads: vec![
-                    ("rf", rf),
-                    ("track", track),
-                    ("finish", finish),
-                    ("publish", publish),
-                ],
-            },
-            sink,
-        ))
+        threads.insert(0, ("track", track));
+        threads.insert(0, ("rf", rf));
+        Ok((Pipeline { counters, threads }, sink))
+    }
+
+    /// Starts the publishing and finishing stages with `front` on a thread of its own in place
+    /// of the RF and tracking stages (a replay: [`super::replay`]). `front` ends the pipeline by
+    /// returning: the shutdown is triggered then, and the other stages drain what it queued.
+    pub(super) fn start_with_front(
+        config: PipelineConfig,
+        sensor_stats: watch::Receiver<DriverStats>,
+        shutdown: &Shutdown,
+        front: impl FnOnce(BackQueues, &Counters) -> Result<(), StageError> + Send + 'static,
+    ) -> std::io::Result<Pipeline> {
+        let counters = Arc::new(Counters::default());
+        let (mut threads, back) = start_back(&config, &counters, sensor_stats, shutdown)?;
+        let replay = {
+            let counters = counters.clone();
+            stage("replay", None, shutdown.clone(), move || {
+                let _finished = SetOnDrop(&counters.tracking_finished);
+                front(back, &counters)
+            })?
+        };
+        threads.insert(0, ("replay", replay));
+        Ok(Pipeline { counters, threads })
     }
 
     /// Joins every stage (the shutdown must be triggered); the first error, if any.
@@ -348,6 +332,67 @@ impl Pipeline {
         }
         result
     }
+}
+
+type StageThreads = Vec<(&'static str, JoinHandle<Result<(), StageError>>)>;
+
+/// The publishing and finishing stages, and the tracking stage's queues to them.
+fn start_back(
+    config: &PipelineConfig,
+    counters: &Arc<Counters>,
+    sensor_stats: watch::Receiver<DriverStats>,
+    shutdown: &Shutdown,
+) -> std::io::Result<(StageThreads, BackQueues)> {
+    let (poses_tx, poses_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
+    let (requests_tx, requests_rx) = rtrb::RingBuffer::new(16);
+    let (finals_tx, finals_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
+    let (closed_tx, closed_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE);
+    let (recycled_tx, recycled_rx) = rtrb::RingBuffer::new(CLOSED_QUEUE + 2);
+    let publish = {
+        let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
+        stage(
+            "publish",
+            config.realtime_priority,
+            shutdown.clone(),
+            move || {
+                publish_stage(
+                    &config,
+                    [poses_rx, finals_rx],
+                    requests_tx,
+                    sensor_stats,
+                    &counters,
+                    &shutdown,
+                )
+            },
+        )?
+    };
+    let finish = {
+        let (counters, shutdown) = (counters.clone(), shutdown.clone());
+        let publisher = publish.thread().clone();
+        let instrument = config.instrument;
+        stage("finish", None, shutdown.clone(), move || {
+            let _finished = SetOnDrop(&counters.finishing_finished);
+            finish_stage(
+                closed_rx,
+                recycled_tx,
+                finals_tx,
+                publisher,
+                instrument,
+                &counters,
+                &shutdown,
+            );
+            Ok(())
+        })?
+    };
+    let back = BackQueues {
+        poses: poses_tx,
+        requests: requests_rx,
+        closed: closed_tx,
+        recycled: recycled_rx,
+        publisher: publish.thread().clone(),
+        finisher: finish.thread().clone(),
+    };
+    Ok((vec![("finish", finish), ("publish", publish)], back))
 }
 
 /// A queue of `capacity` whose every slot has been written once (a burst that fills it further
@@ -430,6 +475,7 @@ fn rf_stage_thread(
     mut frames: rtrb::Producer<Box<FrameSlot>>,
     mut free: rtrb::Consumer<Box<FrameSlot>>,
     consumer: Thread,
+    mut tap: Option<RfTap>,
     counters: &Counters,
     shutdown: &Shutdown,
 ) -> Result<(), StageError> {
@@ -447,7 +493,24 @@ fn rf_stage_thread(
         &counters.turns[0],
         &counters.digitiser_state,
         config.instrument,
-        |envelope, acquired, stats| {
+        |event| {
+            let (rf, envelope, acquired, stats) = match event {
+                RfEvent::Reattached { at, epoch } => {
+                    if let Some(t) = tap.as_mut() {
+                        t.reattached(at, epoch);
+                    }
+                    return;
+                }
+                RfEvent::Frame {
+                    rf,
+                    envelope,
+                    acquired,
+                    stats,
+                } => (rf, envelope, acquired, stats),
+            };
+            if let Some(t) = tap.as_mut() {
+                t.frame(rf);
+            }
             counters.rf_frames.store(stats.frames, Ordering::Relaxed);
             counters.rf_lost.store(stats.lost, Ordering::Relaxed);
             counters.rf_torn.store(stats.torn, Ordering::Relaxed);
@@ -498,6 +561,7 @@ fn rf_stage_thread(
                     std::mem::swap(&mut slot.envelope, envelope);
                     slot.acquired = acquired;
                     slot.dropped_before = std::mem::take(&mut dropped_before);
+                    slot.seq = stats.frames - 1;
                     if let Err(rtrb::PushError::Full(slot)) = frames.push(slot) {
                         // Cannot happen (the pool is the queue's size), but never block.
                         spare.push(slot);
@@ -530,159 +594,116 @@ fn new_slot(like: &EnvelopeFrame) -> Box<FrameSlot> {
         envelope: like.clone(),
         acquired: HostTime::from_nanos(0),
         dropped_before: false,
+        seq: 0,
     })
 }
 
 struct TrackQueues {
     frames: rtrb::Consumer<Box<FrameSlot>>,
     free: rtrb::Producer<Box<FrameSlot>>,
-    samples: rtrb::Consumer<OrientationSample>,
-    poses: rtrb::Producer<PoseSample>,
-    requests: rtrb::Consumer<Request>,
-    closed: rtrb::Producer<ClosedSweep>,
-    recycled: rtrb::Consumer<ClosedSweep>,
-    publisher: Thread,
-    finisher: Thread,
+    samples: rtrb::Consumer<(u64, OrientationSample)>,
+    back: BackQueues,
 }
 
-/// Where the tracker's output goes: poses to the publisher, closed sweeps held until their
-/// frames' orientations are refined.
-struct Emitter<'a> {
+/// The tracking stage's side of the publishing and finishing stages: the queues its output goes
+/// to, the threads it wakes, requests in and finished sweeps back.
+pub(super) struct BackQueues {
+    pub(super) poses: rtrb::Producer<PoseSample>,
+    pub(super) requests: rtrb::Consumer<Request>,
+    pub(super) closed: rtrb::Producer<ClosedSweep>,
+    pub(super) recycled: rtrb::Consumer<ClosedSweep>,
+    pub(super) publisher: Thread,
+    pub(super) finisher: Thread,
+}
+
+/// The live tracking stage's output: a full pose queue drops the newest pose and counts it (the
+/// frame path never waits); a closed sweep the finish thread cannot take is given back.
+struct LiveSink<'a> {
     poses: &'a mut rtrb::Producer<PoseSample>,
+    closed: &'a mut rtrb::Producer<ClosedSweep>,
     publisher: &'a Thread,
+    finisher: &'a Thread,
     counters: &'a Counters,
-    closing: VecDeque<ClosedSweep>,
-    lost: bool,
 }
 
-impl<'a> Emitter<'a> {
-    /// A closed sweep's final revision computed on this thread, to the publisher (a full queue
-    /// drops and counts, as for first poses).
-    fn finish_here(&mut self, closed: &mut ClosedSweep) {
-        let (poses, counters) = (&mut *self.poses, self.counters);
-        closed.finish(&mut |u| {
-            if poses.push(pose_sample(u)).is_err() {
-                add(&counters.poses_dropped);
-            }
-        });
+impl TrackSink for LiveSink<'_> {
+    fn pose(&mut self, update: &PoseUpdate) {
+        if self.poses.push(pose_sample(update)).is_err() {
+            add(&self.counters.poses_dropped);
+        }
         self.publisher.unpark();
     }
 
-    fn sink<'s>(&'s mut self) -> impl FnMut(Output<'_>) + use<'s, 'a> {
-        |o| match o {
-            Output::Pose(u) => {
-                self.lost |= u.revision == 0 && u.flags & publish::flags::SENSORLESS_LOST != 0;
-                if self.poses.push(pose_sample(u)).is_err() {
-                    add(&self.counters.poses_dropped);
-                }
-                self.publisher.unpark();
-            }
-            Output::SweepEnded(closed) => {
-                if self.closing.len() == self.closing.capacity() {
-                    // Cannot happen (sweeps go on as their frames are refined), but never grow.
-                    let mut oldest = self.closing.pop_front().expect("full");
-                    self.finish_here(&mut oldest);
-                }
-                self.closing.push_back(closed);
-            }
-        }
+    fn finish(&mut self, closed: ClosedSweep) -> Result<(), ClosedSweep> {
+        let pushed = self
+            .closed
+            .push(closed)
+            .map_err(|rtrb::PushError::Full(c)| c);
+        self.finisher.unpark();
+        pushed
     }
 }
 
-/// The tracking stage: align, track, correct; poses to the publisher, closed sweeps to the
-/// finish thread once their frames' orientations are refined.
+/// The tracking stage: align, track, correct ([`TrackCore`]); poses to the publisher, closed
+/// sweeps to the finish thread once their frames' orientations are refined. With a journal,
+/// every step that changed its state goes to the recorder.
 fn track_stage(
     config: &PipelineConfig,
     mut q: TrackQueues,
+    mut journal: Option<JournalTap>,
     counters: &Counters,
     shutdown: &Shutdown,
 ) {
-    let mut aligner: Aligner<UnitQuaternion<f64>> = Aligner::new(config.align);
-    let mut hybrid: Option<HybridTracker> = None;
-    // The envelope geometry `hybrid` tracks: another (a restarted producer with another probe
-    // or depth) ends the sweep and starts tracking afresh.
-    let mut tracked_geometry: Option<EnvelopeGeometry> = None;
-    let mut out = Emitter {
-        poses: &mut q.poses,
-        publisher: &q.publisher,
+    let mut core = TrackCore::new(config);
+    let b = &mut q.back;
+    let mut sink = LiveSink {
+        poses: &mut b.poses,
+        closed: &mut b.closed,
+        publisher: &b.publisher,
+        finisher: &b.finisher,
         counters,
-        closing: VecDeque::with_capacity(CLOSED_QUEUE),
-        lost: false,
     };
-    // Frames published with an extrapolated orientation: (frame number, acquisition time).
-    let mut to_refine: VecDeque<(u64, HostTime)> = VecDeque::with_capacity(REFINE_QUEUE);
-    // A frame's refinement is given up when the sensor has said nothing about it by then.
-    let give_up = config.align.missing_after + config.align.smoothing + config.align.offset;
-    let mut skipped = false;
-    let mut early_start = false;
+    let mut note = |step: Step| {
+        if let Some(j) = journal.as_mut() {
+            j.push(step);
+        }
+    };
     while !shutdown.is_triggered() {
         add(&counters.turns[1]);
         instrumented(config.instrument, "track", || {
-            while let Ok(request) = q.requests.pop() {
-                tracing::info!(?request, "control request");
-                match hybrid.as_mut() {
-                    Some(h) => match request {
-                        Request::StartSweep => h.request_start(&mut out.sink()),
-                        Request::EndSweep => h.request_end(&mut out.sink()),
-                        Request::Reset => h.reset(&mut out.sink()),
-                    },
-                    // Before the first frame: a start waits for it; an end or a reset undoes it.
-                    None => early_start = request == Request::StartSweep,
-                }
-                if request == Request::Reset {
-                    aligner.clear();
-                    to_refine.clear();
-                }
+            while let Ok(request) = b.requests.pop() {
+                note(Step::Request(request));
+                core.request(request, &mut sink);
             }
-            while let Ok(s) = q.samples.pop() {
-                aligner.push(s.acquired, s.q_gs);
+            // Samples in runs of consecutive numbers (one dropped before the stage splits a run).
+            let mut run: Option<(u64, u64)> = None;
+            while let Ok((seq, s)) = q.samples.pop() {
+                run = match run {
+                    Some((first, last)) if seq == last + 1 => Some((first, seq)),
+                    Some((first, last)) => {
+                        note(Step::Samples { first, last });
+                        Some((seq, seq))
+                    }
+                    None => Some((seq, seq)),
+                };
+                core.sample(s);
+            }
+            if let Some((first, last)) = run {
+                note(Step::Samples { first, last });
             }
             let now = HostTime::now();
-            while let Some(&(frame, acquired)) = to_refine.front() {
-                match aligner.refined(acquired) {
-                    Some(q_gs) => {
-                        let closing = out.closing.make_contiguous();
-                        let refined = hybrid
-                            .as_mut()
-                            .is_some_and(|h| h.refine(frame, q_gs, closing));
-                        if refined {
-                            add(&counters.orientation_refined);
-                        }
-                    }
-                    None if now.saturating_duration_since(acquired) > give_up => {}
-                    None => break,
-                }
-                to_refine.pop_front();
+            if core.settle(now, &mut sink, counters) {
+                note(Step::Settle { now });
             }
-            // A closed sweep whose frames are all refined goes to the finish thread.
-            while let Some(c) = out.closing.front() {
-                let waiting = to_refine
-                    .front()
-                    .is_some_and(|&(f, _)| c.last_frame().is_some_and(|last| f <= last));
-                if waiting {
-                    break;
-                }
-                let c = out.closing.pop_front().expect("a front");
-                if let Err(rtrb::PushError::Full(mut c)) = q.closed.push(c) {
-                    add(&counters.sweeps_finished_inline);
-                    out.finish_here(&mut c);
-                    if let Some(h) = hybrid.as_mut() {
-                        h.recycle(c);
-                    }
-                }
-                q.finisher.unpark();
-            }
-            while let Ok(c) = q.recycled.pop() {
-                if let Some(h) = hybrid.as_mut() {
-                    h.recycle(c);
-                }
+            while let Ok(c) = b.recycled.pop() {
+                core.recycle(c);
             }
             // Behind: the oldest frames go back to the pool.
             while q.frames.slots() > MAX_FRAME_BACKLOG {
                 match q.frames.pop() {
                     Ok(slot) => {
-                        add(&counters.rf_dropped);
-                        skipped = true;
+                        note(Step::Skip { seq: slot.seq });
+                        core.skip(counters);
                         let _ = q.free.push(slot);
                     }
                     Err(_) => break,
@@ -692,7 +713,7 @@ fn track_stage(
                 std::thread::park_timeout(IDLE);
                 return;
             };
-            let aligned = match aligner.align(slot.acquired, now) {
+            let aligned = match core.decide(slot.acquired, now) {
                 Decision::Ready(a) => a,
                 Decision::WaitUntil(deadline) => {
                     let wait = deadline.saturating_duration_since(HostTime::now());
@@ -701,75 +722,17 @@ fn track_stage(
                 }
             };
             let slot = q.frames.pop().expect("peeked");
-            match aligned {
-                Aligned::Interpolated(_) => add(&counters.orientation_interpolated),
-                Aligned::Extrapolated(_) => add(&counters.orientation_extrapolated),
-                Aligned::Missing => add(&counters.orientation_missing),
-            }
-            if tracked_geometry.is_some_and(|g| g != slot.envelope.geometry) {
-                if let Some(mut h) = hybrid.take() {
-                    tracing::info!(geometry = ?slot.envelope.geometry, "the frames' geometry changed: the sweep ends, tracking starts afresh");
-                    h.reset(&mut out.sink());
-                }
-            }
-            tracked_geometry = Some(slot.envelope.geometry);
-            let h = hybrid.get_or_insert_with(|| {
-                let g = slot.envelope.geometry;
-                let centre = Vector3::new(
-                    (g.vectors - 1) as f64 * g.vector_pitch_mm / 2.0,
-                    (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
-                    0.0,
-                );
-                HybridTracker::new(
-                    HybridConfig {
-                        centre,
-                        r_sb: config.r_sb,
-                        sweep: config.tracking.sweep(),
-                        max_segment_frames: config.tracking.max_sweep_frames,
-                        references: config.tracking.references.clone(),
-                        grid: Default::default(),
-                        speed_range_mm_s: config.tracking.speed_range_mm_s,
-                    },
-                    config.curves.clone(),
-                )
+            note(Step::Frame {
+                seq: slot.seq,
+                now,
+                dropped_before: slot.dropped_before,
             });
-            if std::mem::take(&mut early_start) {
-                h.request_start(&mut out.sink());
-            }
-            out.lost = false;
-            h.push(
-                FrameInput {
-                    envelope: &slot.envelope,
-                    acquired: slot.acquired,
-                    orientation: aligned,
-                    dropped_before: slot.dropped_before || std::mem::take(&mut skipped),
-                },
-                &mut out.sink(),
-            );
-            if matches!(aligned, Aligned::Extrapolated(_)) {
-                if to_refine.len() == to_refine.capacity() {
-                    to_refine.pop_front();
-                }
-                to_refine.push_back((slot.envelope.frame_number, slot.acquired));
-            }
-            if out.lost {
-                add(&counters.sensorless_lost);
-            }
-            let (sweep, on) = h.sweep();
-            counters.sweep.store(sweep, Ordering::Relaxed);
-            counters.in_sweep.store(on as u32, Ordering::Relaxed);
-            add(&counters.tracked);
+            core.frame(&slot, aligned, &mut sink, counters);
             let _ = q.free.push(slot);
         });
     }
-    // Before the daemon stops: the frames not yet final get their final revision, here.
-    if let Some(h) = hybrid.as_mut() {
-        h.reset(&mut out.sink());
-    }
-    while let Some(mut c) = out.closing.pop_front() {
-        out.finish_here(&mut c);
-    }
-    q.publisher.unpark();
+    core.finish(&mut sink);
+    b.publisher.unpark();
 }
 
 /// The finish thread: the final revision of each closed sweep (the fit over all of it) to the
@@ -820,7 +783,7 @@ fn finish_stage(
     }
 }
 
-fn pose_sample(u: &PoseUpdate) -> PoseSample {
+pub(super) fn pose_sample(u: &PoseUpdate) -> PoseSample {
     let (sensorless_translation_mm, sensorless_rotation_wxyz) = to_wire(&u.sensorless);
     let (corrected_translation_mm, corrected_rotation_wxyz) = to_wire(&u.corrected);
     PoseSample {

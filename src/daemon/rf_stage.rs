@@ -94,9 +94,28 @@ fn digitiser_state(reader: &RingReader) -> u32 {
     }
 }
 
-/// Runs until `stop` is set; `on_frame` gets each envelope frame (it may swap the buffer out for
-/// one of the same geometry), its acquisition time on the host clock — the digitiser's ticks
-/// through a clock model fitted to the commit times — and the counters. `turns` counts the
+/// What the stage gives out.
+pub enum RfEvent<'a> {
+    /// A frame read: as read, its envelope (the receiver may swap the buffer out for one of the
+    /// same geometry), its acquisition time on the host clock — the digitiser's ticks through a
+    /// clock model fitted to the commit times — and the counters (`frames` counts this one).
+    Frame {
+        rf: &'a RfFrame,
+        envelope: &'a mut EnvelopeFrame,
+        acquired: HostTime,
+        stats: &'a RfStageStats,
+    },
+    /// The producer restarted at `at` (a new ring epoch): the frame clock starts afresh.
+    Reattached { at: HostTime, epoch: u64 },
+}
+
+/// The frame clock: digitiser ticks to host time, fitted to the commit times (a replay makes
+/// the same one).
+pub fn frame_clock(geometry: &freehand_digitiser::Geometry) -> ClockModel {
+    ClockModel::new(1e9 / geometry.sample_rate_hz, FRAME_CLOCK_WINDOW)
+}
+
+/// Runs until `stop` is set; `on_event` gets each frame read and each producer restart. `turns` counts the
 /// loop's turns (at least one per 100 ms, waiting for a producer included): its liveness.
 /// `digitiser` holds the digitiser's [`state`] as the stage sees it.
 pub fn run_rf_stage(
@@ -106,7 +125,7 @@ pub fn run_rf_stage(
     turns: &AtomicU64,
     digitiser: &AtomicU32,
     instrument: Option<Instrument>,
-    mut on_frame: impl FnMut(&mut EnvelopeFrame, HostTime, &RfStageStats),
+    mut on_event: impl FnMut(RfEvent<'_>),
 ) -> Result<RfStageStats, RfStageError> {
     let mut stats = RfStageStats::default();
     let turn = || turns.fetch_add(1, Ordering::Relaxed);
@@ -144,10 +163,7 @@ pub fn run_rf_stage(
             Ok((detector, RfFrame::new(*reader.geometry()), envelope))
         };
     let (mut detector, mut rf, mut envelope) = make(&reader)?;
-    let frame_clock = |reader: &RingReader| {
-        ClockModel::new(1e9 / reader.geometry().sample_rate_hz, FRAME_CLOCK_WINDOW)
-    };
-    let mut clock = frame_clock(&reader);
+    let mut clock = frame_clock(reader.geometry());
     let mut envelope_time = Duration::ZERO;
     let mut said_state = state::WAITING;
     while !stop.load(Ordering::Relaxed) {
@@ -190,7 +206,12 @@ pub fn run_rf_stage(
                     stats.latency_max_us = stats.latency_max_us.max(stats.latency_us);
                     stats.envelope_ms = envelope_time.as_secs_f64() * 1e3 / stats.frames as f64;
                     let acquired = clock.push(rf.digitiser_ticks, rf.committed);
-                    on_frame(&mut envelope, acquired, &stats);
+                    on_event(RfEvent::Frame {
+                        rf: &rf,
+                        envelope: &mut envelope,
+                        acquired,
+                        stats: &stats,
+                    });
                 }
                 ReadEvent::TimedOut => {}
                 ReadEvent::Reattached { epoch, lost } => {
@@ -204,10 +225,14 @@ pub fn run_rf_stage(
                     stats.lost = reader.stats().lost;
                     stats.reattached += 1;
                     tracing::info!(epoch, "RF producer restarted");
-                    clock = frame_clock(&reader);
+                    clock = frame_clock(reader.geometry());
                     if detector.rf_geometry() != reader.geometry() {
                         (detector, rf, envelope) = make(&reader)?;
                     }
+                    on_event(RfEvent::Reattached {
+                        at: HostTime::now(),
+                        epoch,
+                    });
                 }
             }
             Ok(())

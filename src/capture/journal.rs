@@ -1,0 +1,195 @@
+//! Journal captures: every step the daemon's tracking stage took, in order — what a replay of
+//! a recording makes the same stage do again (docs/capture-format.md, "Journal stream").
+//!
+//! Records (kind, payload; host time): 1 control request (code u8: 1 start sweep, 2 end
+//! sweep, 3 reset); 2 samples first..=last (u64 LE each); 3 settle (empty; at `now`); 4 frame
+//! skipped (sequence number u64); 5 frame tracked (sequence number u64, frames dropped before
+//! it u8; at `now`); 6 steps lost (count u64: the recorder could not take them).
+
+use super::{CaptureError, CaptureReader, CaptureWriter, StreamKind};
+use crate::daemon::pipeline::Request;
+use crate::daemon::track::Step;
+use freehand_clock::HostTime;
+use std::path::Path;
+
+const REQUEST: u8 = 1;
+const SAMPLES: u8 = 2;
+const SETTLE: u8 = 3;
+const SKIP: u8 = 4;
+const FRAME: u8 = 5;
+const LOST: u8 = 6;
+
+/// A journal record.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Entry {
+    Step(Step),
+    /// Steps the recording lost here.
+    Lost(u64),
+}
+
+fn request_code(r: Request) -> u8 {
+    match r {
+        Request::StartSweep => 1,
+        Request::EndSweep => 2,
+        Request::Reset => 3,
+    }
+}
+
+/// Writes a journal capture.
+pub struct JournalWriter {
+    writer: CaptureWriter,
+}
+
+impl JournalWriter {
+    pub fn create(file: &Path) -> Result<JournalWriter, CaptureError> {
+        let meta = serde_json::json!({ "format": "freehand tracking journal" });
+        Ok(JournalWriter {
+            writer: CaptureWriter::create(file, StreamKind::Journal, &meta)?,
+        })
+    }
+
+    pub fn append(&mut self, entry: &Entry) -> Result<(), CaptureError> {
+        let mut p = [0u8; 17];
+        let u64s = |p: &mut [u8; 17], a: u64, b: u64| {
+            p[..8].copy_from_slice(&a.to_le_bytes());
+            p[8..16].copy_from_slice(&b.to_le_bytes());
+        };
+        let (kind, at, len) = match *entry {
+            Entry::Step(Step::Request(r)) => {
+                p[0] = request_code(r);
+                (REQUEST, 0, 1)
+            }
+            Entry::Step(Step::Samples { first, last }) => {
+                u64s(&mut p, first, last);
+                (SAMPLES, 0, 16)
+            }
+            Entry::Step(Step::Settle { now }) => (SETTLE, now.as_nanos(), 0),
+            Entry::Step(Step::Skip { seq }) => {
+                u64s(&mut p, seq, 0);
+                (SKIP, 0, 8)
+            }
+            Entry::Step(Step::Frame {
+                seq,
+                now,
+                dropped_before,
+            }) => {
+                u64s(&mut p, seq, 0);
+                p[8] = dropped_before as u8;
+                (FRAME, now.as_nanos(), 9)
+            }
+            Entry::Lost(count) => {
+                u64s(&mut p, count, 0);
+                (LOST, 0, 8)
+            }
+        };
+        self.writer.append(kind, at, &p[..len])
+    }
+
+    pub fn finish(self) -> Result<(), CaptureError> {
+        self.writer.finish()
+    }
+}
+
+/// Reads a journal capture entry by entry.
+pub struct JournalReader {
+    reader: CaptureReader,
+}
+
+impl JournalReader {
+    pub fn open(file: &Path) -> Result<JournalReader, CaptureError> {
+        Ok(JournalReader {
+            reader: CaptureReader::open_stream(file, StreamKind::Journal)?,
+        })
+    }
+
+    /// Where an incomplete last record starts, once reached.
+    pub fn truncated_at(&self) -> Option<u64> {
+        self.reader.truncated_at()
+    }
+
+    /// The next entry with its offset; `None` at the end. A damaged record is an error, after
+    /// which reading goes on.
+    pub fn next_entry(&mut self) -> Option<Result<(u64, Entry), CaptureError>> {
+        let record = match self.reader.next_record()? {
+            Ok(r) => r,
+            Err(e) => return Some(Err(e)),
+        };
+        let p = &record.payload;
+        let u64_at = |i: usize| u64::from_le_bytes(p[i..i + 8].try_into().expect("8 bytes"));
+        let now = HostTime::from_nanos(record.host_ns);
+        let step = match (record.kind, p.len()) {
+            (REQUEST, 1) => match p[0] {
+                1 => Some(Entry::Step(Step::Request(Request::StartSweep))),
+                2 => Some(Entry::Step(Step::Request(Request::EndSweep))),
+                3 => Some(Entry::Step(Step::Request(Request::Reset))),
+                _ => None,
+            },
+            (SAMPLES, 16) => Some(Entry::Step(Step::Samples {
+                first: u64_at(0),
+                last: u64_at(8),
+            })),
+            (SETTLE, 0) => Some(Entry::Step(Step::Settle { now })),
+            (SKIP, 8) => Some(Entry::Step(Step::Skip { seq: u64_at(0) })),
+            (FRAME, 9) => Some(Entry::Step(Step::Frame {
+                seq: u64_at(0),
+                now,
+                dropped_before: p[8] != 0,
+            })),
+            (LOST, 8) => Some(Entry::Lost(u64_at(0))),
+            _ => None,
+        };
+        Some(
+            step.map(|s| (record.offset, s))
+                .ok_or(CaptureError::Corrupt {
+                    file: self.reader.path().to_path_buf(),
+                    offset: record.offset,
+                    reason: "not a journal record (unknown kind or length)",
+                }),
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_entry_round_trips_in_order_and_a_cut_journal_reads_to_its_last_record() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("journal.cap");
+        let t = HostTime::from_nanos;
+        let entries = [
+            Entry::Step(Step::Request(Request::StartSweep)),
+            Entry::Step(Step::Samples { first: 3, last: 9 }),
+            Entry::Step(Step::Settle { now: t(77) }),
+            Entry::Step(Step::Skip { seq: 41 }),
+            Entry::Step(Step::Frame {
+                seq: 42,
+                now: t(1_000_000_007),
+                dropped_before: true,
+            }),
+            Entry::Lost(5),
+            Entry::Step(Step::Request(Request::Reset)),
+            Entry::Step(Step::Request(Request::EndSweep)),
+        ];
+        let mut w = JournalWriter::create(&path).unwrap();
+        for e in &entries {
+            w.append(e).unwrap();
+        }
+        w.finish().unwrap();
+        let read = |path: &Path| {
+            let mut r = JournalReader::open(path).unwrap();
+            let mut got = Vec::new();
+            while let Some(e) = r.next_entry() {
+                got.push(e.unwrap().1);
+            }
+            (got, r.truncated_at())
+        };
+        assert_eq!(read(&path), (entries.to_vec(), None));
+        let bytes = std::fs::read(&path).unwrap();
+        std::fs::write(&path, &bytes[..bytes.len() - 3]).unwrap();
+        let (got, truncated) = read(&path);
+        assert_eq!(got, entries[..entries.len() - 1].to_vec());
+        assert!(truncated.is_some());
+    }
+}

@@ -1,0 +1,300 @@
+//! The tracking stage's logic without its I/O: what it does with each of its inputs — a control
+//! request, an MT9-B sample, a look at the clock, a frame skipped or tracked — with the time
+//! given as an argument, never read. The live stage ([`super::pipeline`]) calls it from its
+//! queues and the clock; a replay ([`super::replay`]) makes the same calls from a recording's
+//! journal, so that it takes exactly the live decisions and publishes the same poses.
+//!
+//! Every call that changes the stage's state is a [`Step`]; the live stage hands each one to
+//! the recorder when it records ([`super::record`]).
+
+use super::pipeline::{Counters, FrameSlot, OrientationSample, PipelineConfig, Request};
+use crate::align::{Aligned, Aligner, Decision};
+use crate::hybrid::{ClosedSweep, FrameInput, HybridConfig, HybridTracker, Output, PoseUpdate};
+use crate::publish::flags;
+use crate::signal::EnvelopeGeometry;
+use freehand_clock::HostTime;
+use nalgebra::{UnitQuaternion, Vector3};
+use std::collections::VecDeque;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+/// Closed sweeps held until their frames' orientations are refined.
+pub const CLOSING: usize = 4;
+/// Frames whose orientation waits for its refinement (2 s at 30 frames/s).
+const REFINE_QUEUE: usize = 64;
+
+/// One call into the tracking stage, as the journal records it. Samples and frames are named by
+/// their sequence numbers (the n-th sample the driver gave, the n-th frame the RF stage read),
+/// which index the recording's serial and RF captures.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Step {
+    /// A control request.
+    Request(Request),
+    /// Samples `first..=last` went to the aligner (the ones between were dropped before it).
+    Samples { first: u64, last: u64 },
+    /// At `now`, frames' refinements fell due (or were given up).
+    Settle { now: HostTime },
+    /// Frame `seq` was skipped: the stage was behind.
+    Skip { seq: u64 },
+    /// Frame `seq` was tracked at `now`; frames were dropped before it reached the stage.
+    Frame {
+        seq: u64,
+        now: HostTime,
+        dropped_before: bool,
+    },
+}
+
+/// Where the stage's output goes.
+pub trait TrackSink {
+    /// A pose to publish (a first pose or a revision).
+    fn pose(&mut self, update: &PoseUpdate);
+    /// A closed sweep whose frames are all refined, for the finish thread; given back when
+    /// that cannot take it now (it is then finished here).
+    fn finish(&mut self, closed: ClosedSweep) -> Result<(), ClosedSweep>;
+}
+
+fn add(counter: &AtomicU64) {
+    counter.fetch_add(1, Ordering::Relaxed);
+}
+
+/// The tracking stage's state: the aligner, the hybrid tracker, the frames waiting for their
+/// orientation's refinement and the sweeps waiting to be finished.
+pub struct TrackCore {
+    config: PipelineConfig,
+    aligner: Aligner<UnitQuaternion<f64>>,
+    hybrid: Option<HybridTracker>,
+    /// The envelope geometry `hybrid` tracks: another (a restarted producer with another probe
+    /// or depth) ends the sweep and starts tracking afresh.
+    tracked_geometry: Option<EnvelopeGeometry>,
+    /// Frames published with an extrapolated orientation: (frame number, acquisition time).
+    to_refine: VecDeque<(u64, HostTime)>,
+    /// A frame's refinement is given up when the sensor has said nothing about it by then.
+    give_up: Duration,
+    closing: VecDeque<ClosedSweep>,
+    skipped: bool,
+    early_start: bool,
+}
+
+/// The hybrid tracker's output: poses to the sink, closed sweeps to `closing`; `lost` set by a
+/// first pose the images lost.
+fn emitter<'a, S: TrackSink>(
+    sink: &'a mut S,
+    closing: &'a mut VecDeque<ClosedSweep>,
+    lost: &'a mut bool,
+) -> impl FnMut(Output<'_>) + 'a {
+    move |o| match o {
+        Output::Pose(u) => {
+            *lost |= u.revision == 0 && u.flags & flags::SENSORLESS_LOST != 0;
+            sink.pose(u);
+        }
+        Output::SweepEnded(closed) => {
+            if closing.len() == closing.capacity() {
+                // Cannot happen (sweeps go on as their frames are refined), but never grow.
+                let mut oldest = closing.pop_front().expect("full");
+                oldest.finish(&mut |u| sink.pose(u));
+            }
+            closing.push_back(closed);
+        }
+    }
+}
+
+impl TrackCore {
+    pub fn new(config: &PipelineConfig) -> TrackCore {
+        let a = config.align;
+        TrackCore {
+            config: config.clone(),
+            aligner: Aligner::new(config.align),
+            hybrid: None,
+            tracked_geometry: None,
+            to_refine: VecDeque::with_capacity(REFINE_QUEUE),
+            give_up: a.missing_after + a.smoothing + a.offset,
+            closing: VecDeque::with_capacity(CLOSING),
+            skipped: false,
+            early_start: false,
+        }
+    }
+
+    /// The current sweep's number (0 before the first) and whether it is on.
+    pub fn sweep(&self) -> (u32, bool) {
+        self.hybrid.as_ref().map_or((0, false), |h| h.sweep())
+    }
+
+    pub fn request(&mut self, request: Request, sink: &mut impl TrackSink) {
+        tracing::info!(?request, "control request");
+        let mut lost = false;
+        let mut out = emitter(sink, &mut self.closing, &mut lost);
+        match self.hybrid.as_mut() {
+            Some(h) => match request {
+                Request::StartSweep => h.request_start(&mut out),
+                Request::EndSweep => h.request_end(&mut out),
+                Request::Reset => h.reset(&mut out),
+            },
+            // Before the first frame: a start waits for it; an end or a reset undoes it.
+            None => self.early_start = request == Request::StartSweep,
+        }
+        if request == Request::Reset {
+            self.aligner.clear();
+            self.to_refine.clear();
+        }
+    }
+
+    pub fn sample(&mut self, s: OrientationSample) {
+        self.aligner.push(s.acquired, s.q_gs);
+    }
+
+    /// At `now`: the frames whose samples have come get their refined orientation (those the
+    /// sensor said nothing about in time are given up), and the closed sweeps whose frames are
+    /// all refined go to the finish thread. True when the state changed (a frame's refinement
+    /// taken or given up, a sweep gone to be finished): the journal records the call.
+    pub fn settle(
+        &mut self,
+        now: HostTime,
+        sink: &mut impl TrackSink,
+        counters: &Counters,
+    ) -> bool {
+        let mut changed = false;
+        while let Some(&(frame, acquired)) = self.to_refine.front() {
+            match self.aligner.refined(acquired) {
+                Some(q_gs) => {
+                    let closing = self.closing.make_contiguous();
+                    let refined = self
+                        .hybrid
+                        .as_mut()
+                        .is_some_and(|h| h.refine(frame, q_gs, closing));
+                    if refined {
+                        add(&counters.orientation_refined);
+                    }
+                }
+                None if now.saturating_duration_since(acquired) > self.give_up => {}
+                None => break,
+            }
+            self.to_refine.pop_front();
+            changed = true;
+        }
+        // A closed sweep whose frames are all refined goes to the finish thread.
+        while let Some(c) = self.closing.front() {
+            let waiting = self
+                .to_refine
+                .front()
+                .is_some_and(|&(f, _)| c.last_frame().is_some_and(|last| f <= last));
+            if waiting {
+                break;
+            }
+            let c = self.closing.pop_front().expect("a front");
+            changed = true;
+            if let Err(mut c) = sink.finish(c) {
+                add(&counters.sweeps_finished_inline);
+                c.finish(&mut |u| sink.pose(u));
+                self.recycle(c);
+            }
+        }
+        changed
+    }
+
+    /// A finished sweep's buffers, for a next sweep.
+    pub fn recycle(&mut self, closed: ClosedSweep) {
+        if let Some(h) = self.hybrid.as_mut() {
+            h.recycle(closed);
+        }
+    }
+
+    /// A frame skipped because the stage is behind: the next one tracked says frames were
+    /// dropped before it.
+    pub fn skip(&mut self, counters: &Counters) {
+        add(&counters.rf_dropped);
+        self.skipped = true;
+    }
+
+    /// What to do with the frame acquired at `acquired`, at `now`: track it with its aligned
+    /// orientation, or wait for the sensor's next sample.
+    pub fn decide(&self, acquired: HostTime, now: HostTime) -> Decision<UnitQuaternion<f64>> {
+        self.aligner.align(acquired, now)
+    }
+
+    /// Tracks a frame with the orientation [`TrackCore::decide`] gave it.
+    pub fn frame(
+        &mut self,
+        slot: &FrameSlot,
+        aligned: Aligned<UnitQuaternion<f64>>,
+        sink: &mut impl TrackSink,
+        counters: &Counters,
+    ) {
+        match aligned {
+            Aligned::Interpolated(_) => add(&counters.orientation_interpolated),
+            Aligned::Extrapolated(_) => add(&counters.orientation_extrapolated),
+            Aligned::Missing => add(&counters.orientation_missing),
+        }
+        let envelope = &slot.envelope;
+        let mut lost = false;
+        let mut out = emitter(sink, &mut self.closing, &mut lost);
+        if self
+            .tracked_geometry
+            .is_some_and(|g| g != envelope.geometry)
+        {
+            if let Some(mut h) = self.hybrid.take() {
+                tracing::info!(geometry = ?envelope.geometry, "the frames' geometry changed: the sweep ends, tracking starts afresh");
+                h.reset(&mut out);
+            }
+        }
+        self.tracked_geometry = Some(envelope.geometry);
+        let config = &self.config;
+        let h = self.hybrid.get_or_insert_with(|| {
+            let g = envelope.geometry;
+            let centre = Vector3::new(
+                (g.vectors - 1) as f64 * g.vector_pitch_mm / 2.0,
+                (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
+                0.0,
+            );
+            HybridTracker::new(
+                HybridConfig {
+                    centre,
+                    r_sb: config.r_sb,
+                    sweep: config.tracking.sweep(),
+                    max_segment_frames: config.tracking.max_sweep_frames,
+                    references: config.tracking.references.clone(),
+                    grid: Default::default(),
+                    speed_range_mm_s: config.tracking.speed_range_mm_s,
+                },
+                config.curves.clone(),
+            )
+        });
+        if std::mem::take(&mut self.early_start) {
+            h.request_start(&mut out);
+        }
+        h.push(
+            FrameInput {
+                envelope,
+                acquired: slot.acquired,
+                orientation: aligned,
+                dropped_before: slot.dropped_before || std::mem::take(&mut self.skipped),
+            },
+            &mut out,
+        );
+        drop(out);
+        if matches!(aligned, Aligned::Extrapolated(_)) {
+            if self.to_refine.len() == self.to_refine.capacity() {
+                self.to_refine.pop_front();
+            }
+            self.to_refine
+                .push_back((envelope.frame_number, slot.acquired));
+        }
+        if lost {
+            add(&counters.sensorless_lost);
+        }
+        let (sweep, on) = h.sweep();
+        counters.sweep.store(sweep, Ordering::Relaxed);
+        counters.in_sweep.store(on as u32, Ordering::Relaxed);
+        add(&counters.tracked);
+    }
+
+    /// The stage stops: the frames not yet final get their final revision, here.
+    pub fn finish(&mut self, sink: &mut impl TrackSink) {
+        let mut lost = false;
+        if let Some(h) = self.hybrid.as_mut() {
+            h.reset(&mut emitter(sink, &mut self.closing, &mut lost));
+        }
+        while let Some(mut c) = self.closing.pop_front() {
+            c.finish(&mut |u| sink.pose(u));
+        }
+    }
+}
