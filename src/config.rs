@@ -26,6 +26,28 @@ pub struct Config {
     pub align: AlignSection,
     pub publish: PublishConfig,
     pub realtime: RealtimeConfig,
+    pub igtl: IgtlConfig,
+}
+
+/// The OpenIGTLink server (3D Slicer, PLUS clients): off unless enabled.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IgtlConfig {
+    pub enabled: bool,
+    /// Where it listens: loopback by default (another address opens the daemon to the network).
+    pub address: String,
+    /// Messages queued per client; a slower client loses the oldest (counted).
+    pub client_queue: usize,
+}
+
+impl Default for IgtlConfig {
+    fn default() -> Self {
+        IgtlConfig {
+            enabled: false,
+            address: "127.0.0.1:18944".into(),
+            client_queue: 64,
+        }
+    }
 }
 
 /// Real-time scheduling of the frame path (off by default).
@@ -269,6 +291,21 @@ impl Config {
             key: key.into(),
             reason,
         };
+        if self.igtl.address.parse::<std::net::SocketAddr>().is_err() {
+            return Err(invalid(
+                "igtl.address",
+                format!(
+                    "expected an address and port such as \"127.0.0.1:18944\", found \"{}\"",
+                    self.igtl.address
+                ),
+            ));
+        }
+        if self.igtl.client_queue == 0 {
+            return Err(invalid(
+                "igtl.client_queue",
+                "expected at least 1 message".into(),
+            ));
+        }
         if let Err(e) = tracing_subscriber::EnvFilter::try_new(&self.log.level) {
             return Err(invalid("log.level", format!("not a log filter: {e}")));
         }

@@ -746,6 +746,7 @@ mod tests {
             axial_spacing_mm: 0.1,
             decimation: 1,
             log_compressed: false,
+            full_scale: 8192.0,
         };
         let mut envelope = EnvelopeFrame {
             geometry,

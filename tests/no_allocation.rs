@@ -105,6 +105,7 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
         publish_envelopes: true,
         realtime_priority: None,
         instrument: Some(probe),
+        igtl: None,
     };
     let shutdown = Shutdown::new();
     let (_stats_tx, stats_rx) = tokio::sync::watch::channel(DriverStats::default());

@@ -53,6 +53,56 @@ fn the_shipped_unit_verifies_and_its_exposure_is_at_most_2_5() {
     assert!(exposure <= 2.5, "exposure {exposure}:\n{out}");
 }
 
+/// The exposure `systemd-analyze security --offline=true` gives a unit file.
+fn exposure(unit: &Path) -> (f64, String) {
+    let security = systemd_analyze(&["security", "--offline=true"], unit);
+    let out = String::from_utf8_lossy(&security.stdout).into_owned();
+    let level = out
+        .lines()
+        .find_map(|l| l.split("Overall exposure level for ").nth(1))
+        .and_then(|rest| rest.split(':').nth(1))
+        .and_then(|rest| rest.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no exposure level in:\n{out}"));
+    (level, out)
+}
+
+#[test]
+fn the_openigtlink_drop_in_opens_the_loopback_network_only() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let unit = std::fs::read_to_string(root.join("systemd/freehand.service")).unwrap();
+    let drop_in = std::fs::read_to_string(root.join("systemd/igtl.conf")).unwrap();
+    // Without the drop-in, no network at all.
+    assert!(unit.contains("PrivateNetwork=yes") && unit.contains("IPAddressDeny=any"));
+    // With it (its [Service] lines after the unit's, as systemd applies a drop-in).
+    let settings: String = drop_in
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.starts_with('[') && !l.trim().is_empty())
+        .map(|l| format!("{l}\n"))
+        .collect();
+    assert!(settings.contains("PrivateNetwork=no"));
+    assert!(settings.contains("IPAddressAllow=localhost"));
+    let at = unit.find("[Install]").expect("an [Install] section");
+    let merged = format!("{}{settings}\n{}", &unit[..at], &unit[at..])
+        .replace("/usr/local/bin/freehand", env!("CARGO_BIN_EXE_freehand"));
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("freehand.service");
+    std::fs::write(&path, merged).unwrap();
+    let verify = systemd_analyze(&["verify"], &path);
+    let said = String::from_utf8_lossy(&verify.stderr);
+    assert!(verify.status.success() && said.trim().is_empty(), "{said}");
+    let (shipped, _) = exposure(&root.join("systemd/freehand.service"));
+    let (opened, out) = exposure(&path);
+    eprintln!("exposure {shipped} shipped, {opened} with the OpenIGTLink drop-in");
+    assert!(opened <= 3.0, "exposure {opened}:\n{out}");
+    // The network is what opened: the private-network and address-family findings.
+    assert!(
+        out.lines()
+            .any(|l| l.contains("PrivateNetwork=") && l.trim_start().starts_with('✗')),
+        "{out}"
+    );
+}
+
 #[test]
 fn the_daemon_tells_systemd_it_is_ready_alive_and_stopping() {
     let dir = tempfile::tempdir().unwrap();

@@ -9,9 +9,11 @@
 //! - [`track`]: the tracking stage's logic, I/O-free (the live stage and a replay drive it);
 //! - [`record`] and [`replay`]: what the daemon receives, recorded; a recording replayed
 //!   through the same stages to the same output;
+//! - [`igtl_server`]: the OpenIGTLink server (3D Slicer, PLUS), when configured;
 //! - [`service`]: readiness, status and the watchdog for systemd;
 //! - [`run`]: the daemon itself, until its [`Shutdown`] is triggered.
 
+pub mod igtl_server;
 mod instrument;
 pub mod pipeline;
 pub mod record;
@@ -148,6 +150,7 @@ pub fn pipeline_config(config: &Config) -> Result<PipelineConfig, DaemonError> {
         publish_envelopes: config.publish.envelopes,
         realtime_priority: (config.realtime.priority > 0).then_some(config.realtime.priority),
         instrument: None,
+        igtl: config.igtl.enabled.then(|| config.igtl.clone()),
     })
 }
 

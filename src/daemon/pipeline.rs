@@ -26,6 +26,7 @@
 //! shutdown, and the daemon ends with its error. After warm-up no stage allocates (tested with
 //! an [`Instrument`] over the running pipeline, `tests/no_allocation.rs`).
 
+use super::igtl_server::{self, ImageTap, PoseTap};
 use super::instrument::instrumented;
 pub use super::instrument::Instrument;
 use super::record::{JournalTap, RfTap};
@@ -113,6 +114,8 @@ pub struct Counters {
     pub finishing_finished: std::sync::atomic::AtomicBool,
     /// Set when the publishing stage's services are up.
     pub publishing: std::sync::atomic::AtomicBool,
+    /// Set when the publishing stage has ended (every pose is sent).
+    pub publishing_finished: std::sync::atomic::AtomicBool,
     /// Turns of the frame-path stages' loops (rf, track, publish; each turns at least every
     /// 100 ms): the daemon's liveness for the watchdog ([`Pipeline::turns`]).
     pub turns: [AtomicU64; 3],
@@ -177,6 +180,8 @@ pub struct PipelineConfig {
     pub realtime_priority: Option<u8>,
     /// A test's probe around each stage's work (`None` in the daemon).
     pub instrument: Option<Instrument>,
+    /// The OpenIGTLink server's settings, when it is on.
+    pub igtl: Option<crate::config::IgtlConfig>,
 }
 
 /// An MT9-B sample for the aligner.
@@ -214,6 +219,8 @@ impl SampleSink {
 pub struct Pipeline {
     pub counters: Arc<Counters>,
     threads: Vec<(&'static str, JoinHandle<Result<(), StageError>>)>,
+    /// The OpenIGTLink server's thread (it ends after the publishing stage).
+    igtl: Option<JoinHandle<()>>,
 }
 
 impl Pipeline {
@@ -245,7 +252,8 @@ impl Pipeline {
                 },
             ),
         );
-        let (mut threads, back) = start_back(&config, &counters, sensor_stats, shutdown)?;
+        let (mut threads, back, igtl) = start_back(&config, &counters, sensor_stats, shutdown)?;
+        let (images, igtl) = igtl.map_or((None, None), |f| (Some(f.images), Some(f.thread)));
         let (rf_tap, journal) = taps.map_or((None, None), |t| (Some(t.rf), Some(t.journal)));
         let track = {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
@@ -264,6 +272,7 @@ impl Pipeline {
                             back,
                         },
                         journal,
+                        images,
                         &counters,
                         &shutdown,
                     );
@@ -293,7 +302,14 @@ impl Pipeline {
         };
         threads.insert(0, ("track", track));
         threads.insert(0, ("rf", rf));
-        Ok((Pipeline { counters, threads }, sink))
+        Ok((
+            Pipeline {
+                counters,
+                threads,
+                igtl,
+            },
+            sink,
+        ))
     }
 
     /// Starts the publishing and finishing stages with `front` on a thread of its own in place
@@ -303,24 +319,36 @@ impl Pipeline {
         config: PipelineConfig,
         sensor_stats: watch::Receiver<DriverStats>,
         shutdown: &Shutdown,
-        front: impl FnOnce(BackQueues, &Counters) -> Result<(), StageError> + Send + 'static,
+        front: impl FnOnce(BackQueues, Option<ImageTap>, &Counters) -> Result<(), StageError>
+            + Send
+            + 'static,
     ) -> std::io::Result<Pipeline> {
         let counters = Arc::new(Counters::default());
-        let (mut threads, back) = start_back(&config, &counters, sensor_stats, shutdown)?;
+        let (mut threads, back, igtl) = start_back(&config, &counters, sensor_stats, shutdown)?;
+        let (images, igtl) = igtl.map_or((None, None), |f| (Some(f.images), Some(f.thread)));
         let replay = {
             let counters = counters.clone();
             stage("replay", None, shutdown.clone(), move || {
                 let _finished = SetOnDrop(&counters.tracking_finished);
-                front(back, &counters)
+                front(back, images, &counters)
             })?
         };
         threads.insert(0, ("replay", replay));
-        Ok(Pipeline { counters, threads })
+        Ok(Pipeline {
+            counters,
+            threads,
+            igtl,
+        })
     }
 
     /// Joins every stage (the shutdown must be triggered); the first error, if any.
     pub fn finish(self) -> Result<(), StageError> {
         let mut result = Ok(());
+        if let Some(igtl) = self.igtl {
+            if igtl.join().is_err() {
+                tracing::error!("the OpenIGTLink server's thread panicked");
+            }
+        }
         for (name, handle) in self.threads {
             let r = handle.join().unwrap_or(Err(StageError::Panicked(name)));
             if let Err(e) = r {
@@ -342,7 +370,22 @@ fn start_back(
     counters: &Arc<Counters>,
     sensor_stats: watch::Receiver<DriverStats>,
     shutdown: &Shutdown,
-) -> std::io::Result<(StageThreads, BackQueues)> {
+) -> std::io::Result<(StageThreads, BackQueues, Option<IgtlFront>)> {
+    let igtl = config
+        .igtl
+        .as_ref()
+        .map(|c| igtl_server::start(c, counters.clone(), shutdown))
+        .transpose()?;
+    let (pose_tap, igtl) = match igtl {
+        Some(s) => (
+            Some(s.poses),
+            Some(IgtlFront {
+                images: s.images,
+                thread: s.thread,
+            }),
+        ),
+        None => (None, None),
+    };
     let (poses_tx, poses_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
     let (requests_tx, requests_rx) = rtrb::RingBuffer::new(16);
     let (finals_tx, finals_rx) = resident_queue(POSE_QUEUE, PoseSample::default());
@@ -355,9 +398,11 @@ fn start_back(
             config.realtime_priority,
             shutdown.clone(),
             move || {
+                let _finished = SetOnDrop(&counters.publishing_finished);
                 publish_stage(
                     &config,
                     [poses_rx, finals_rx],
+                    pose_tap,
                     requests_tx,
                     sensor_stats,
                     &counters,
@@ -392,7 +437,14 @@ fn start_back(
         publisher: publish.thread().clone(),
         finisher: finish.thread().clone(),
     };
-    Ok((vec![("finish", finish), ("publish", publish)], back))
+    Ok((vec![("finish", finish), ("publish", publish)], back, igtl))
+}
+
+/// The OpenIGTLink server as the front of the pipeline sees it: the tap for each tracked
+/// frame's envelope, and the server's thread.
+pub(super) struct IgtlFront {
+    pub(super) images: ImageTap,
+    thread: JoinHandle<()>,
 }
 
 /// A queue of `capacity` whose every slot has been written once (a burst that fills it further
@@ -651,6 +703,7 @@ fn track_stage(
     config: &PipelineConfig,
     mut q: TrackQueues,
     mut journal: Option<JournalTap>,
+    mut images: Option<ImageTap>,
     counters: &Counters,
     shutdown: &Shutdown,
 ) {
@@ -727,6 +780,10 @@ fn track_stage(
                 now,
                 dropped_before: slot.dropped_before,
             });
+            // The OpenIGTLink server gets the envelope before the frame's pose exists.
+            if let Some(t) = images.as_mut() {
+                t.frame(&slot.envelope, slot.acquired);
+            }
             core.frame(&slot, aligned, &mut sink, counters);
             let _ = q.free.push(slot);
         });
@@ -810,6 +867,7 @@ pub(super) fn pose_sample(u: &PoseUpdate) -> PoseSample {
 fn publish_stage(
     config: &PipelineConfig,
     mut poses: [rtrb::Consumer<PoseSample>; 2],
+    mut igtl: Option<PoseTap>,
     mut requests: rtrb::Producer<Request>,
     sensor_stats: watch::Receiver<DriverStats>,
     counters: &Counters,
@@ -834,10 +892,13 @@ fn publish_stage(
                 // Every first pose at once; a sweep's final revisions (up to 1800 at a time) a
                 // few between looks at them, so that no frame waits for the whole burst.
                 let [live, finals] = &mut poses;
-                let send = |mut p: PoseSample| -> Result<(), StageError> {
+                let mut send = |mut p: PoseSample| -> Result<(), StageError> {
                     p.published_ns = HostTime::now().as_nanos();
                     pose_publisher.send(&p)?;
                     add(&counters.poses_published);
+                    if let Some(t) = igtl.as_mut() {
+                        t.sent(&p);
+                    }
                     Ok(())
                 };
                 loop {

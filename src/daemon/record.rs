@@ -172,8 +172,7 @@ impl RfTap {
         match self.geometry {
             None => {
                 self.geometry = Some(*rf.geometry());
-                self.spare
-                    .extend((0..RF_BUFFERS).map(|_| rf.clone()));
+                self.spare.extend((0..RF_BUFFERS).map(|_| rf.clone()));
             }
             Some(g) if g != *rf.geometry() => {
                 tracing::warn!(from = ?g, to = ?rf.geometry(), "recording: the RF geometry changed; the RF capture ends here (one capture holds one geometry)");

@@ -16,6 +16,7 @@
 //! `Pace::Fast` runs as fast as the pipeline allows (the frame path waits for the publisher
 //! rather than dropping a pose); `Pace::Realtime` keeps the recorded times.
 
+use super::igtl_server::ImageTap;
 use super::pipeline::{BackQueues, Counters, FrameSlot, OrientationSample, Pipeline, StageError};
 use super::record::{self, RecordError, RecordingMetadata};
 use super::rf_stage::frame_clock;
@@ -160,7 +161,7 @@ pub fn replay(
             pipeline_config,
             stats_rx,
             shutdown,
-            move |back, counters| {
+            move |back, images, counters| {
                 while !counters.publishing.load(Ordering::Acquire) && !stop.is_triggered() {
                     std::thread::sleep(Duration::from_millis(5));
                 }
@@ -172,6 +173,7 @@ pub fn replay(
                 let mut replayer = Replayer {
                     core: TrackCore::new(&config),
                     back,
+                    images,
                     frames,
                     samples,
                     pace: Pacer::new(pace),
@@ -374,6 +376,8 @@ impl Pacer {
 struct Replayer {
     core: TrackCore,
     back: BackQueues,
+    /// The OpenIGTLink server's tap, when it is on: waited for (every frame's IMAGE goes).
+    images: Option<ImageTap>,
     frames: RecordedFrames,
     samples: Vec<OrientationSample>,
     pace: Pacer,
@@ -382,6 +386,16 @@ struct Replayer {
 }
 
 impl Replayer {
+    /// The frame just tracked to the OpenIGTLink server, waiting for a free buffer.
+    fn image(&mut self) {
+        if let Some(t) = self.images.as_mut() {
+            let slot = &self.frames.slot;
+            while !t.frame(&slot.envelope, slot.acquired) && !self.stop.is_triggered() {
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+    }
+
     /// Housekeeping between steps: finished sweeps' buffers back; control requests to a replay
     /// are not taken (its requests are the recording's).
     fn between_steps(&mut self) {
@@ -468,6 +482,7 @@ impl Replayer {
                             self.core
                                 .frame(&self.frames.slot, aligned, &mut sink, counters);
                             self.report.frames += 1;
+                            self.image();
                         }
                         Decision::WaitUntil(_) => self.report.inexact.push(format!(
                             "frame {seq}: the aligner waits where the live stage tracked it"
@@ -513,6 +528,7 @@ impl Replayer {
                         self.core
                             .frame(&self.frames.slot, aligned, &mut sink, counters);
                         self.report.frames += 1;
+                        self.image();
                         break;
                     }
                     Decision::WaitUntil(deadline) => now = deadline.max(now.offset_nanos(1)),

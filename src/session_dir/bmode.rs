@@ -63,10 +63,7 @@ impl BModeFrames {
 
     /// `ImageToProbe`: pixel (column, row) to B-scan millimetres (the frame the poses place).
     pub fn image_to_probe(&self) -> Matrix4<f64> {
-        let mut m = Matrix4::identity();
-        m[(0, 0)] = self.image.spacing[0];
-        m[(1, 1)] = self.image.spacing[1];
-        m
+        self.frame.geometry.image_to_probe()
     }
 
     /// The next frame: its commit time (host seconds) and its B-mode values, whole numbers

@@ -62,6 +62,8 @@ pub struct EnvelopeGeometry {
     pub decimation: u32,
     /// True when values are log-compressed to 0..1.
     pub log_compressed: bool,
+    /// The envelope of a full-scale RF sample (2^(bits − 1)): 0 dB of the log compression.
+    pub full_scale: f32,
 }
 
 /// An envelope frame: `vectors × samples` values, vector after vector, with the RF frame's
@@ -79,6 +81,42 @@ pub struct EnvelopeFrame {
     /// band, where there is no echo and white noise has the same density. NaN where the
     /// sampling rate leaves no room above the band.
     pub noise: Vec<f32>,
+}
+
+impl EnvelopeGeometry {
+    /// `ImageToProbe`: the B-mode image's pixel (column = vector, row = sample) to B-scan
+    /// millimetres (the frame the poses place).
+    pub fn image_to_probe(&self) -> nalgebra::Matrix4<f64> {
+        let mut m = nalgebra::Matrix4::identity();
+        m[(0, 0)] = self.vector_pitch_mm;
+        m[(1, 1)] = self.axial_spacing_mm;
+        m
+    }
+}
+
+impl EnvelopeFrame {
+    /// The frame as an 8-bit B-mode image, row after row (a row is one depth across the
+    /// vectors): log-compressed to `dynamic_range_db` below full scale (values already
+    /// log-compressed are only scaled), rounded to 0–255. `out` holds vectors × samples pixels.
+    pub fn bmode_rows(&self, dynamic_range_db: f32, out: &mut [u8]) {
+        let g = &self.geometry;
+        let (vectors, samples) = (g.vectors as usize, g.samples as usize);
+        let level = |v: f32| -> f32 {
+            if g.log_compressed {
+                v
+            } else {
+                let db = 20.0 * (v / g.full_scale).max(1e-12).log10();
+                ((db + dynamic_range_db) / dynamic_range_db).clamp(0.0, 1.0)
+            }
+        };
+        for (s, row) in out.chunks_exact_mut(vectors).take(samples).enumerate() {
+            for (v, px) in row.iter_mut().enumerate() {
+                *px = (level(self.data[v * samples + s]) * 255.0)
+                    .round()
+                    .clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
 }
 
 impl EnvelopeFrame {
@@ -201,6 +239,7 @@ impl EnvelopeDetector {
             axial_spacing_mm: rf.axial_spacing_mm * d as f64,
             decimation: d as u32,
             log_compressed: config.log_compression,
+            full_scale,
         };
         Ok(EnvelopeDetector {
             spectrum: forward.make_output_vec(),
