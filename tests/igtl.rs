@@ -211,4 +211,8 @@ fn pyigtl_receives_every_frame_of_a_replayed_session_as_the_daemon_publishes_it(
         .collect();
     eprintln!("{}", clients.join("\n"));
     assert_eq!(clients.len(), 3, "{log}");
+    assert!(
+        log.contains("images_skipped=0 poses_skipped=0 images_unpaired=0 poses_without_image=0"),
+        "{log}"
+    );
 }

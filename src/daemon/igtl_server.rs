@@ -206,9 +206,11 @@ pub fn start(
                     clients: Vec::new(),
                     capacity,
                     writer: MessageWriter::default(),
-                    pending: VecDeque::with_capacity(IMAGE_BUFFERS),
+                    pending: VecDeque::new(),
+                    spare_pixels: Vec::new(),
                     free: free_tx,
-                    pixels: Vec::new(),
+                    unpaired: 0,
+                    without_image: 0,
                     geometry: None,
                     unix_offset_ns: unix_now_ns() as i128 - HostTime::now().as_nanos() as i128,
                     counters,
@@ -242,15 +244,31 @@ fn unix_now_ns() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64)
 }
 
+/// A frame's B-mode image waiting for its first pose.
+struct PendingImage {
+    frame: u64,
+    acquired_ns: u64,
+    geometry: EnvelopeGeometry,
+    pixels: Vec<u8>,
+}
+
+/// How long an image waits for its frame's first pose (beyond the sweep-start window, which
+/// holds first poses back: `[tracking] window_s`, 0.3 s by default), and at most how many wait.
+const PENDING_FOR: Duration = Duration::from_secs(2);
+const MAX_PENDING: usize = 512;
+
 struct Server {
     listener: TcpListener,
     clients: Vec<Client>,
     capacity: usize,
     writer: MessageWriter,
-    /// Envelopes waiting for their frame's first pose, oldest first.
-    pending: VecDeque<EnvelopeFrame>,
+    /// B-mode images waiting for their frame's first pose, oldest first.
+    pending: VecDeque<PendingImage>,
+    spare_pixels: Vec<Vec<u8>>,
     free: rtrb::Producer<EnvelopeFrame>,
-    pixels: Vec<u8>,
+    /// Images given up (no first pose came in time), first poses sent without their image.
+    unpaired: u64,
+    without_image: u64,
     /// The geometry of the last image sent.
     geometry: Option<EnvelopeGeometry>,
     /// Unix time minus the host's monotonic clock (the headers' timestamps are Unix time).
@@ -309,17 +327,37 @@ impl Server {
         tracing::info!(
             images_skipped = self.shared.images_skipped.load(Ordering::Relaxed),
             poses_skipped = self.shared.poses_skipped.load(Ordering::Relaxed),
+            images_unpaired = self.unpaired,
+            poses_without_image = self.without_image,
             "OpenIGTLink server stopped"
         );
     }
 
+    /// The envelopes handed over, each made its B-mode image at once (its buffer goes back):
+    /// a frame's first pose can come a sweep-start window after it (docs/pose-stream.md).
     fn take_images(&mut self, images: &mut rtrb::Consumer<EnvelopeFrame>) {
-        while let Ok(image) = images.pop() {
-            if self.pending.len() == IMAGE_BUFFERS {
-                let oldest = self.pending.pop_front().expect("full");
-                let _ = self.free.push(oldest);
+        while let Ok(envelope) = images.pop() {
+            let g = envelope.geometry;
+            let mut pixels = self.spare_pixels.pop().unwrap_or_default();
+            pixels.resize(g.vectors as usize * g.samples as usize, 0);
+            envelope.bmode_rows(BMODE_DYNAMIC_RANGE_DB, &mut pixels);
+            let acquired_ns = envelope.committed.as_nanos();
+            self.pending.push_back(PendingImage {
+                frame: envelope.frame_number,
+                acquired_ns,
+                geometry: g,
+                pixels,
+            });
+            let _ = self.free.push(envelope);
+            // Older than any first pose still to come, or too many: given up.
+            while self.pending.front().is_some_and(|p| {
+                acquired_ns.saturating_sub(p.acquired_ns) > PENDING_FOR.as_nanos() as u64
+            }) || self.pending.len() > MAX_PENDING
+            {
+                let old = self.pending.pop_front().expect("a front");
+                self.unpaired += 1;
+                self.spare_pixels.push(old.pixels);
             }
-            self.pending.push_back(image);
         }
     }
 
@@ -363,14 +401,15 @@ impl Server {
 
     /// A frame's first pose: its IMAGE (when its envelope came) and its two TRANSFORMs.
     fn frame(&mut self, pose: &PoseSample) {
-        // Poses come in frame order: envelopes older than this one will get none.
+        // First poses come in frame order: images older than this one will get none.
         while self
             .pending
             .front()
-            .is_some_and(|e| e.committed.as_nanos() < pose.acquired_ns)
+            .is_some_and(|e| e.acquired_ns < pose.acquired_ns)
         {
             let old = self.pending.pop_front().expect("a front");
-            let _ = self.free.push(old);
+            self.unpaired += 1;
+            self.spare_pixels.push(old.pixels);
         }
         let at = self.unix_ns(pose.acquired_ns);
         let corrected = from_wire(pose.corrected_translation_mm, pose.corrected_rotation_wxyz);
@@ -378,19 +417,17 @@ impl Server {
             pose.sensorless_translation_mm,
             pose.sensorless_rotation_wxyz,
         );
-        let matching = self.pending.front().is_some_and(|e| {
-            e.committed.as_nanos() == pose.acquired_ns && e.frame_number == pose.frame
-        });
+        let matching = self
+            .pending
+            .front()
+            .is_some_and(|e| e.acquired_ns == pose.acquired_ns && e.frame == pose.frame);
         if matching {
-            let envelope = self.pending.pop_front().expect("matching");
-            let g = envelope.geometry;
+            let image = self.pending.pop_front().expect("matching");
+            let g = image.geometry;
             self.geometry = Some(g);
             let image_to_probe = g.image_to_probe();
-            self.pixels
-                .resize(g.vectors as usize * g.samples as usize, 0);
-            envelope.bmode_rows(BMODE_DYNAMIC_RANGE_DB, &mut self.pixels);
             let ijk_to_world = corrected.to_homogeneous() * image_to_probe;
-            let mut out = Vec::with_capacity(self.pixels.len() + 200);
+            let mut out = Vec::with_capacity(image.pixels.len() + 200);
             self.writer.image(
                 &mut out,
                 IMAGE_DEVICE,
@@ -398,14 +435,15 @@ impl Server {
                 &Image {
                     width: g.vectors.min(u16::MAX as u32) as u16,
                     height: g.samples.min(u16::MAX as u32) as u16,
-                    pixels: &self.pixels,
+                    pixels: &image.pixels,
                     ijk_to_world: &ijk_to_world,
                 },
             );
-            let _ = self.free.push(envelope);
+            self.spare_pixels.push(image.pixels);
             self.broadcast(out);
             self.transforms(at, &corrected, &sensorless, &image_to_probe);
         } else if let Some(g) = self.geometry {
+            self.without_image += 1;
             // The frame's envelope was not handed over (the server was behind): its
             // transforms still go, with the images' geometry so far.
             self.transforms(at, &corrected, &sensorless, &g.image_to_probe());

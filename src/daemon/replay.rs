@@ -385,17 +385,17 @@ struct Replayer {
     stop: Shutdown,
 }
 
-impl Replayer {
-    /// The frame just tracked to the OpenIGTLink server, waiting for a free buffer.
-    fn image(&mut self) {
-        if let Some(t) = self.images.as_mut() {
-            let slot = &self.frames.slot;
-            while !t.frame(&slot.envelope, slot.acquired) && !self.stop.is_triggered() {
-                std::thread::sleep(Duration::from_micros(200));
-            }
+/// The frame about to be tracked to the OpenIGTLink server (when on), waiting for a free
+/// buffer: its pose, made next, finds it there.
+fn image(tap: &mut Option<ImageTap>, slot: &FrameSlot, stop: &Shutdown) {
+    if let Some(t) = tap.as_mut() {
+        while !t.frame(&slot.envelope, slot.acquired) && !stop.is_triggered() {
+            std::thread::sleep(Duration::from_micros(200));
         }
     }
+}
 
+impl Replayer {
     /// Housekeeping between steps: finished sweeps' buffers back; control requests to a replay
     /// are not taken (its requests are the recording's).
     fn between_steps(&mut self) {
@@ -479,10 +479,10 @@ impl Replayer {
                     match self.core.decide(acquired, now) {
                         Decision::Ready(aligned) => {
                             self.frames.slot.dropped_before = dropped_before;
+                            image(&mut self.images, &self.frames.slot, &self.stop);
                             self.core
                                 .frame(&self.frames.slot, aligned, &mut sink, counters);
                             self.report.frames += 1;
-                            self.image();
                         }
                         Decision::WaitUntil(_) => self.report.inexact.push(format!(
                             "frame {seq}: the aligner waits where the live stage tracked it"
@@ -521,6 +521,7 @@ impl Replayer {
                 match self.core.decide(acquired, now) {
                     Decision::Ready(aligned) => {
                         self.pace.at(now);
+                        image(&mut self.images, &self.frames.slot, &self.stop);
                         let mut sink = ReplaySink {
                             back: &mut self.back,
                         };
@@ -528,7 +529,6 @@ impl Replayer {
                         self.core
                             .frame(&self.frames.slot, aligned, &mut sink, counters);
                         self.report.frames += 1;
-                        self.image();
                         break;
                     }
                     Decision::WaitUntil(deadline) => now = deadline.max(now.offset_nanos(1)),
