@@ -195,15 +195,29 @@ fn a_replayed_recording_publishes_the_live_poses_bit_for_bit_through_an_unplug_a
     assert!(live.len() as u64 > frames, "every frame and its revisions");
     assert!(revisions > 0);
 
+    // The replay publishes as its own configuration says (another prefix, the OpenIGTLink
+    // server on), with the recording's for the poses.
     let replay_prefix = format!("{prefix}-replay");
+    let replay_config = work.join("replay.toml");
+    std::fs::write(
+        &replay_config,
+        format!(
+            "[publish]\nprefix = {replay_prefix:?}\n[igtl]\nenabled = true\naddress = \"127.0.0.1:{}\"\n",
+            20000 + (std::process::id() + 7) % 20000
+        ),
+    )
+    .unwrap();
     let replayed = subscribe(&replay_prefix, 8.0);
-    let out = run_ok(freehand().arg("replay").arg(&recording).args([
-        "--prefix",
-        &replay_prefix,
-        "--start-in",
-        "1",
-    ]));
+    let out = run_ok(
+        freehand()
+            .arg("--config")
+            .arg(&replay_config)
+            .arg("replay")
+            .arg(&recording)
+            .args(["--start-in", "1"]),
+    );
     let said = String::from_utf8_lossy(&out.stderr);
+    assert!(said.contains("OpenIGTLink server listening"), "{said}");
     eprintln!(
         "{}",
         said.lines().rev().take(2).collect::<Vec<_>>().join("\n")

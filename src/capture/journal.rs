@@ -2,25 +2,27 @@
 //! a recording makes the same stage do again (docs/capture-format.md, "Journal stream").
 //!
 //! Records (kind, payload; host time): 1 control request (code u8: 1 start sweep, 2 end
-//! sweep, 3 reset); 2 samples first..=last (u64 LE each); 3 settle (empty; at `now`); 4 frame
-//! skipped (sequence number u64); 5 frame tracked (sequence number u64, frames dropped before
-//! it u8; at `now`); 6 steps lost (count u64: the recorder could not take them).
+//! sweep, 3 reset); 2 an MT9-B sample (sequence number u64, acquisition time ns u64, q_GS w x y z
+//! f64; LE); 3 settle (empty; at `now`); 4 frame skipped (sequence number u64); 5 frame tracked
+//! (sequence number u64, acquisition time ns u64, frames dropped before it u8; at `now`);
+//! 6 steps lost (count u64: the recorder could not take them).
 
 use super::{CaptureError, CaptureReader, CaptureWriter, StreamKind};
-use crate::daemon::pipeline::Request;
+use crate::daemon::pipeline::{OrientationSample, Request};
 use crate::daemon::track::Step;
 use freehand_clock::HostTime;
+use nalgebra::{Quaternion, UnitQuaternion};
 use std::path::Path;
 
 const REQUEST: u8 = 1;
-const SAMPLES: u8 = 2;
+const SAMPLE: u8 = 2;
 const SETTLE: u8 = 3;
 const SKIP: u8 = 4;
 const FRAME: u8 = 5;
 const LOST: u8 = 6;
 
 /// A journal record.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Entry {
     Step(Step),
     /// Steps the recording lost here.
@@ -49,8 +51,8 @@ impl JournalWriter {
     }
 
     pub fn append(&mut self, entry: &Entry) -> Result<(), CaptureError> {
-        let mut p = [0u8; 17];
-        let u64s = |p: &mut [u8; 17], a: u64, b: u64| {
+        let mut p = [0u8; 48];
+        let u64s = |p: &mut [u8; 48], a: u64, b: u64| {
             p[..8].copy_from_slice(&a.to_le_bytes());
             p[8..16].copy_from_slice(&b.to_le_bytes());
         };
@@ -59,9 +61,13 @@ impl JournalWriter {
                 p[0] = request_code(r);
                 (REQUEST, 0, 1)
             }
-            Entry::Step(Step::Samples { first, last }) => {
-                u64s(&mut p, first, last);
-                (SAMPLES, 0, 16)
+            Entry::Step(Step::Sample { seq, sample }) => {
+                u64s(&mut p, seq, sample.acquired.as_nanos());
+                let q = sample.q_gs.quaternion();
+                for (k, v) in [q.w, q.i, q.j, q.k].into_iter().enumerate() {
+                    p[16 + 8 * k..24 + 8 * k].copy_from_slice(&v.to_le_bytes());
+                }
+                (SAMPLE, 0, 48)
             }
             Entry::Step(Step::Settle { now }) => (SETTLE, now.as_nanos(), 0),
             Entry::Step(Step::Skip { seq }) => {
@@ -70,12 +76,13 @@ impl JournalWriter {
             }
             Entry::Step(Step::Frame {
                 seq,
+                acquired,
                 now,
                 dropped_before,
             }) => {
-                u64s(&mut p, seq, 0);
-                p[8] = dropped_before as u8;
-                (FRAME, now.as_nanos(), 9)
+                u64s(&mut p, seq, acquired.as_nanos());
+                p[16] = dropped_before as u8;
+                (FRAME, now.as_nanos(), 17)
             }
             Entry::Lost(count) => {
                 u64s(&mut p, count, 0);
@@ -124,16 +131,26 @@ impl JournalReader {
                 3 => Some(Entry::Step(Step::Request(Request::Reset))),
                 _ => None,
             },
-            (SAMPLES, 16) => Some(Entry::Step(Step::Samples {
-                first: u64_at(0),
-                last: u64_at(8),
-            })),
+            (SAMPLE, 48) => {
+                let f = |i: usize| f64::from_le_bytes(p[i..i + 8].try_into().expect("8 bytes"));
+                // Unit when recorded: the same bits back, not renormalised.
+                let q_gs =
+                    UnitQuaternion::new_unchecked(Quaternion::new(f(16), f(24), f(32), f(40)));
+                Some(Entry::Step(Step::Sample {
+                    seq: u64_at(0),
+                    sample: OrientationSample {
+                        acquired: HostTime::from_nanos(u64_at(8)),
+                        q_gs,
+                    },
+                }))
+            }
             (SETTLE, 0) => Some(Entry::Step(Step::Settle { now })),
             (SKIP, 8) => Some(Entry::Step(Step::Skip { seq: u64_at(0) })),
-            (FRAME, 9) => Some(Entry::Step(Step::Frame {
+            (FRAME, 17) => Some(Entry::Step(Step::Frame {
                 seq: u64_at(0),
+                acquired: HostTime::from_nanos(u64_at(8)),
                 now,
-                dropped_before: p[8] != 0,
+                dropped_before: p[16] != 0,
             })),
             (LOST, 8) => Some(Entry::Lost(u64_at(0))),
             _ => None,
@@ -160,11 +177,18 @@ mod tests {
         let t = HostTime::from_nanos;
         let entries = [
             Entry::Step(Step::Request(Request::StartSweep)),
-            Entry::Step(Step::Samples { first: 3, last: 9 }),
+            Entry::Step(Step::Sample {
+                seq: 3,
+                sample: OrientationSample {
+                    acquired: t(123_456_789),
+                    q_gs: UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3),
+                },
+            }),
             Entry::Step(Step::Settle { now: t(77) }),
             Entry::Step(Step::Skip { seq: 41 }),
             Entry::Step(Step::Frame {
                 seq: 42,
+                acquired: t(999_000_001),
                 now: t(1_000_000_007),
                 dropped_before: true,
             }),

@@ -18,7 +18,8 @@ pub struct RunArgs {
 #[derive(clap::Args)]
 pub struct ReplayArgs {
     /// A recording (`freehand run --record DIR`) or a simulator's session directory. A
-    /// recording replays with the configuration it was recorded with; a session with --config's.
+    /// recording replays with the configuration it was recorded with, publishing as --config
+    /// says ([publish], [igtl], [log]); a session with --config's.
     pub dir: PathBuf,
     /// At the recorded pace (default: as fast as the pipeline allows).
     #[arg(long, conflicts_with = "fast")]
@@ -60,12 +61,15 @@ pub fn replay(config: &Config, args: ReplayArgs) -> anyhow::Result<()> {
         &shutdown,
     )
     .with_context(|| format!("replaying {}", args.dir.display()))?;
+    let inputs = if report.steps > 0 {
+        format!("{} journal steps", report.steps)
+    } else {
+        format!("{} samples", report.samples)
+    };
     eprintln!(
-        "{}: {} frames, {} steps, {} samples replayed in {:.2} s ({:.0} frames/s); {} poses published",
+        "{}: {} frames, {inputs} replayed in {:.2} s ({:.0} frames/s); {} poses published",
         args.dir.display(),
         report.frames,
-        report.steps,
-        report.samples,
         report.elapsed.as_secs_f64(),
         report.frames_per_second(),
         report.poses_published

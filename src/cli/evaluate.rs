@@ -128,7 +128,8 @@ pub struct ReconstructionArgs {
     spacing: f64,
     /// Also write every volume compared, on the truth's grid: DIR/<session>/<method>.mha
     /// (truth.mha, sensorless.mha, …), and its reslice through the lateral middle (depth down,
-    /// elevation across: the paper's Figure 7) as <method>-reslice.png.
+    /// elevation across) as <method>-reslice.png; figure7.png puts them side by side, the
+    /// truth's first (the paper's Figure 7).
     #[arg(long)]
     volumes: Option<PathBuf>,
     #[command(flatten)]
@@ -163,6 +164,7 @@ fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
             None => None,
         };
         let mut written: anyhow::Result<()> = Ok(());
+        let mut panels: Vec<(String, usize, usize, Vec<f32>)> = Vec::new();
         let mut write = |method: &str, v: &freehand::reconstruct::Volume| {
             if let (Some(d), Ok(())) = (&keep, &written) {
                 use freehand::reconstruct::file::{write_png, write_volume};
@@ -174,10 +176,27 @@ fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
                 )
                 .and_then(|()| write_png(&d.join(format!("{method}-reslice.png")), w, h, &reslice))
                 .map_err(anyhow::Error::from);
+                panels.push((method.to_string(), w, h, reslice));
             }
         };
         let e = evaluate_reconstruction(dir, &truth, &methods.poses, centre, &options, &mut write)?;
         written?;
+        if let Some(d) = &keep {
+            // Figure 7: every method's reslice side by side, the truth's first.
+            let figure = d.join("figure7.png");
+            let views: Vec<(usize, usize, &[f32])> = panels
+                .iter()
+                .map(|(_, w, h, v)| (*w, *h, v.as_slice()))
+                .collect();
+            let (w, h, values) = freehand::reconstruct::file::side_by_side(&views, 4);
+            freehand::reconstruct::file::write_png(&figure, w, h, &values)?;
+            let order: Vec<&str> = panels.iter().map(|p| p.0.as_str()).collect();
+            eprintln!(
+                "{}: {} (left to right)",
+                figure.display(),
+                order.join(" | ")
+            );
+        }
         evaluations.push(e);
         bar.inc(1);
     }

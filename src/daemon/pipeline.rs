@@ -185,7 +185,7 @@ pub struct PipelineConfig {
 }
 
 /// An MT9-B sample for the aligner.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct OrientationSample {
     pub acquired: HostTime,
     pub q_gs: UnitQuaternion<f64>,
@@ -728,21 +728,9 @@ fn track_stage(
                 note(Step::Request(request));
                 core.request(request, &mut sink);
             }
-            // Samples in runs of consecutive numbers (one dropped before the stage splits a run).
-            let mut run: Option<(u64, u64)> = None;
-            while let Ok((seq, s)) = q.samples.pop() {
-                run = match run {
-                    Some((first, last)) if seq == last + 1 => Some((first, seq)),
-                    Some((first, last)) => {
-                        note(Step::Samples { first, last });
-                        Some((seq, seq))
-                    }
-                    None => Some((seq, seq)),
-                };
-                core.sample(s);
-            }
-            if let Some((first, last)) = run {
-                note(Step::Samples { first, last });
+            while let Ok((seq, sample)) = q.samples.pop() {
+                note(Step::Sample { seq, sample });
+                core.sample(sample);
             }
             let now = HostTime::now();
             if core.settle(now, &mut sink, counters) {
@@ -777,6 +765,7 @@ fn track_stage(
             let slot = q.frames.pop().expect("peeked");
             note(Step::Frame {
                 seq: slot.seq,
+                acquired: slot.acquired,
                 now,
                 dropped_before: slot.dropped_before,
             });

@@ -8,7 +8,9 @@
 //! DIR/curves.json      the decorrelation curves in use (when configured), copied
 //! DIR/sensor.cap       the MT9-B's serial link, every event (the simulator's format)
 //! DIR/rf.cap           every RF frame the RF stage read (the simulator's format)
-//! DIR/journal.cap      every step the tracking stage took, in order (docs/capture-format.md)
+//! DIR/journal.cap      every step the tracking stage took, in order, with its values (the
+//!                      samples, the frames' times; docs/capture-format.md): the replay's input
+//!                      with rf.cap's pixels
 //! ```
 //!
 //! The frame path never waits for the disk: the RF stage copies each frame into a buffer from a

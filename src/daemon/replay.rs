@@ -72,6 +72,8 @@ pub struct ReplayReport {
     pub frames: u64,
     /// Journal steps replayed (0 for a simulator's session: there is no live output to equal).
     pub steps: u64,
+    /// Samples read from a simulator's session's serial capture (a recording's are journal
+    /// steps).
     pub samples: u64,
     pub poses_published: u64,
     /// From the first frame to the last pose queued.
@@ -86,14 +88,20 @@ impl ReplayReport {
     }
 }
 
-/// The configuration a directory replays with: a recording's own; for a simulator's session,
-/// `fallback` (the command line's).
-pub fn replay_config(dir: &Path, fallback: &Config) -> Result<Config, ReplayError> {
+/// The configuration a directory replays with. A recording's own for everything that makes
+/// the poses (envelope, tracking, alignment, calibration, curves), the command line's
+/// (`current`) for where they go and what is said (`[publish]`, `[igtl]`, `[log]`); for a
+/// simulator's session, `current`.
+pub fn replay_config(dir: &Path, current: &Config) -> Result<Config, ReplayError> {
     if dir.join(record::METADATA).exists() {
         RecordingMetadata::read(dir)?;
-        Ok(record::recorded_config(dir)?)
+        let mut config = record::recorded_config(dir)?;
+        config.publish = current.publish.clone();
+        config.igtl = current.igtl.clone();
+        config.log = current.log.clone();
+        Ok(config)
     } else if SessionDir::new(dir).exists() {
-        Ok(fallback.clone())
+        Ok(current.clone())
     } else {
         Err(ReplayError::NotASession { dir: dir.into() })
     }
@@ -138,8 +146,9 @@ pub fn replay(
             ));
         }
     }
+    // A recording's samples are in its journal; a simulator's session's in its serial capture.
     let sensor = dir.join(record::SENSOR);
-    let samples = if sensor.exists() {
+    let samples = if recording.is_none() && sensor.exists() {
         recorded_samples(&sensor, &mut inexact)?
     } else {
         Vec::new()
@@ -440,18 +449,7 @@ impl Replayer {
             };
             match step {
                 Step::Request(r) => self.core.request(r, &mut sink),
-                Step::Samples { first, last } => {
-                    let end = (last as usize + 1).min(self.samples.len());
-                    if end < last as usize + 1 {
-                        self.report.inexact.push(format!(
-                            "samples {first}..={last} asked for, the serial capture gives {}",
-                            self.samples.len()
-                        ));
-                    }
-                    for s in self.samples.get(first as usize..end).unwrap_or(&[]) {
-                        self.core.sample(*s);
-                    }
-                }
+                Step::Sample { sample, .. } => self.core.sample(sample),
                 Step::Settle { now } => {
                     self.pace.at(now);
                     self.core.settle(now, &mut sink, counters);
@@ -462,22 +460,26 @@ impl Replayer {
                 }
                 Step::Frame {
                     seq,
+                    acquired,
                     now,
                     dropped_before,
                 } => {
                     self.pace.at(now);
-                    let Some(acquired) = self
+                    if self
                         .frames
                         .advance_to(seq, true, &mut self.report.inexact)
-                        .map(|slot| slot.acquired)
-                    else {
+                        .is_none()
+                    {
                         self.report
                             .inexact
                             .push(format!("frame {seq} is not in the RF capture"));
                         continue;
-                    };
+                    }
                     match self.core.decide(acquired, now) {
                         Decision::Ready(aligned) => {
+                            // The live frame clock's time (a recording may start mid-run,
+                            // after the clock's history).
+                            self.frames.slot.acquired = acquired;
                             self.frames.slot.dropped_before = dropped_before;
                             image(&mut self.images, &self.frames.slot, &self.stop);
                             self.core

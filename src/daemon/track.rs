@@ -23,22 +23,24 @@ pub const CLOSING: usize = 4;
 /// Frames whose orientation waits for its refinement (2 s at 30 frames/s).
 const REFINE_QUEUE: usize = 64;
 
-/// One call into the tracking stage, as the journal records it. Samples and frames are named by
-/// their sequence numbers (the n-th sample the driver gave, the n-th frame the RF stage read),
-/// which index the recording's serial and RF captures.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// One call into the tracking stage, as the journal records it: with its values, but for a
+/// frame's pixels, which the recording's RF capture holds (the frame is named by its sequence
+/// number: the n-th frame the RF stage read).
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Step {
     /// A control request.
     Request(Request),
-    /// Samples `first..=last` went to the aligner (the ones between were dropped before it).
-    Samples { first: u64, last: u64 },
+    /// An MT9-B sample went to the aligner (`seq`: the n-th the driver gave).
+    Sample { seq: u64, sample: OrientationSample },
     /// At `now`, frames' refinements fell due (or were given up).
     Settle { now: HostTime },
     /// Frame `seq` was skipped: the stage was behind.
     Skip { seq: u64 },
-    /// Frame `seq` was tracked at `now`; frames were dropped before it reached the stage.
+    /// Frame `seq`, acquired at `acquired`, was tracked at `now`; frames were dropped before it
+    /// reached the stage.
     Frame {
         seq: u64,
+        acquired: HostTime,
         now: HostTime,
         dropped_before: bool,
     },

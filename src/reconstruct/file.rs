@@ -52,6 +52,22 @@ pub fn write_png(
     writer.finish().map_err(failed)
 }
 
+/// Images side by side, left to right, top-aligned, `gap` white columns between them (a
+/// composed figure): its width, height and values.
+pub fn side_by_side(panels: &[(usize, usize, &[f32])], gap: usize) -> (usize, usize, Vec<f32>) {
+    let height = panels.iter().map(|p| p.1).max().unwrap_or(0);
+    let width = panels.iter().map(|p| p.0).sum::<usize>() + gap * panels.len().saturating_sub(1);
+    let mut out = vec![255.0; width * height];
+    let mut x0 = 0;
+    for &(w, h, values) in panels {
+        for y in 0..h {
+            out[y * width + x0..y * width + x0 + w].copy_from_slice(&values[y * w..(y + 1) * w]);
+        }
+        x0 += w + gap;
+    }
+    (width, height, out)
+}
+
 /// Writes `volume` as `.mha` or `.nrrd` (by the name), its values rounded and clamped to
 /// `element`'s range (voxels nothing reached are 0).
 pub fn write_volume(file: &Path, volume: &Volume, element: Element) -> Result<(), VolumeFileError> {
