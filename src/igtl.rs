@@ -14,7 +14,9 @@ const HEADER_VERSION: u16 = 2;
 const EXTENDED_HEADER_SIZE: u16 = 12;
 /// The metadata header of no entries: its count, 0.
 const METADATA_HEADER_SIZE: u16 = 2;
-const CRC64: crc::Crc<u64> = crc::Crc::<u64>::new(&crc::CRC_64_ECMA_182);
+// Slice-by-16 tables: an IMAGE body is tens to hundreds of kB.
+const CRC64: crc::Crc<u64, crc::Table<16>> =
+    crc::Crc::<u64, crc::Table<16>>::new(&crc::CRC_64_ECMA_182);
 
 /// STATUS codes (the protocol's).
 pub mod status {
