@@ -229,4 +229,50 @@ fn a_replayed_recording_publishes_the_live_poses_bit_for_bit_through_an_unplug_a
     for (l, r) in live.iter().zip(&replayed) {
         assert_eq!(l, r);
     }
+
+    // A recording cut short (a crash: its journal ends inside a record, recording.json was never
+    // completed) replays up to its last whole record and says it is not exact.
+    let cut = work.join("cut");
+    std::fs::create_dir(&cut).unwrap();
+    for entry in std::fs::read_dir(&recording).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, cut.join(path.file_name().unwrap())).unwrap();
+    }
+    let journal = std::fs::read(cut.join("journal.cap")).unwrap();
+    std::fs::write(cut.join("journal.cap"), &journal[..journal.len() * 2 / 3]).unwrap();
+    let mut meta = meta.clone();
+    meta.complete = false;
+    std::fs::write(
+        cut.join("recording.json"),
+        serde_json::to_string(&meta).unwrap(),
+    )
+    .unwrap();
+    let out = run_ok(
+        freehand()
+            .arg("--config")
+            .arg(&replay_config)
+            .arg("replay")
+            .arg(&cut),
+    );
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        said.contains("not exact: the recording did not end cleanly")
+            && said.contains("not exact: the journal ends inside a record at offset"),
+        "{said}"
+    );
+    let frames_replayed: u64 = said
+        .lines()
+        .find_map(|l| {
+            l.split(" frames, ")
+                .next()?
+                .rsplit(' ')
+                .next()?
+                .parse()
+                .ok()
+        })
+        .unwrap_or_else(|| panic!("{said}"));
+    assert!(
+        frames_replayed > 0 && frames_replayed < frames,
+        "{frames_replayed} of {frames}"
+    );
 }
