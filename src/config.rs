@@ -27,6 +27,23 @@ pub struct Config {
     pub publish: PublishConfig,
     pub realtime: RealtimeConfig,
     pub igtl: IgtlConfig,
+    pub record: RecordConfig,
+}
+
+/// Recordings made on request (`freehand control start-recording`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordConfig {
+    /// Each recording goes into a new directory `recording-<Unix seconds>` here.
+    pub dir: PathBuf,
+}
+
+impl Default for RecordConfig {
+    fn default() -> Self {
+        RecordConfig {
+            dir: PathBuf::from("/var/lib/freehand/recordings"),
+        }
+    }
 }
 
 /// The OpenIGTLink server (3D Slicer, PLUS clients): off unless enabled.

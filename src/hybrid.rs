@@ -294,6 +294,12 @@ impl HybridTracker {
         }
     }
 
+    /// The tracker with its sweeps numbered on from `first_sweep` (the next is `first_sweep + 1`).
+    pub fn numbering_sweeps_from(mut self, first_sweep: u32) -> HybridTracker {
+        self.sweeps = first_sweep;
+        self
+    }
+
     /// The current sweep's number (0 before the first) and whether it is on.
     pub fn sweep(&self) -> (u32, bool) {
         (self.sweeps, self.segment.is_some())

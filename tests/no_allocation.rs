@@ -109,7 +109,7 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
     };
     let shutdown = Shutdown::new();
     let (_stats_tx, stats_rx) = tokio::sync::watch::channel(DriverStats::default());
-    let (pipeline, mut sink) = Pipeline::start(config, stats_rx, None, &shutdown).unwrap();
+    let (pipeline, mut sink) = Pipeline::start(config, stats_rx, &shutdown).unwrap();
     let counters = pipeline.counters.clone();
 
     let stop = Arc::new(AtomicBool::new(false));

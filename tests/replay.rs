@@ -61,13 +61,18 @@ fn signal(child: &Child, name: &str) {
     assert!(ok.success());
 }
 
-#[test]
-fn a_replayed_recording_publishes_the_live_poses_bit_for_bit_through_an_unplug_and_a_ring_restart()
-{
+/// What both tests run on: a sweep out and back (4.7 s at 30 frames/s) for the emulators to
+/// play, curves, the true calibration, and the daemon's configuration (plus `extra` TOML).
+struct Rig {
+    sweep: std::path::PathBuf,
+    prefix: String,
+    link: std::path::PathBuf,
+    ring: std::path::PathBuf,
+    config: std::path::PathBuf,
+}
+
+fn rig(work: &Path, extra: &str) -> Rig {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = tempfile::tempdir().unwrap();
-    let work = dir.path();
-    // A sweep out and back (4.7 s at 30 frames/s), played by both emulators.
     let scenario = work.join("sweep.toml");
     let base = root.join("config/scenarios/speckle-rotation.toml");
     std::fs::write(
@@ -100,17 +105,39 @@ fn a_replayed_recording_publishes_the_live_poses_bit_for_bit_through_an_unplug_a
     common::calibrate_curves(&steps, &curves);
     let calibration = work.join("calibration.toml");
     truth_calibration(&SessionDir::new(&sweep), &calibration, false);
-    let prefix = format!("freehand-replay-{}", std::process::id());
-    let (link, ring, recording) = (work.join("mt9b"), work.join("ring"), work.join("rec"));
+    let prefix = format!("freehand-replay-{}-{}", std::process::id(), extra.len());
+    let (link, ring) = (work.join("mt9b"), work.join("ring"));
     let config = work.join("freehand.toml");
     std::fs::write(
         &config,
         format!(
-            "[sensor]\nport = {link:?}\ncalibration = {calibration:?}\n[digitiser]\nring = {ring:?}\n[tracking]\ncurves = {curves:?}\n[publish]\nprefix = {prefix:?}\n"
+            "[sensor]\nport = {link:?}\ncalibration = {calibration:?}\n[digitiser]\nring = {ring:?}\n[tracking]\ncurves = {curves:?}\n[publish]\nprefix = {prefix:?}\n{extra}"
         ),
     )
     .unwrap();
 
+    Rig {
+        sweep,
+        prefix,
+        link,
+        ring,
+        config,
+    }
+}
+
+#[test]
+fn a_replayed_recording_publishes_the_live_poses_bit_for_bit_through_an_unplug_and_a_ring_restart()
+{
+    let dir = tempfile::tempdir().unwrap();
+    let work = dir.path();
+    let Rig {
+        sweep,
+        prefix,
+        link,
+        ring,
+        config,
+    } = rig(work, "");
+    let recording = work.join("rec");
     let daemon = spawn(
         freehand()
             .arg("--config")
@@ -275,4 +302,90 @@ fn a_replayed_recording_publishes_the_live_poses_bit_for_bit_through_an_unplug_a
         frames_replayed > 0 && frames_replayed < frames,
         "{frames_replayed} of {frames}"
     );
+}
+
+#[test]
+fn a_recording_started_and_stopped_on_request_replays_as_the_live_daemon_published_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let work = dir.path();
+    let recordings = work.join("recordings");
+    let r = rig(work, &format!("[record]\ndir = {recordings:?}\n"));
+    let (sweep, prefix, link, ring, config) = (r.sweep, r.prefix, r.link, r.ring, r.config);
+    let daemon = spawn(freehand().arg("--config").arg(&config).arg("run"));
+    let live = subscribe(&prefix, 14.0);
+    let _sensor = common::emulate_with(&link, &["--source".as_ref(), sweep.as_os_str()]);
+    std::thread::sleep(Duration::from_secs(2));
+    let mut digitiser = freehand()
+        .args(["digitiser", "emulate", "--ring"])
+        .arg(&ring)
+        .arg("--source")
+        .arg(&sweep)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Mid-sweep: record 2 s of it.
+    std::thread::sleep(Duration::from_millis(1500));
+    run_ok(freehand().args(["control", "start-recording", "--prefix", &prefix]));
+    std::thread::sleep(Duration::from_secs(2));
+    run_ok(freehand().args(["control", "stop-recording", "--prefix", &prefix]));
+    assert!(digitiser.wait().unwrap().success());
+    std::thread::sleep(Duration::from_secs(1));
+    signal(&daemon, "TERM");
+    let (_, log) = output(daemon, "the daemon");
+    let (live, _) = output(live, "the live subscriber");
+    let made: Vec<_> = std::fs::read_dir(&recordings)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(made.len(), 1, "{made:?}\n{log}");
+    let recording = &made[0];
+    let meta = RecordingMetadata::read(recording).unwrap();
+    assert!(meta.complete && meta.exact(), "{meta:?}");
+    assert!(meta.rf_frames > 30 && meta.rf_frames < 100, "{meta:?}");
+
+    let replay_prefix = format!("{prefix}-replay");
+    let replayed = subscribe(&replay_prefix, 6.0);
+    let out = run_ok(freehand().arg("replay").arg(recording).args([
+        "--prefix",
+        &replay_prefix,
+        "--start-in",
+        "1",
+    ]));
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(said.contains("exact: "), "{said}");
+    let (replayed, _) = output(replayed, "the replay's subscriber");
+    // The replay is what the live daemon published for the recorded frames: the recording
+    // began with tracking restarted and ended with every frame final.
+    let span = |samples: &[Value]| {
+        let t = samples.iter().map(|s| s["acquired_ns"].as_u64().unwrap());
+        (t.clone().min().unwrap(), t.max().unwrap())
+    };
+    let (first, last) = span(&replayed);
+    let live_recorded: Vec<Value> = live
+        .iter()
+        .filter(|s| (first..=last).contains(&s["acquired_ns"].as_u64().unwrap()))
+        .cloned()
+        .collect();
+    let frames = replayed
+        .iter()
+        .filter(|s| s["revision"].as_u64() == Some(0))
+        .count();
+    eprintln!(
+        "recorded on request: {} frames in rf.cap, {frames} tracked; {} pose samples replayed, {} live in their span",
+        meta.rf_frames,
+        replayed.len(),
+        live_recorded.len()
+    );
+    assert!(frames as u64 > meta.rf_frames / 2);
+    assert_eq!(published(&live_recorded), published(&replayed));
+    // Sweep numbers go on across the recording's restarts.
+    let sweeps = |samples: &[Value]| {
+        samples
+            .iter()
+            .map(|s| s["sweep"].as_u64().unwrap())
+            .max()
+            .unwrap()
+    };
+    assert!(sweeps(&live) >= sweeps(&replayed));
 }

@@ -5,7 +5,8 @@
 //! sweep, 3 reset); 2 an MT9-B sample (sequence number u64, acquisition time ns u64, q_GS w x y z
 //! f64; LE); 3 settle (empty; at `now`); 4 frame skipped (sequence number u64); 5 frame tracked
 //! (sequence number u64, acquisition time ns u64, frames dropped before it u8; at `now`);
-//! 6 steps lost (count u64: the recorder could not take them).
+//! 6 steps lost (count u64: the recorder could not take them); 7 the stage restarted (its
+//! first sweep number u32: a recording's first record).
 
 use super::{CaptureError, CaptureReader, CaptureWriter, StreamKind};
 use crate::daemon::pipeline::{OrientationSample, Request};
@@ -20,6 +21,7 @@ const SETTLE: u8 = 3;
 const SKIP: u8 = 4;
 const FRAME: u8 = 5;
 const LOST: u8 = 6;
+const BEGIN: u8 = 7;
 
 /// A journal record.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -88,6 +90,10 @@ impl JournalWriter {
                 u64s(&mut p, count, 0);
                 (LOST, 0, 8)
             }
+            Entry::Step(Step::Begin { first_sweep }) => {
+                p[..4].copy_from_slice(&first_sweep.to_le_bytes());
+                (BEGIN, 0, 4)
+            }
         };
         self.writer.append(kind, at, &p[..len])
     }
@@ -153,6 +159,9 @@ impl JournalReader {
                 dropped_before: p[16] != 0,
             })),
             (LOST, 8) => Some(Entry::Lost(u64_at(0))),
+            (BEGIN, 4) => Some(Entry::Step(Step::Begin {
+                first_sweep: u32::from_le_bytes(p[..4].try_into().expect("4 bytes")),
+            })),
             _ => None,
         };
         Some(
@@ -176,6 +185,7 @@ mod tests {
         let path = dir.path().join("journal.cap");
         let t = HostTime::from_nanos;
         let entries = [
+            Entry::Step(Step::Begin { first_sweep: 7 }),
             Entry::Step(Step::Request(Request::StartSweep)),
             Entry::Step(Step::Sample {
                 seq: 3,

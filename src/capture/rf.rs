@@ -5,7 +5,9 @@
 //! LE, vector after vector); the record's host time is the frame's commit time. Kind 2 records a
 //! loss: first ring index and count (u64 LE each), so a replay knows what the recording missed.
 //! A daemon's recording adds kind 3, the producer restarted (its epoch, u64 LE: the frame clock
-//! starts afresh), and kind 4, frames the daemon read but could not record (count, u64 LE).
+//! starts afresh), kind 4, frames the daemon read but could not record (count, u64 LE), and
+//! kind 5, the first recorded frame's number among those the daemon read (u64 LE: a recording
+//! started on request begins mid-run).
 
 use super::{CaptureError, CaptureReader, CaptureWriter, StreamKind};
 use freehand_clock::HostTime;
@@ -16,6 +18,7 @@ const FRAME: u8 = 1;
 const LOSS: u8 = 2;
 const REATTACHED: u8 = 3;
 const UNRECORDED: u8 = 4;
+const FIRST: u8 = 5;
 const FRAME_HEADER: usize = 24;
 
 /// Writes RF frames to a capture.
@@ -60,6 +63,11 @@ impl RfRecorder {
             .append(REATTACHED, at.as_nanos(), &epoch.to_le_bytes())
     }
 
+    /// The next frame is the `seq`-th the daemon read (a recording's first record).
+    pub fn append_first(&mut self, at: HostTime, seq: u64) -> Result<(), CaptureError> {
+        self.writer.append(FIRST, at.as_nanos(), &seq.to_le_bytes())
+    }
+
     /// `count` frames were read but not recorded, before the next one.
     pub fn append_unrecorded(&mut self, at: HostTime, count: u64) -> Result<(), CaptureError> {
         self.writer
@@ -84,6 +92,8 @@ pub enum RfRecord {
     Reattached(u64),
     /// Frames read but not recorded.
     Unrecorded(u64),
+    /// The next frame is the n-th the daemon read.
+    First(u64),
 }
 
 /// Reads RF frames from a capture.
@@ -142,6 +152,7 @@ impl RfReader {
             })),
             REATTACHED if p.len() == 8 => Ok(RfRecord::Reattached(u64_at(0))),
             UNRECORDED if p.len() == 8 => Ok(RfRecord::Unrecorded(u64_at(0))),
+            FIRST if p.len() == 8 => Ok(RfRecord::First(u64_at(0))),
             _ => Err(CaptureError::Corrupt {
                 file: self.reader.path().to_path_buf(),
                 offset: record.offset,

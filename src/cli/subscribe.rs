@@ -42,6 +42,9 @@ pub enum Request {
     StartSweep,
     EndSweep,
     Reset,
+    /// Record what the daemon receives into a new directory under [record] dir.
+    StartRecording,
+    StopRecording,
 }
 
 #[derive(Args)]
@@ -60,6 +63,8 @@ pub fn control(config: &Config, args: ControlArgs) -> anyhow::Result<()> {
         Request::StartSweep => control::START_SWEEP,
         Request::EndSweep => control::END_SWEEP,
         Request::Reset => control::RESET,
+        Request::StartRecording => control::START_RECORDING,
+        Request::StopRecording => control::STOP_RECORDING,
     };
     publish::send_control(&names(config, &args.prefix), id)?;
     Ok(())

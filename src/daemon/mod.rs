@@ -200,12 +200,15 @@ fn lock_memory() {
 /// STATUS= line every 10 s and on the devices' changes, and the watchdog fed from the
 /// pipeline's liveness ([`service`]).
 ///
-/// With `record`, everything the daemon receives is recorded into that directory
-/// ([`record::Recording`]); `freehand replay` drives the same stages from it.
+/// With `record`, everything the daemon receives is recorded into that directory from the
+/// start ([`record::Recording`]); a start-recording request on the control service records
+/// into a new directory under `[record] dir` until a stop-recording request or the end.
+/// `freehand replay` drives the same stages from a recording.
 pub fn run(config: &Config, record: Option<&Path>, shutdown: &Shutdown) -> Result<(), DaemonError> {
     let pipeline_config = pipeline_config(config)?;
+    let serial = record::SerialSwitch::default();
     let mut recording = record
-        .map(|dir| record::Recording::start(dir, config))
+        .map(|dir| record::Recording::start(dir, config, &serial))
         .transpose()?;
     if config.realtime.lock_memory {
         lock_memory();
@@ -214,13 +217,13 @@ pub fn run(config: &Config, record: Option<&Path>, shutdown: &Shutdown) -> Resul
     rt.block_on(async {
         tracing::info!(port = %config.sensor.port.display(), ring = %config.digitiser.ring.display(), services = %config.publish.prefix, "freehand daemon starting");
         let mut service = service::Service::from_environment();
-        let observer = recording.as_ref().map(|r| r.serial_observer());
-        let mut sensor = SensorDriver::start(config, observer, shutdown)?;
-        let taps = recording.as_mut().map(|r| pipeline::RecordTaps {
-            rf: r.rf.take().expect("a new recording"),
-            journal: r.journal.take().expect("a new recording"),
-        });
-        let (pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), taps, shutdown)?;
+        let mut sensor = SensorDriver::start(config, Some(Box::new(serial.clone())), shutdown)?;
+        let (mut pipeline, mut sink) = Pipeline::start(pipeline_config, sensor.stats.clone(), shutdown)?;
+        if let Some(taps) = recording.as_mut().and_then(|r| r.taps()) {
+            // A new pipeline's inboxes are empty.
+            let _ = pipeline.record(taps);
+        }
+        let mut requests = tokio::time::interval(Duration::from_millis(100));
         let mut report = tokio::time::interval(Duration::from_secs(10));
         let mut watchdog = tokio::time::interval(service.ping_interval().unwrap_or(Duration::from_secs(1)));
         let mut ready = false;
@@ -253,6 +256,46 @@ pub fn run(config: &Config, record: Option<&Path>, shutdown: &Shutdown) -> Resul
                 // A signal, or a stage that ended (it triggers the shutdown; its error comes
                 // from `finish`); the driver then ends and closes its events.
                 _ = stopping.changed() => {}
+                _ = requests.tick() => {
+                    use std::sync::atomic::Ordering::Relaxed;
+                    match pipeline.counters.record_request.swap(0, Relaxed) {
+                        pipeline::RECORD_START if recording.is_none() && !shutdown.is_triggered() => {
+                            let seconds = std::time::SystemTime::now()
+                                .duration_since(std::time::UNIX_EPOCH)
+                                .map_or(0, |d| d.as_secs());
+                            let dir = config.record.dir.join(format!("recording-{seconds}"));
+                            match record::Recording::start(&dir, config, &serial) {
+                                Ok(mut r) => {
+                                    let mut taps = r.taps();
+                                    while let Some(t) = taps.take() {
+                                        if let Err(back) = pipeline.record(t) {
+                                            taps = Some(back);
+                                            tokio::time::sleep(Duration::from_millis(5)).await;
+                                        }
+                                    }
+                                    recording = Some(r);
+                                }
+                                Err(e) => tracing::error!(%e, "start-recording refused"),
+                            }
+                        }
+                        pipeline::RECORD_START => tracing::warn!("start-recording: a recording is on already"),
+                        pipeline::RECORD_STOP => match recording.take() {
+                            Some(r) => {
+                                // The stages give their taps back (tracking restarts), then the
+                                // recording ends.
+                                while !pipeline.stop_recording() && !shutdown.is_triggered() {
+                                    tokio::time::sleep(Duration::from_millis(5)).await;
+                                }
+                                while !pipeline.taps_taken() && !shutdown.is_triggered() {
+                                    tokio::time::sleep(Duration::from_millis(5)).await;
+                                }
+                                finish_recording(r)?;
+                            }
+                            None => tracing::warn!("stop-recording: no recording is on"),
+                        },
+                        _ => {}
+                    }
+                }
                 _ = watchdog.tick() => {
                     use std::sync::atomic::Ordering::Acquire;
                     if !ready && pipeline.counters.publishing.load(Acquire) {
@@ -297,13 +340,19 @@ pub fn run(config: &Config, record: Option<&Path>, shutdown: &Shutdown) -> Resul
             poses = n(&c.poses_published), "pipeline counters");
         let result = pipeline.finish();
         if let Some(r) = recording {
-            let dir = r.dir().to_path_buf();
-            let meta = r.finish()?;
-            tracing::info!(dir = %dir.display(), rf_frames = meta.rf_frames, steps = meta.steps,
-                serial_records = meta.serial_records, exact = meta.exact(),
-                write_error = meta.write_error.as_deref().unwrap_or("none"), "recording finished");
+            finish_recording(r)?;
         }
         tracing::info!("freehand daemon stopped");
         Ok(result?)
     })
+}
+
+/// Ends a recording (its stages' taps given back or the stages ended) and says what it holds.
+fn finish_recording(r: record::Recording) -> Result<(), DaemonError> {
+    let dir = r.dir().to_path_buf();
+    let meta = r.finish()?;
+    tracing::info!(dir = %dir.display(), rf_frames = meta.rf_frames, steps = meta.steps,
+        serial_records = meta.serial_records, exact = meta.exact(),
+        write_error = meta.write_error.as_deref().unwrap_or("none"), "recording finished");
+    Ok(())
 }

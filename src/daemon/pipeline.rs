@@ -116,6 +116,9 @@ pub struct Counters {
     pub publishing: std::sync::atomic::AtomicBool,
     /// Set when the publishing stage has ended (every pose is sent).
     pub publishing_finished: std::sync::atomic::AtomicBool,
+    /// A recording request from the control service, for the daemon ([`RECORD_START`] or
+    /// [`RECORD_STOP`]; 0: none).
+    pub record_request: AtomicU32,
     /// Turns of the frame-path stages' loops (rf, track, publish; each turns at least every
     /// 100 ms): the daemon's liveness for the watchdog ([`Pipeline::turns`]).
     pub turns: [AtomicU64; 3],
@@ -137,6 +140,10 @@ pub struct FrameSlot {
     /// The n-th frame the RF stage read (its place in a recording's RF capture).
     pub(super) seq: u64,
 }
+
+/// [`Counters::record_request`]'s values.
+pub const RECORD_START: u32 = 1;
+pub const RECORD_STOP: u32 = 2;
 
 /// What a recording taps: the frames the RF stage reads and the steps the tracking stage takes.
 pub struct RecordTaps {
@@ -221,6 +228,17 @@ pub struct Pipeline {
     threads: Vec<(&'static str, JoinHandle<Result<(), StageError>>)>,
     /// The OpenIGTLink server's thread (it ends after the publishing stage).
     igtl: Option<JoinHandle<()>>,
+    /// Where a recording's taps go to the RF and tracking stages (`None` to take them back);
+    /// absent in a replay.
+    inboxes: Option<TapInboxes>,
+}
+
+/// One-slot queues to the RF and tracking stages for a recording's taps.
+struct TapInboxes {
+    rf: rtrb::Producer<Option<RfTap>>,
+    journal: rtrb::Producer<Option<JournalTap>>,
+    /// The journal's tap has been asked back, the RF stage's not yet.
+    stopping: bool,
 }
 
 impl Pipeline {
@@ -231,12 +249,10 @@ impl Pipeline {
     }
 
     /// Starts the stage threads; `sensor_stats` are the driver's counters for the status
-    /// stream; with `taps`, the RF stage and the tracking stage record what they take (a
-    /// [`super::record::Recording`]'s). Returns the pipeline and the sink for the MT9-B's samples.
+    /// stream. Returns the pipeline and the sink for the MT9-B's samples.
     pub fn start(
         config: PipelineConfig,
         sensor_stats: watch::Receiver<DriverStats>,
-        taps: Option<RecordTaps>,
         shutdown: &Shutdown,
     ) -> std::io::Result<(Pipeline, SampleSink)> {
         let counters = Arc::new(Counters::default());
@@ -254,7 +270,8 @@ impl Pipeline {
         );
         let (mut threads, back, igtl) = start_back(&config, &counters, sensor_stats, shutdown)?;
         let (images, igtl) = igtl.map_or((None, None), |f| (Some(f.images), Some(f.thread)));
-        let (rf_tap, journal) = taps.map_or((None, None), |t| (Some(t.rf), Some(t.journal)));
+        let (rf_inbox_tx, rf_inbox) = rtrb::RingBuffer::new(1);
+        let (journal_inbox_tx, journal_inbox) = rtrb::RingBuffer::new(1);
         let track = {
             let (config, counters, shutdown) = (config.clone(), counters.clone(), shutdown.clone());
             stage(
@@ -271,7 +288,7 @@ impl Pipeline {
                             samples: samples_rx,
                             back,
                         },
-                        journal,
+                        journal_inbox,
                         images,
                         &counters,
                         &shutdown,
@@ -289,7 +306,7 @@ impl Pipeline {
                 shutdown.clone(),
                 move || {
                     rf_stage_thread(
-                        &config, frames_tx, free_rx, consumer, rf_tap, &counters, &shutdown,
+                        &config, frames_tx, free_rx, consumer, rf_inbox, &counters, &shutdown,
                     )
                 },
             )?
@@ -307,6 +324,11 @@ impl Pipeline {
                 counters,
                 threads,
                 igtl,
+                inboxes: Some(TapInboxes {
+                    rf: rf_inbox_tx,
+                    journal: journal_inbox_tx,
+                    stopping: false,
+                }),
             },
             sink,
         ))
@@ -338,7 +360,55 @@ impl Pipeline {
             counters,
             threads,
             igtl,
+            inboxes: None,
         })
+    }
+
+    /// Hands a recording's taps to the RF and tracking stages; the tracking stage restarts
+    /// and begins its journal at the first frame the RF capture holds (docs/recording.md).
+    /// Given back when the stages have not yet taken the last ones handed to them.
+    pub fn record(&mut self, taps: Box<RecordTaps>) -> Result<(), Box<RecordTaps>> {
+        let Some(inboxes) = self.inboxes.as_mut() else {
+            return Err(taps);
+        };
+        if inboxes.rf.slots() == 0 || inboxes.journal.slots() == 0 || inboxes.stopping {
+            return Err(taps);
+        }
+        let RecordTaps { rf, journal } = *taps;
+        let _ = inboxes.rf.push(Some(rf));
+        let _ = inboxes.journal.push(Some(journal));
+        Ok(())
+    }
+
+    /// Takes a recording's taps back: the journal's first (the tracking stage restarts as it
+    /// lets go), then, once it has, the RF stage's — so that every frame journaled is in the
+    /// RF capture. Call until it returns true.
+    pub fn stop_recording(&mut self) -> bool {
+        let Some(inboxes) = self.inboxes.as_mut() else {
+            return true;
+        };
+        if inboxes.journal.slots() == 0 || inboxes.rf.slots() == 0 {
+            return false;
+        }
+        match inboxes.stopping {
+            false => {
+                let _ = inboxes.journal.push(None);
+                inboxes.stopping = true;
+                false
+            }
+            true => {
+                let _ = inboxes.rf.push(None);
+                inboxes.stopping = false;
+                true
+            }
+        }
+    }
+
+    /// True when the stages have taken the taps last handed to them.
+    pub fn taps_taken(&self) -> bool {
+        self.inboxes
+            .as_ref()
+            .is_none_or(|i| i.rf.slots() == 1 && i.journal.slots() == 1)
     }
 
     /// Joins every stage (the shutdown must be triggered); the first error, if any.
@@ -527,7 +597,7 @@ fn rf_stage_thread(
     mut frames: rtrb::Producer<Box<FrameSlot>>,
     mut free: rtrb::Consumer<Box<FrameSlot>>,
     consumer: Thread,
-    mut tap: Option<RfTap>,
+    mut inbox: rtrb::Consumer<Option<RfTap>>,
     counters: &Counters,
     shutdown: &Shutdown,
 ) -> Result<(), StageError> {
@@ -538,6 +608,7 @@ fn rf_stage_thread(
     let mut spare: Vec<Box<FrameSlot>> = Vec::with_capacity(FRAME_SLOTS);
     let mut dropped_before = false;
     let mut publish_error = None;
+    let mut tap: Option<RfTap> = None;
     let stats = run_rf_stage(
         &config.ring,
         &config.envelope,
@@ -546,7 +617,12 @@ fn rf_stage_thread(
         &counters.digitiser_state,
         config.instrument,
         |event| {
+            // A recording's tap comes or goes.
+            if let Ok(t) = inbox.pop() {
+                tap = t;
+            }
             let (rf, envelope, acquired, stats) = match event {
+                RfEvent::Idle => return,
                 RfEvent::Reattached { at, epoch } => {
                     if let Some(t) = tap.as_mut() {
                         t.reattached(at, epoch);
@@ -561,7 +637,7 @@ fn rf_stage_thread(
                 } => (rf, envelope, acquired, stats),
             };
             if let Some(t) = tap.as_mut() {
-                t.frame(rf);
+                t.frame(rf, stats.frames - 1);
             }
             counters.rf_frames.store(stats.frames, Ordering::Relaxed);
             counters.rf_lost.store(stats.lost, Ordering::Relaxed);
@@ -702,12 +778,22 @@ impl TrackSink for LiveSink<'_> {
 fn track_stage(
     config: &PipelineConfig,
     mut q: TrackQueues,
-    mut journal: Option<JournalTap>,
+    mut inbox: rtrb::Consumer<Option<JournalTap>>,
     mut images: Option<ImageTap>,
     counters: &Counters,
     shutdown: &Shutdown,
 ) {
     let mut core = TrackCore::new(config);
+    let mut journal: Option<JournalTap> = None;
+    // A recording's journal waiting for its first frame.
+    let mut starting: Option<JournalTap> = None;
+    /// Everything so far final, a fresh core numbering its sweeps on.
+    fn restart(core: &mut TrackCore, config: &PipelineConfig, sink: &mut LiveSink<'_>) {
+        let first_sweep = core.sweep().0;
+        core.finish(sink);
+        *core = TrackCore::new(config);
+        core.number_sweeps_from(first_sweep);
+    }
     let b = &mut q.back;
     let mut sink = LiveSink {
         poses: &mut b.poses,
@@ -716,25 +802,51 @@ fn track_stage(
         finisher: &b.finisher,
         counters,
     };
-    let mut note = |step: Step| {
+    fn note(journal: &mut Option<JournalTap>, step: Step) {
         if let Some(j) = journal.as_mut() {
             j.push(step);
         }
-    };
+    }
     while !shutdown.is_triggered() {
         add(&counters.turns[1]);
         instrumented(config.instrument, "track", || {
+            // A recording starts or stops: tracking restarts with it (everything so far gets
+            // its final revision; a fresh core, numbering sweeps on), so that the recording is a
+            // whole its replay begins and ends as this stage did. The one place this stage
+            // allocates after warm-up: a new core, once per recording.
+            // A recording's journal begins at the first frame its RF capture holds (frames read
+            // before are in the queue still); it ends at once (the RF capture ends after it).
+            match inbox.pop() {
+                Ok(Some(tap)) => starting = Some(tap),
+                Ok(None) => {
+                    starting = None;
+                    if journal.take().is_some() {
+                        restart(&mut core, config, &mut sink);
+                    }
+                }
+                Err(_) => {}
+            }
+            let first_recorded = starting.as_ref().and_then(|t| t.first_frame());
+            let next = q.frames.peek().ok().map(|slot| slot.seq);
+            if let (Some(first), Some(next)) = (first_recorded, next) {
+                if next >= first {
+                    restart(&mut core, config, &mut sink);
+                    journal = starting.take();
+                    let first_sweep = core.sweep().0;
+                    note(&mut journal, Step::Begin { first_sweep });
+                }
+            }
             while let Ok(request) = b.requests.pop() {
-                note(Step::Request(request));
+                note(&mut journal, Step::Request(request));
                 core.request(request, &mut sink);
             }
             while let Ok((seq, sample)) = q.samples.pop() {
-                note(Step::Sample { seq, sample });
+                note(&mut journal, Step::Sample { seq, sample });
                 core.sample(sample);
             }
             let now = HostTime::now();
             if core.settle(now, &mut sink, counters) {
-                note(Step::Settle { now });
+                note(&mut journal, Step::Settle { now });
             }
             while let Ok(c) = b.recycled.pop() {
                 core.recycle(c);
@@ -743,7 +855,7 @@ fn track_stage(
             while q.frames.slots() > MAX_FRAME_BACKLOG {
                 match q.frames.pop() {
                     Ok(slot) => {
-                        note(Step::Skip { seq: slot.seq });
+                        note(&mut journal, Step::Skip { seq: slot.seq });
                         core.skip(counters);
                         let _ = q.free.push(slot);
                     }
@@ -763,12 +875,15 @@ fn track_stage(
                 }
             };
             let slot = q.frames.pop().expect("peeked");
-            note(Step::Frame {
-                seq: slot.seq,
-                acquired: slot.acquired,
-                now,
-                dropped_before: slot.dropped_before,
-            });
+            note(
+                &mut journal,
+                Step::Frame {
+                    seq: slot.seq,
+                    acquired: slot.acquired,
+                    now,
+                    dropped_before: slot.dropped_before,
+                },
+            );
             // The OpenIGTLink server gets the envelope before the frame's pose exists.
             if let Some(t) = images.as_mut() {
                 t.frame(&slot.envelope, slot.acquired);
@@ -908,6 +1023,12 @@ fn publish_stage(
                     return Ok(());
                 }
                 control.poll(|id| match Request::from_event_id(id) {
+                    None if id == control::START_RECORDING => counters
+                        .record_request
+                        .store(RECORD_START, Ordering::Relaxed),
+                    None if id == control::STOP_RECORDING => counters
+                        .record_request
+                        .store(RECORD_STOP, Ordering::Relaxed),
                     Some(r) => {
                         let _ = requests.push(r);
                     }

@@ -23,7 +23,7 @@
 use super::track::Step;
 use crate::capture::journal::{Entry, JournalWriter};
 use crate::capture::rf::RfRecorder;
-use crate::capture::serial::{SerialRecorder, SharedRecorder};
+use crate::capture::serial::SerialRecorder;
 use crate::capture::CaptureError;
 use crate::config::Config;
 use freehand_clock::HostTime;
@@ -158,15 +158,21 @@ pub struct RfTap {
 }
 
 pub enum RfItem {
-    Frame(RfFrame),
-    Reattached { at: HostTime, epoch: u64 },
-    Unrecorded { at: HostTime, count: u64 },
+    /// A frame and its number among those the RF stage read.
+    Frame(RfFrame, u64),
+    Reattached {
+        at: HostTime,
+        epoch: u64,
+    },
+    Unrecorded {
+        at: HostTime,
+        count: u64,
+    },
 }
 
 impl RfTap {
-    /// A frame the RF stage read (every one, in order: its place in `rf.cap` is its sequence
-    /// number).
-    pub fn frame(&mut self, rf: &RfFrame) {
+    /// A frame the RF stage read, the `seq`-th (every one from the recording's start, in order).
+    pub fn frame(&mut self, rf: &RfFrame, seq: u64) {
         if self.ended {
             self.counters.rf_unrecorded.fetch_add(1, Ordering::Relaxed);
             return;
@@ -201,10 +207,14 @@ impl RfTap {
                 b.digitiser_ticks = rf.digitiser_ticks;
                 b.committed = rf.committed;
                 b.samples_mut().copy_from_slice(rf.samples());
-                if let Err(rtrb::PushError::Full(RfItem::Frame(b))) =
-                    self.queue.push(RfItem::Frame(b))
-                {
-                    self.spare.push(b);
+                match self.queue.push(RfItem::Frame(b, seq)) {
+                    Ok(()) => {
+                        if self.counters.first_frame.load(Ordering::Relaxed) == u64::MAX {
+                            self.counters.first_frame.store(seq, Ordering::Release);
+                        }
+                    }
+                    Err(rtrb::PushError::Full(RfItem::Frame(b, _))) => self.spare.push(b),
+                    Err(_) => {}
                 }
             }
             other => {
@@ -237,6 +247,12 @@ pub struct JournalTap {
 }
 
 impl JournalTap {
+    /// The sequence number of the first frame the RF capture holds, once there is one.
+    pub fn first_frame(&self) -> Option<u64> {
+        let seq = self.counters.first_frame.load(Ordering::Acquire);
+        (seq != u64::MAX).then_some(seq)
+    }
+
     pub fn push(&mut self, step: Step) {
         let needed = 1 + (self.lost > 0) as usize;
         if self.queue.slots() < needed {
@@ -254,10 +270,43 @@ impl JournalTap {
     }
 }
 
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct RecordCounters {
     rf_unrecorded: AtomicU64,
     steps_lost: AtomicU64,
+    /// The sequence number of the first frame recorded (`u64::MAX` before).
+    first_frame: AtomicU64,
+}
+
+impl Default for RecordCounters {
+    fn default() -> Self {
+        RecordCounters {
+            rf_unrecorded: AtomicU64::new(0),
+            steps_lost: AtomicU64::new(0),
+            first_frame: AtomicU64::new(u64::MAX),
+        }
+    }
+}
+
+/// The MT9-B driver's observer: every link event to the recording's serial recorder while
+/// there is one (a recording may start and stop while the driver runs).
+#[derive(Clone, Default)]
+pub struct SerialSwitch(Arc<Mutex<Option<SerialRecorder>>>);
+
+impl SerialSwitch {
+    fn lock(&self) -> std::sync::MutexGuard<'_, Option<SerialRecorder>> {
+        self.0
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
+}
+
+impl freehand_xbus::LinkObserver for SerialSwitch {
+    fn observe(&mut self, event: &freehand_xbus::LinkEvent<'_>) {
+        if let Some(r) = self.lock().as_mut() {
+            r.observe(event);
+        }
+    }
 }
 
 /// A recording in progress: the taps for the stages, the serial recorder for the MT9-B driver,
@@ -267,7 +316,7 @@ pub struct Recording {
     meta: RecordingMetadata,
     pub rf: Option<RfTap>,
     pub journal: Option<JournalTap>,
-    serial: Option<Arc<Mutex<SerialRecorder>>>,
+    serial: SerialSwitch,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<WriterReport>>,
     counters: Arc<RecordCounters>,
@@ -284,8 +333,13 @@ struct WriterReport {
 
 impl Recording {
     /// Creates DIR (it must not hold a recording already) with the configuration, the
-    /// calibration and the curves in use, and starts the `record` thread.
-    pub fn start(dir: &Path, config: &Config) -> Result<Recording, RecordError> {
+    /// calibration and the curves in use, starts the `record` thread, and sends the MT9-B's link
+    /// events through `serial` into its `sensor.cap`.
+    pub fn start(
+        dir: &Path,
+        config: &Config,
+        serial: &SerialSwitch,
+    ) -> Result<Recording, RecordError> {
         let io = |path: &Path| {
             let path = path.to_path_buf();
             move |source| RecordError::Io { path, source }
@@ -318,7 +372,7 @@ impl Recording {
             ..Default::default()
         };
         meta.write(dir)?;
-        let serial = SerialRecorder::create(
+        let serial_recorder = SerialRecorder::create(
             &dir.join(SENSOR),
             &config.sensor.port,
             &config.sensor.session_config(),
@@ -354,16 +408,22 @@ impl Recording {
                 lost: 0,
                 counters: counters.clone(),
             }),
-            serial: Some(Arc::new(Mutex::new(serial))),
+            serial: {
+                *serial.lock() = Some(serial_recorder);
+                serial.clone()
+            },
             stop,
             thread: Some(thread),
             counters,
         })
     }
 
-    /// The MT9-B driver's observer: every link event into `sensor.cap`.
-    pub fn serial_observer(&self) -> Box<dyn freehand_xbus::LinkObserver> {
-        Box::new(SharedRecorder(self.serial.clone().expect("recording")))
+    /// The taps for the RF and tracking stages ([`super::pipeline::Pipeline::record`]).
+    pub fn taps(&mut self) -> Option<Box<super::pipeline::RecordTaps>> {
+        Some(Box::new(super::pipeline::RecordTaps {
+            rf: self.rf.take()?,
+            journal: self.journal.take()?,
+        }))
     }
 
     pub fn dir(&self) -> &Path {
@@ -393,13 +453,9 @@ impl Recording {
         meta.rf_unrecorded = self.counters.rf_unrecorded.load(Ordering::Relaxed);
         meta.steps_lost = self.counters.steps_lost.load(Ordering::Relaxed);
         meta.write_error = report.error;
-        // The driver has ended: its observer let go of the recorder.
-        let serial = self.serial.take().expect("recording");
-        let serial = Arc::try_unwrap(serial)
-            .map(|m| m.into_inner().unwrap_or_else(|p| p.into_inner()))
-            .map_err(|_| "the MT9-B driver still holds the serial recorder");
-        match serial {
-            Ok(serial) => {
+        // The serial recorder out of the driver's observer (the driver may run on).
+        match self.serial.lock().take() {
+            Some(serial) => {
                 meta.serial_records = serial.records;
                 meta.serial_unrecorded = serial.write_errors;
                 if let Some(e) = &serial.first_error {
@@ -409,8 +465,9 @@ impl Recording {
                     meta.write_error.get_or_insert(e.to_string());
                 }
             }
-            Err(e) => {
-                meta.write_error.get_or_insert(e.into());
+            None => {
+                meta.write_error
+                    .get_or_insert("the serial recorder was gone".into());
             }
         }
         meta.write(&self.dir)?;
@@ -439,16 +496,18 @@ fn write_captures(
         let stopping = stop.load(Ordering::Acquire);
         while let Ok(item) = frames.pop() {
             if rf_failed {
-                if let RfItem::Frame(b) = item {
+                if let RfItem::Frame(b, _) = item {
                     let _ = free.push(b);
                 }
                 continue;
             }
             let written = match &item {
-                RfItem::Frame(b) => {
+                RfItem::Frame(b, seq) => {
                     if rf.is_none() {
                         report.geometry = Some(*b.geometry());
-                        match RfRecorder::create(&dir.join(RF), *b.geometry()) {
+                        let created = RfRecorder::create(&dir.join(RF), *b.geometry())
+                            .and_then(|mut r| r.append_first(b.committed, *seq).map(|()| r));
+                        match created {
                             Ok(r) => rf = Some(r),
                             Err(e) => {
                                 said(&e, &mut report);
@@ -473,7 +532,7 @@ fn write_captures(
                 said(&e, &mut report);
                 rf_failed = true;
             }
-            if let RfItem::Frame(b) = item {
+            if let RfItem::Frame(b, _) = item {
                 let _ = free.push(b);
             }
         }

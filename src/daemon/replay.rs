@@ -17,7 +17,9 @@
 //! rather than dropping a pose); `Pace::Realtime` keeps the recorded times.
 
 use super::igtl_server::ImageTap;
-use super::pipeline::{BackQueues, Counters, FrameSlot, OrientationSample, Pipeline, StageError};
+use super::pipeline::{
+    BackQueues, Counters, FrameSlot, OrientationSample, Pipeline, PipelineConfig, StageError,
+};
 use super::record::{self, RecordError, RecordingMetadata};
 use super::rf_stage::frame_clock;
 use super::track::{Step, TrackCore, TrackSink};
@@ -181,6 +183,7 @@ pub fn replay(
                 let started = Instant::now();
                 let mut replayer = Replayer {
                     core: TrackCore::new(&config),
+                    config,
                     back,
                     images,
                     frames,
@@ -318,6 +321,7 @@ impl RecordedFrames {
                     ));
                     self.next += n;
                 }
+                Ok(RfRecord::First(n)) => self.next = n,
                 Ok(RfRecord::Loss(_)) => {}
                 Err(e) => inexact.push(format!("{e}")),
             }
@@ -383,6 +387,7 @@ impl Pacer {
 }
 
 struct Replayer {
+    config: PipelineConfig,
     core: TrackCore,
     back: BackQueues,
     /// The OpenIGTLink server's tap, when it is on: waited for (every frame's IMAGE goes).
@@ -449,6 +454,11 @@ impl Replayer {
             };
             match step {
                 Step::Request(r) => self.core.request(r, &mut sink),
+                Step::Begin { first_sweep } => {
+                    self.core.finish(&mut sink);
+                    self.core = TrackCore::new(&self.config);
+                    self.core.number_sweeps_from(first_sweep);
+                }
                 Step::Sample { sample, .. } => self.core.sample(sample),
                 Step::Settle { now } => {
                     self.pace.at(now);

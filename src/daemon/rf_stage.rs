@@ -107,6 +107,8 @@ pub enum RfEvent<'a> {
     },
     /// The producer restarted at `at` (a new ring epoch): the frame clock starts afresh.
     Reattached { at: HostTime, epoch: u64 },
+    /// No frame came within the read's timeout (100 ms).
+    Idle,
 }
 
 /// The frame clock: digitiser ticks to host time, fitted to the commit times (a replay makes
@@ -213,7 +215,7 @@ pub fn run_rf_stage(
                         stats: &stats,
                     });
                 }
-                ReadEvent::TimedOut => {}
+                ReadEvent::TimedOut => on_event(RfEvent::Idle),
                 ReadEvent::Reattached { epoch, lost } => {
                     if let Some(lost) = lost {
                         tracing::warn!(

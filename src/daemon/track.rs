@@ -30,6 +30,9 @@ const REFINE_QUEUE: usize = 64;
 pub enum Step {
     /// A control request.
     Request(Request),
+    /// The stage (re)started: a fresh core, its sweeps numbered on from `first_sweep` (a
+    /// recording's first step).
+    Begin { first_sweep: u32 },
     /// An MT9-B sample went to the aligner (`seq`: the n-th the driver gave).
     Sample { seq: u64, sample: OrientationSample },
     /// At `now`, frames' refinements fell due (or were given up).
@@ -75,6 +78,8 @@ pub struct TrackCore {
     closing: VecDeque<ClosedSweep>,
     skipped: bool,
     early_start: bool,
+    /// Sweeps before this core's (a core restarted for a recording numbers on).
+    first_sweep: u32,
 }
 
 /// The hybrid tracker's output: poses to the sink, closed sweeps to `closing`; `lost` set by a
@@ -113,12 +118,20 @@ impl TrackCore {
             closing: VecDeque::with_capacity(CLOSING),
             skipped: false,
             early_start: false,
+            first_sweep: 0,
         }
+    }
+
+    /// Numbers this core's sweeps on from `first_sweep` (before its first frame).
+    pub fn number_sweeps_from(&mut self, first_sweep: u32) {
+        self.first_sweep = first_sweep;
     }
 
     /// The current sweep's number (0 before the first) and whether it is on.
     pub fn sweep(&self) -> (u32, bool) {
-        self.hybrid.as_ref().map_or((0, false), |h| h.sweep())
+        self.hybrid
+            .as_ref()
+            .map_or((self.first_sweep, false), |h| h.sweep())
     }
 
     pub fn request(&mut self, request: Request, sink: &mut impl TrackSink) {
@@ -259,6 +272,7 @@ impl TrackCore {
                 },
                 config.curves.clone(),
             )
+            .numbering_sweeps_from(self.first_sweep)
         });
         if std::mem::take(&mut self.early_start) {
             h.request_start(&mut out);

@@ -177,6 +177,10 @@ pub mod control {
     pub const END_SWEEP: usize = 2;
     /// Forget the tracking state and the sensor's samples, as after a start.
     pub const RESET: usize = 3;
+    /// Start recording what the daemon receives into a new directory under `[record] dir`.
+    pub const START_RECORDING: usize = 4;
+    /// Stop the recording.
+    pub const STOP_RECORDING: usize = 5;
 }
 
 #[cfg(test)]
