@@ -24,7 +24,9 @@
 //! falls behind skips to the newest frames, returning the oldest to the pool, counted. Threads
 //! sleep by parking and are woken by their producers. A stage that fails or panics triggers the
 //! shutdown, and the daemon ends with its error. After warm-up no stage allocates (tested with
-//! an [`Instrument`] over the running pipeline, `tests/no_allocation.rs`).
+//! an [`Instrument`] over the running pipeline, `tests/no_allocation.rs`) — while the finish
+//! thread gets CPU time: starved (it runs at `SCHED_IDLE`), its closed sweeps keep their buffers
+//! and the tracking stage makes new ones (docs/architecture.md).
 
 use super::igtl_server::{self, ImageTap, PoseTap};
 use super::instrument::instrumented;
