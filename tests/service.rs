@@ -38,17 +38,7 @@ fn the_shipped_unit_verifies_and_its_exposure_is_at_most_2_5() {
     let said = String::from_utf8_lossy(&verify.stderr);
     assert!(verify.status.success() && said.trim().is_empty(), "{said}");
 
-    let security = systemd_analyze(&["security", "--offline=true"], &shipped);
-    let out = String::from_utf8_lossy(&security.stdout);
-    let exposure: f64 = out
-        .lines()
-        .find_map(|l| {
-            l.split("Overall exposure level for freehand.service:")
-                .nth(1)
-        })
-        .and_then(|rest| rest.split_whitespace().next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no exposure level in:\n{out}"));
+    let (exposure, out) = exposure(&shipped);
     eprintln!("exposure {exposure}");
     assert!(exposure <= 2.5, "exposure {exposure}:\n{out}");
 }

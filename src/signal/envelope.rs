@@ -83,6 +83,12 @@ pub struct EnvelopeFrame {
     pub noise: Vec<f32>,
 }
 
+/// A magnitude log-compressed to `range_db` below `full_scale`, mapped to 0..1.
+fn log_level(magnitude: f32, full_scale: f32, range_db: f32) -> f32 {
+    let db = 20.0 * (magnitude / full_scale).max(1e-12).log10();
+    ((db + range_db) / range_db).clamp(0.0, 1.0)
+}
+
 impl EnvelopeGeometry {
     /// `ImageToProbe`: the B-mode image's pixel (column = vector, row = sample) to B-scan
     /// millimetres (the frame the poses place).
@@ -105,8 +111,7 @@ impl EnvelopeFrame {
             if g.log_compressed {
                 v
             } else {
-                let db = 20.0 * (v / g.full_scale).max(1e-12).log10();
-                ((db + dynamic_range_db) / dynamic_range_db).clamp(0.0, 1.0)
+                log_level(v, g.full_scale, dynamic_range_db)
             }
         };
         for (s, row) in out.chunks_exact_mut(vectors).take(samples).enumerate() {
@@ -375,8 +380,7 @@ impl EnvelopeDetector {
             }
             Some((full_scale, range_db)) => {
                 for (o, z) in out[..n].iter_mut().zip(&self.base) {
-                    let db = 20.0 * (z.norm() / full_scale).max(1e-12).log10();
-                    *o = ((db + range_db) / range_db).clamp(0.0, 1.0);
+                    *o = log_level(z.norm(), full_scale, range_db);
                 }
             }
         }
