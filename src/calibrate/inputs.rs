@@ -1,59 +1,104 @@
 //! Calibration inputs from recorded data: session directories (docs/simulator.md) and sequence
 //! files (docs/sequence-files.md) — the frames' lines, the sensor's and the tracker's streams.
 
-use super::line::{ImageView, LineDetector, LineDetectorConfig};
+use super::line::{Amplitude, ImageView, LineDetector, LineDetectorConfig, ScanArea};
 use super::streams::{FrameLine, OrientationTrack, PositionTrack};
 use super::CalibrateError;
-use crate::capture::sequence::{Element, Sequence, BMODE_DYNAMIC_RANGE_DB};
+use crate::capture::sequence::{
+    describe_transform_path, Element, FrameTimeSource, Sequence, TransformStep,
+};
 use crate::session_dir::SessionDir;
 use nalgebra::Vector3;
 
-/// The floor's line in every valid image of a video sequence, at the frames' `Timestamp`s.
-/// 16-bit images are taken as envelope amplitudes, 8-bit ones as B-mode over
-/// [`BMODE_DYNAMIC_RANGE_DB`].
-pub fn lines_of_sequence(seq: &Sequence) -> Result<Vec<FrameLine>, CalibrateError> {
+/// Frames the scan area of a video is found from, spread over the recording.
+const SCAN_AREA_FRAMES: usize = 16;
+
+/// The floor's line in every valid image of a video sequence, at the frames' times as PLUS
+/// defines them ([`Sequence::frame_times`]), searched in the recording's scan area
+/// ([`ScanArea::of_frames`]: the black canvas and burnt-in annotations left out). 8-bit images
+/// are log-compressed B-mode, 16-bit ones envelope amplitudes. Also says where the times came
+/// from and the scan area found.
+pub fn lines_of_sequence(seq: &Sequence) -> Result<SequenceLines, CalibrateError> {
     let g = seq.image.as_ref().ok_or_else(|| {
         CalibrateError::Session(format!(
             "{}: a tracker-only sequence (DimSize 0 0 N) has no images",
             seq.file.display()
         ))
     })?;
+    let amplitude = match g.element {
+        Element::U8 => Amplitude::Log,
+        Element::U16 => Amplitude::Linear,
+    };
+    let (times, time_source) = seq.frame_times()?;
+    let valid: Vec<usize> = (0..seq.frames.len()).filter(|&k| seq.image_ok(k)).collect();
+    let (mut stored, mut values) = (Vec::new(), Vec::new());
+    let picks: Vec<Vec<f32>> = (0..SCAN_AREA_FRAMES.min(valid.len()))
+        .filter_map(|i| {
+            let k = valid[i * valid.len() / SCAN_AREA_FRAMES.min(valid.len())];
+            seq.bscan_into(k, &mut stored, &mut values)
+                .map(|_| values.clone())
+        })
+        .collect();
+    let (vectors, samples) = (g.width, g.height);
+    let area = ScanArea::of_frames(picks.iter().map(Vec::as_slice), vectors, samples);
+    drop(picks);
     let mut detector = LineDetector::new(LineDetectorConfig::default());
-    let mut out = Vec::new();
-    for k in 0..seq.frames.len() {
-        if !seq.image_ok(k) {
+    let mut lines = Vec::with_capacity(valid.len());
+    for k in valid {
+        if seq.bscan_into(k, &mut stored, &mut values).is_none() {
             continue;
         }
-        let Some((mut values, vectors, samples)) = seq.bscan(k) else {
-            continue;
-        };
-        if g.element == Element::U8 {
-            for v in &mut values {
-                *v = 10f32.powf((*v / 255.0 - 1.0) * BMODE_DYNAMIC_RANGE_DB / 20.0);
-            }
-        }
-        let line = detector.detect(ImageView {
-            values: &values,
-            vectors,
-            samples,
-            vector_pitch_mm: g.spacing[0],
-            axial_spacing_mm: g.spacing[1],
-        });
-        out.push(FrameLine {
+        let line = detector.detect_in(
+            ImageView {
+                values: &values,
+                vectors,
+                samples,
+                vector_pitch_mm: g.spacing[0],
+                axial_spacing_mm: g.spacing[1],
+                amplitude,
+            },
+            &area,
+        );
+        lines.push(FrameLine {
             frame_number: k as u64,
-            time_s: seq.timestamp(k)?,
+            time_s: times[k],
             line,
         });
     }
-    Ok(out)
+    Ok(SequenceLines {
+        lines,
+        time_source,
+        scan_area: [
+            area.vectors.start,
+            area.samples.start,
+            area.vectors.len(),
+            area.samples.len(),
+        ],
+    })
 }
 
-/// The origin of transform `name` (e.g. `ProbeToReference`) in every frame where it is valid.
-pub fn positions_of_sequence(seq: &Sequence, name: &str) -> Result<PositionTrack, CalibrateError> {
+/// The lines of a video sequence with what a user checks them by.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SequenceLines {
+    pub lines: Vec<FrameLine>,
+    pub time_source: FrameTimeSource,
+    /// The scan area found: first column, first row, columns, rows (the file's pixels in the
+    /// B-scan layout).
+    pub scan_area: [usize; 4],
+}
+
+/// The origin of transform `name` (e.g. `ProbeToReference`) in every frame where it is valid,
+/// at the frames' times as PLUS defines them, and the path of stored transforms it was composed
+/// from.
+pub fn positions_of_sequence(
+    seq: &Sequence,
+    name: &str,
+) -> Result<(PositionTrack, Vec<TransformStep>), CalibrateError> {
+    let path = seq.transform_path(name)?;
+    let (times, _) = seq.frame_times()?;
     let mut track = PositionTrack::default();
-    for k in 0..seq.frames.len() {
-        if let Some(m) = seq.transform(k, name)? {
-            let t = seq.timestamp(k)?;
+    for (k, &t) in times.iter().enumerate() {
+        if let Some(m) = seq.transform_along(k, &path)? {
             if track.times_s.last().is_none_or(|&last| t > last) {
                 track.times_s.push(t);
                 track
@@ -64,12 +109,13 @@ pub fn positions_of_sequence(seq: &Sequence, name: &str) -> Result<PositionTrack
     }
     if track.times_s.len() < 2 {
         return Err(CalibrateError::Session(format!(
-            "{}: transform {name} is valid in {} frames",
+            "{}: transform {name} ({}) is valid in {} frames",
             seq.file.display(),
+            describe_transform_path(&path),
             track.times_s.len()
         )));
     }
-    Ok(track)
+    Ok((track, path))
 }
 
 /// The MT9-B stream of a session directory.

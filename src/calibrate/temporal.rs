@@ -32,6 +32,49 @@ impl Signal {
         Some(self.values[i - 1] * (1.0 - w) + self.values[i] * w)
     }
 
+    /// The value at `t` averaged over ± `half_window_s`: the local least-squares line through
+    /// the samples there, tent-weighted, evaluated at `t` (blended into the linear
+    /// interpolation as the window empties); `None` outside the samples.
+    pub fn smoothed_at(&self, t: f64, half_window_s: f64) -> Option<f64> {
+        let inner = self.at(t)?;
+        let lo = self.times_s.partition_point(|&x| x < t - half_window_s);
+        let hi = self.times_s.partition_point(|&x| x <= t + half_window_s);
+        // Tent weights (zero at the window's edges): the value is continuous in `t`, so a
+        // correlation over shifted times is a smooth function of the shift.
+        let (ts, vs) = (&self.times_s[lo..hi], &self.values[lo..hi]);
+        let w = |x: f64| (1.0 - (x - t).abs() / half_window_s).max(0.0);
+        let sw: f64 = ts.iter().map(|&x| w(x)).sum();
+        if sw <= 0.0 {
+            return Some(inner);
+        }
+        let mt = ts.iter().map(|&x| w(x) * x).sum::<f64>() / sw;
+        let mv = ts.iter().zip(vs).map(|(&x, &v)| w(x) * v).sum::<f64>() / sw;
+        let (mut stv, mut stt) = (0.0, 0.0);
+        for (&a, &b) in ts.iter().zip(vs) {
+            stv += w(a) * (a - mt) * (b - mv);
+            stt += w(a) * (a - mt) * (a - mt);
+        }
+        // A least-squares line weighted by tents: blended with the interpolation as the
+        // window empties, so that it stays continuous.
+        let fit = if stt > 0.0 {
+            mv + stv / stt * (t - mt)
+        } else {
+            mv
+        };
+        let blend = (sw / 2.0).min(1.0);
+        Some(blend * fit + (1.0 - blend) * inner)
+    }
+
+    /// The median interval between samples (seconds; 0 with fewer than two).
+    pub fn median_interval(&self) -> f64 {
+        let mut d: Vec<f64> = self.times_s.windows(2).map(|w| w[1] - w[0]).collect();
+        if d.is_empty() {
+            return 0.0;
+        }
+        let mid = d.len() / 2;
+        *d.select_nth_unstable_by(mid, f64::total_cmp).1
+    }
+
     /// The standard deviation of the values about their linear trend (0 for no values; never
     /// −0: an empty f64 sum is −0.0, which would print as "-0.0000").
     pub fn detrended_sd(&self) -> f64 {
@@ -109,6 +152,9 @@ pub struct TemporalConfig {
     /// units.
     pub min_fixed_sd: f64,
     pub min_moving_sd: f64,
+    /// What each signal is, with its unit (for messages): "line height, mm".
+    pub fixed_label: &'static str,
+    pub moving_label: &'static str,
 }
 
 impl TemporalConfig {
@@ -120,6 +166,8 @@ impl TemporalConfig {
             min_quality: 0.8,
             min_fixed_sd: 0.1,
             min_moving_sd: 0.2f64.to_radians(),
+            fixed_label: "line height, mm",
+            moving_label: "rotation about its principal axis, rad",
         }
     }
 
@@ -127,6 +175,7 @@ impl TemporalConfig {
     pub fn height_against_position() -> TemporalConfig {
         TemporalConfig {
             min_moving_sd: 0.1,
+            moving_label: "position along its principal axis, mm",
             ..TemporalConfig::height_against_rotation()
         }
     }
@@ -148,6 +197,8 @@ pub struct TemporalCalibration {
     pub moving_sd: f64,
     /// The lags searched (after clamping to the motion's period).
     pub searched_s: f64,
+    /// When the fixed signal is a video's line: how many frames made it.
+    pub image_frames: Option<super::ImageSignalFrames>,
 }
 
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
@@ -158,10 +209,12 @@ pub enum TemporalError {
         samples: usize,
         needed: usize,
     },
-    #[error("too little motion in the {stream} signal: {sd:.4} (detrended sd), {needed} needed")]
+    #[error("too little motion in the {stream} signal ({label}): detrended sd {sd:.4} over {samples} samples, at least {needed} needed")]
     TooLittleMotion {
         stream: &'static str,
+        label: &'static str,
         sd: f64,
+        samples: usize,
         needed: f64,
     },
     #[error("the signals overlap in only {0} samples at some lag; at least 20 are needed")]
@@ -176,22 +229,28 @@ pub enum TemporalError {
 
 /// Correlation of the fixed signal with the moving one shifted by `lag`, over the fixed times in
 /// `window` (the same span at every lag, so the correlation is a smooth function of it). The
-/// signals are compared at the samples of the denser one, the other interpolated.
+/// signals are compared on a common grid, the times of the sparser one: each of its samples is a
+/// measurement, the denser one interpolated between samples much closer together (a video at 8
+/// frames/s against a tracker at 60 Hz: interpolating the video would compare the tracker with
+/// straight lines between frames); the denser is averaged over the sparser's interval about each
+/// time ([`Signal::smoothed_at`]), so that its noise averages as it did before resampling.
 fn correlation(fixed: &Signal, moving: &Signal, lag: f64, window: (f64, f64)) -> (f64, usize) {
     let (mut t, mut f, mut m) = (Vec::new(), Vec::new(), Vec::new());
     let inside = |tf: f64| (window.0..=window.1).contains(&tf);
-    if moving.times_s.len() > fixed.times_s.len() {
+    if moving.times_s.len() < fixed.times_s.len() {
+        let h = 0.5 * moving.median_interval();
         for (&tm, &mi) in moving.times_s.iter().zip(&moving.values) {
             let tf = tm - lag;
-            if let (true, Some(fi)) = (inside(tf), fixed.at(tf)) {
+            if let (true, Some(fi)) = (inside(tf), fixed.smoothed_at(tf, h)) {
                 t.push(tf);
                 f.push(fi);
                 m.push(mi);
             }
         }
     } else {
+        let h = 0.5 * fixed.median_interval();
         for (&tf, &fi) in fixed.times_s.iter().zip(&fixed.values) {
-            if let (true, Some(mi)) = (inside(tf), moving.at(tf + lag)) {
+            if let (true, Some(mi)) = (inside(tf), moving.smoothed_at(tf + lag, h)) {
                 t.push(tf);
                 f.push(fi);
                 m.push(mi);
@@ -242,6 +301,23 @@ fn period(s: &Signal) -> Option<f64> {
     (crossings >= 3).then(|| 2.0 * (last - first) / (crossings - 1) as f64)
 }
 
+/// Milliseconds either side of the best one the correlation peak's parabola is fitted over.
+const PEAK_FIT_MS: i32 = 5;
+
+/// The vertex of the least-squares parabola y = a + b·x + c·x² through the points; `None` when
+/// it opens upwards or the points do not determine it.
+fn parabola_vertex(x: &[f64], y: &[f64]) -> Option<f64> {
+    let mut m = nalgebra::Matrix3::zeros();
+    let mut r = nalgebra::Vector3::zeros();
+    for (&x, &y) in x.iter().zip(y) {
+        let p = nalgebra::Vector3::new(1.0, x, x * x);
+        m += p * p.transpose();
+        r += p * y;
+    }
+    let c = m.lu().solve(&r)?;
+    (c[2] < 0.0).then(|| -c[1] / (2.0 * c[2]))
+}
+
 /// Samples each signal needs before its motion is even looked at (as many as the overlap needs).
 const MIN_SAMPLES: usize = 20;
 
@@ -264,14 +340,18 @@ pub fn measure_lag(
     if fixed_sd.is_nan() || fixed_sd < config.min_fixed_sd {
         return Err(TemporalError::TooLittleMotion {
             stream: "fixed",
+            label: config.fixed_label,
             sd: fixed_sd,
+            samples: fixed.values.len(),
             needed: config.min_fixed_sd,
         });
     }
     if moving_sd.is_nan() || moving_sd < config.min_moving_sd {
         return Err(TemporalError::TooLittleMotion {
             stream: "moving",
+            label: config.moving_label,
             sd: moving_sd,
+            samples: moving.values.len(),
             needed: config.min_moving_sd,
         });
     }
@@ -322,19 +402,20 @@ pub fn measure_lag(
             fine = (r * sign, lag, n);
         }
     }
-    // Sub-millisecond: the vertex of the parabola through the best millisecond and its
-    // neighbours.
-    let (a, b, c) = (
-        score(fine.1 - 1e-3).0 * sign,
-        fine.0,
-        score(fine.1 + 1e-3).0 * sign,
-    );
-    let den = a - 2.0 * b + c;
-    let offset = if den < 0.0 {
-        (0.5 * (a - c) / den).clamp(-0.5, 0.5)
-    } else {
-        0.0
-    };
+    // Sub-millisecond: the vertex of the least-squares parabola through the correlations at
+    // the best millisecond ± 5 ms (over a few milliseconds a correlation peak of a motion of a
+    // second's period changes by parts in 10⁵: three points would fit its ripple).
+    let ks: Vec<f64> = (-PEAK_FIT_MS..=PEAK_FIT_MS)
+        .map(f64::from)
+        .filter(|k| (fine.1 + k * 1e-3).abs() <= max_lag + 1e-12)
+        .collect();
+    let rs: Vec<f64> = ks
+        .iter()
+        .map(|k| score(fine.1 + k * 1e-3).0 * sign)
+        .collect();
+    let offset = parabola_vertex(&ks, &rs)
+        .filter(|o| o.abs() <= PEAK_FIT_MS as f64)
+        .unwrap_or(0.0);
     let lag = fine.1 + offset * 1e-3;
     let (quality, samples) = score(lag);
     let quality = quality * sign;
@@ -353,6 +434,7 @@ pub fn measure_lag(
         fixed_sd,
         moving_sd,
         searched_s: max_lag,
+        image_frames: None,
     })
 }
 

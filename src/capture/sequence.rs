@@ -19,8 +19,7 @@ use std::collections::{BTreeMap, VecDeque};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-/// 8-bit images are B-mode: log-compressed over this range (as `session_dir::export` writes them);
-/// the line detector works on amplitudes, so they are expanded back.
+/// The dynamic range the project's own 8-bit B-mode exports are log-compressed over.
 pub const BMODE_DYNAMIC_RANGE_DB: f32 = 50.0;
 
 #[derive(Debug, thiserror::Error)]
@@ -333,6 +332,57 @@ impl Sequence {
             .map_err(|_| self.field_error(&f, format!("expected a number, found \"{v}\"")))
     }
 
+    /// Every frame's time as PLUS defines it (seconds): the filtered `Timestamp` when every
+    /// frame has one; otherwise `UnfilteredTimestamp` filtered here as PLUS filters it
+    /// ([`plus_filtered_timestamps`], over `FrameNumber` when every frame has one, else the
+    /// frame's index). An error names the first frame that has neither.
+    pub fn frame_times(&self) -> Result<(Vec<f64>, FrameTimeSource), SequenceError> {
+        let number = |k: usize, name: &str| -> Result<Option<f64>, SequenceError> {
+            let Some(v) = self.frames[k].get(name) else {
+                return Ok(None);
+            };
+            let f = format!("Seq_Frame{k:04}_{name}");
+            match v.trim().parse::<f64>() {
+                Ok(x) if x.is_finite() => Ok(Some(x)),
+                _ => Err(self.field_error(&f, format!("expected a number, found \"{v}\""))),
+            }
+        };
+        let n = self.frames.len();
+        let filtered: Vec<Option<f64>> = (0..n)
+            .map(|k| number(k, "Timestamp"))
+            .collect::<Result<_, _>>()?;
+        if filtered.iter().all(Option::is_some) {
+            return Ok((
+                filtered.into_iter().flatten().collect(),
+                FrameTimeSource::Timestamp,
+            ));
+        }
+        let mut unfiltered = Vec::with_capacity(n);
+        for k in 0..n {
+            match number(k, "UnfilteredTimestamp")? {
+                Some(t) => unfiltered.push(t),
+                None => {
+                    return Err(self.field_error(
+                        &format!("Seq_Frame{k:04}_Timestamp"),
+                        "missing, and no UnfilteredTimestamp to filter".into(),
+                    ))
+                }
+            }
+        }
+        let numbers: Vec<Option<f64>> = (0..n)
+            .map(|k| number(k, "FrameNumber"))
+            .collect::<Result<_, _>>()?;
+        let index: Vec<f64> = if numbers.iter().all(Option::is_some) {
+            numbers.into_iter().flatten().collect()
+        } else {
+            (0..n).map(|k| k as f64).collect()
+        };
+        Ok((
+            plus_filtered_timestamps(&index, &unfiltered),
+            FrameTimeSource::FilteredHere,
+        ))
+    }
+
     /// Whether frame `k`'s image is valid (`ImageStatus` absent or OK).
     pub fn image_ok(&self, k: usize) -> bool {
         self.image.is_some()
@@ -417,6 +467,14 @@ impl Sequence {
     /// `Ok(None)` when a transform on the way is not valid at that frame (its status is not OK);
     /// an error when the file cannot provide it at all, or a matrix is malformed.
     pub fn transform(&self, k: usize, name: &str) -> Result<Option<Matrix4<f64>>, SequenceError> {
+        let path = self.transform_path(name)?;
+        self.transform_along(k, &path)
+    }
+
+    /// The stored transforms that make `name`, in the order they apply (the first maps the
+    /// `From` coordinates): the shortest path through the file's graph of coordinate frames,
+    /// each stored transform an edge both ways.
+    pub fn transform_path(&self, name: &str) -> Result<Vec<TransformStep>, SequenceError> {
         let names = self.transform_names();
         let unavailable = || SequenceError::TransformUnavailable {
             file: self.file.clone(),
@@ -428,7 +486,7 @@ impl Sequence {
             },
         };
         let (from, to) = split_transform_name(name).ok_or_else(unavailable)?;
-        // Breadth-first over coordinate frames; each stored transform is an edge both ways.
+        // Breadth-first over coordinate frames.
         let edges: Vec<(&str, &str, &str)> = names
             .iter()
             .filter_map(|n| split_transform_name(n).map(|(a, b)| (n.as_str(), a, b)))
@@ -458,23 +516,42 @@ impl Sequence {
         if from != to && !previous.contains_key(to) {
             return Err(unavailable());
         }
-        // Walk back from `to`: to_from_from = T_last · … · T_first.
-        let mut m = Matrix4::identity();
+        let mut path = Vec::new();
         let mut at = to;
         while at != from {
             let (prev, n, forward) = previous[at];
-            let Some(t) = self.stored_transform(k, n)? else {
+            path.push(TransformStep {
+                name: n.to_string(),
+                inverse: !forward,
+            });
+            at = prev;
+        }
+        path.reverse();
+        Ok(path)
+    }
+
+    /// The transform made by `path` at frame `k`; `Ok(None)` when a step is not valid there.
+    pub fn transform_along(
+        &self,
+        k: usize,
+        path: &[TransformStep],
+    ) -> Result<Option<Matrix4<f64>>, SequenceError> {
+        let mut m = Matrix4::identity();
+        for step in path {
+            let Some(t) = self.stored_transform(k, &step.name)? else {
                 return Ok(None);
             };
-            let step = if forward {
-                t
-            } else {
+            let t = if step.inverse {
                 t.try_inverse().ok_or_else(|| {
-                    self.field_error(&format!("Seq_Frame{k:04}_{n}Transform"), "singular".into())
+                    self.field_error(
+                        &format!("Seq_Frame{k:04}_{}Transform", step.name),
+                        "singular".into(),
+                    )
                 })?
+            } else {
+                t
             };
-            m *= step;
-            at = prev;
+            m = t * m;
         }
         Ok(Some(m))
     }
@@ -533,20 +610,33 @@ impl Sequence {
     /// Frame `k`'s image in the B-scan layout: `(values, vectors, samples)`, vector after
     /// vector (columns of the image in MF order).
     pub fn bscan(&self, k: usize) -> Option<(Vec<f32>, usize, usize)> {
+        let (mut stored, mut out) = (Vec::new(), Vec::new());
+        let (w, h) = self.bscan_into(k, &mut stored, &mut out)?;
+        Some((out, w, h))
+    }
+
+    /// [`Sequence::bscan`] into buffers kept from frame to frame (`stored` holds the pixels as
+    /// the file has them): `(vectors, samples)`.
+    pub fn bscan_into(
+        &self,
+        k: usize,
+        stored: &mut Vec<f32>,
+        out: &mut Vec<f32>,
+    ) -> Option<(usize, usize)> {
         let g = self.image.as_ref()?;
         let (w, h) = (g.width, g.height);
-        let mut stored = Vec::with_capacity(w * h);
-        if !self.frame_pixels(k, &mut stored) {
+        if !self.frame_pixels(k, stored) {
             return None;
         }
-        let mut out = Vec::with_capacity(w * h);
+        out.clear();
+        out.reserve(w * h);
         for v in 0..w {
             for s in 0..h {
                 let (x, y) = g.pixel_of(v, s);
                 out.push(stored[y * w + x]);
             }
         }
-        Some((out, w, h))
+        Some((w, h))
     }
 
     /// Appends a frame: its fields and, for image sequences, a B-scan (vector after vector,
@@ -576,6 +666,76 @@ impl Sequence {
         }
         self.frames.push(frame);
     }
+}
+
+/// One stored transform on a composed transform's path, applied as stored or inverted.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct TransformStep {
+    pub name: String,
+    pub inverse: bool,
+}
+
+/// A path as a user reads it, last step leftmost (the matrix product):
+/// `ReferenceToTracker⁻¹ · ProbeToTracker`.
+pub fn describe_transform_path(path: &[TransformStep]) -> String {
+    if path.is_empty() {
+        return "identity".into();
+    }
+    path.iter()
+        .rev()
+        .map(|s| format!("{}{}", s.name, if s.inverse { "⁻¹" } else { "" }))
+        .collect::<Vec<_>>()
+        .join(" · ")
+}
+
+/// Where a sequence's frame times come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FrameTimeSource {
+    /// The file's `Timestamp` fields (PLUS's filtered times).
+    Timestamp,
+    /// The file's `UnfilteredTimestamp` fields, filtered here as PLUS does.
+    FilteredHere,
+}
+
+/// Items PLUS fits its timestamp line to (`AveragedItemsForFiltering`, PLUS's default).
+pub const PLUS_AVERAGED_ITEMS: usize = 20;
+/// A filtered time further than this from the unfiltered one is not trusted (PLUS then drops the
+/// item; here the unfiltered time is kept).
+pub const PLUS_MAX_FILTERING_DIFFERENCE_S: f64 = 0.5;
+
+/// PLUS's filtered timestamps: for each item, the least-squares line of the unfiltered
+/// timestamps against the frame numbers of the last [`PLUS_AVERAGED_ITEMS`] items (itself
+/// included), evaluated at its frame number. A device stamps frames when the host receives
+/// them (transfer jitter); its frame counter is regular, so the line takes the jitter out.
+/// Fewer than three items so far, or a fit too far from the item: its unfiltered time.
+pub fn plus_filtered_timestamps(frame_numbers: &[f64], unfiltered: &[f64]) -> Vec<f64> {
+    let n = frame_numbers.len().min(unfiltered.len());
+    (0..n)
+        .map(|i| {
+            let lo = (i + 1).saturating_sub(PLUS_AVERAGED_ITEMS);
+            let (x, y) = (&frame_numbers[lo..=i], &unfiltered[lo..=i]);
+            if x.len() < 3 {
+                return unfiltered[i];
+            }
+            let m = x.len() as f64;
+            let (mx, my) = (x.iter().sum::<f64>() / m, y.iter().sum::<f64>() / m);
+            let (mut sxy, mut sxx) = (0.0, 0.0);
+            for (a, b) in x.iter().zip(y) {
+                sxy += (a - mx) * (b - my);
+                sxx += (a - mx) * (a - mx);
+            }
+            if sxx <= 0.0 {
+                return unfiltered[i];
+            }
+            let t = my + sxy / sxx * (frame_numbers[i] - mx);
+            if (t - unfiltered[i]).abs() > PLUS_MAX_FILTERING_DIFFERENCE_S {
+                unfiltered[i]
+            } else {
+                t
+            }
+        })
+        .collect()
 }
 
 /// A 4×4 matrix as the 16 row-major numbers of a transform field.
@@ -1272,6 +1432,76 @@ mod tests {
         assert_eq!(
             split_transform_name("ToolToTracker"),
             Some(("Tool", "Tracker"))
+        );
+        // The path composed, as the user is told it.
+        let path = s.transform_path("ProbeToReference").unwrap();
+        assert_eq!(
+            describe_transform_path(&path),
+            "ReferenceToTracker⁻¹ · ProbeToTracker"
+        );
+        assert_eq!(
+            describe_transform_path(&s.transform_path("ProbeToProbe").unwrap()),
+            "identity"
+        );
+    }
+
+    #[test]
+    fn timestamps_are_filtered_as_plus_filters_them() {
+        // A 10 frames/s device stamped with ±5 ms of transfer jitter, two frames lost
+        // (the frame counter jumps).
+        let numbers: Vec<f64> = (0..60)
+            .filter(|k| *k != 17 && *k != 40)
+            .map(f64::from)
+            .collect();
+        let truth: Vec<f64> = numbers.iter().map(|k| 3.0 + k * 0.1).collect();
+        let jitter = |i: usize| 0.005 * ((i * 7919 % 13) as f64 / 6.0 - 1.0);
+        let stamped: Vec<f64> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, t)| t + jitter(i))
+            .collect();
+        let filtered = plus_filtered_timestamps(&numbers, &stamped);
+        // The first two: the stamps themselves; later ones within a fraction of the jitter.
+        assert_eq!(filtered[..2], stamped[..2]);
+        let worst = |a: &[f64]| {
+            a.iter()
+                .zip(&truth)
+                .skip(20)
+                .map(|(x, t)| (x - t).abs())
+                .fold(0.0, f64::max)
+        };
+        assert!(
+            worst(&filtered) < 0.4 * worst(&stamped),
+            "{} {}",
+            worst(&filtered),
+            worst(&stamped)
+        );
+        // A regular clock is left as it is; a stamp half a second off is kept, not filtered.
+        let exact = plus_filtered_timestamps(&numbers, &truth);
+        assert!(exact.iter().zip(&truth).all(|(a, b)| (a - b).abs() < 1e-9));
+        let mut jumped = truth.clone();
+        jumped[30] += 0.8;
+        assert_eq!(plus_filtered_timestamps(&numbers, &jumped)[30], jumped[30]);
+
+        // A file with only unfiltered stamps is filtered here; one with neither is refused by
+        // frame and field.
+        let mut s = sample(Element::U8, "MF");
+        let (t, source) = s.frame_times().unwrap();
+        assert_eq!(
+            (t[1], source),
+            (10.0 + 1.0 / 30.0, FrameTimeSource::Timestamp)
+        );
+        for f in &mut s.frames {
+            f.fields.remove("Timestamp");
+        }
+        let (t, source) = s.frame_times().unwrap();
+        assert_eq!(source, FrameTimeSource::FilteredHere);
+        assert!((t[2] - (10.001 + 2.0 / 30.0)).abs() < 1e-9, "{t:?}");
+        s.frames[1].fields.remove("UnfilteredTimestamp");
+        let e = s.frame_times().unwrap_err().to_string();
+        assert!(
+            e.contains("Seq_Frame0001_Timestamp") && e.contains("missing"),
+            "{e}"
         );
     }
 

@@ -9,7 +9,7 @@ use freehand::calibrate::inputs;
 use freehand::calibrate::spatial::SpatialCalibration;
 use freehand::calibrate::streams::OrientationTrack;
 use freehand::calibrate::{self as cal, ImageSignal};
-use freehand::capture::sequence::Sequence;
+use freehand::capture::sequence::{describe_transform_path, FrameTimeSource, Sequence};
 use freehand::session_dir::SessionDir;
 use std::path::{Path, PathBuf};
 
@@ -103,7 +103,7 @@ pub fn run(command: CalibrateCommand) -> anyhow::Result<()> {
                     (cal::session_lines(&dir)?, inputs::session_sensor(&dir)?)
                 }
                 (None, Some(images), Some(sensor)) => (
-                    inputs::lines_of_sequence(&Sequence::read(&images)?)?,
+                    inputs::lines_of_sequence(&Sequence::read(&images)?)?.lines,
                     OrientationTrack::of_serial_capture(&sensor)?,
                 ),
                 _ => bail!("give --session, or --images with --sensor"),
@@ -142,21 +142,38 @@ pub fn run(command: CalibrateCommand) -> anyhow::Result<()> {
                 let video = Sequence::read(&fixed)?;
                 let tracker = Sequence::read(&moving)?;
                 let lines = inputs::lines_of_sequence(&video)?;
-                let positions = inputs::positions_of_sequence(&tracker, &name)?;
-                let lag =
-                    cal::position_lag(&cal::image_signal(&lines, ImageSignal::Height), &positions)?;
+                let (positions, path) = inputs::positions_of_sequence(&tracker, &name)?;
+                let path = describe_transform_path(&path);
+                let lag = cal::tracker_lag(&lines.lines, &positions)?;
                 if json {
                     let mut v = serde_json::to_value(&lag)?;
                     v["tracker_lag_s"] = lag.lag_s.into();
+                    v["transform_path"] = path.clone().into();
+                    v["time_source"] = serde_json::to_value(lines.time_source)?;
+                    v["scan_area"] = serde_json::to_value(lines.scan_area)?;
                     println!("{v}");
                 } else {
+                    let f = lag.image_frames.unwrap_or_default();
+                    let [x, y, w, h] = lines.scan_area;
                     println!(
-                        "{name} of {} lags the video {}: {:+.2} ms (quality {:.4}, {} samples)",
+                        "{name} of {} lags the video {}: {:+.2} ms (quality {:.4}, {} samples)\n\
+                         {name} = {path}; video times: {}; scan area {w} × {h} at ({x}, {y})\n\
+                         frames: {} of {} used ({} without a line, {} outliers, {} out of order)",
                         moving.display(),
                         fixed.display(),
                         lag.lag_s * 1e3,
                         lag.quality,
-                        lag.samples
+                        lag.samples,
+                        match lines.time_source {
+                            FrameTimeSource::Timestamp => "Timestamp (filtered by PLUS)",
+                            FrameTimeSource::FilteredHere =>
+                                "UnfilteredTimestamp, filtered here as PLUS does",
+                        },
+                        f.used,
+                        f.frames,
+                        f.without_line,
+                        f.outliers,
+                        f.out_of_order,
                     );
                 }
                 Ok(())

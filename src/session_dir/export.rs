@@ -21,6 +21,8 @@ pub enum ExportError {
     },
     #[error(transparent)]
     Sequence(#[from] SequenceError),
+    #[error("{0}")]
+    Settings(String),
 }
 
 fn seconds(ns: u64) -> f64 {

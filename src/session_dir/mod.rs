@@ -15,6 +15,7 @@
 
 pub mod bmode;
 pub mod export;
+pub mod scanner;
 mod truth;
 
 pub use truth::{TruthFrame, TruthSensorSample, TruthTrackerSample, TruthWriter};

@@ -84,7 +84,7 @@ pub struct EnvelopeFrame {
 }
 
 /// A magnitude log-compressed to `range_db` below `full_scale`, mapped to 0..1.
-fn log_level(magnitude: f32, full_scale: f32, range_db: f32) -> f32 {
+pub fn log_level(magnitude: f32, full_scale: f32, range_db: f32) -> f32 {
     let db = 20.0 * (magnitude / full_scale).max(1e-12).log10();
     ((db + range_db) / range_db).clamp(0.0, 1.0)
 }

@@ -19,5 +19,5 @@
 mod envelope;
 
 pub use envelope::{
-    EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame, EnvelopeGeometry,
+    log_level, EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame, EnvelopeGeometry,
 };

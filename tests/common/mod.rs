@@ -139,23 +139,33 @@ pub fn emulate_with(link: &std::path::Path, extra: &[&std::ffi::OsStr]) -> Emula
 /// to `value`, as text. Fails when the key is not in the file: a changed file fails the test
 /// instead of leaving it silently unedited.
 pub fn toml_with(path: &std::path::Path, key: &str, value: impl Into<toml::Value>) -> String {
+    toml_with_all(path, [(key, value.into())])
+}
+
+/// [`toml_with`] for several keys.
+pub fn toml_with_all<'k>(
+    path: &std::path::Path,
+    values: impl IntoIterator<Item = (&'k str, toml::Value)>,
+) -> String {
     let text = std::fs::read_to_string(path).unwrap();
     let mut doc: toml::Table = text.parse().unwrap();
-    let (parents, last) = match key.rsplit_once('.') {
-        Some((p, l)) => (p.split('.').collect::<Vec<_>>(), l),
-        None => (Vec::new(), key),
-    };
-    let mut table = &mut doc;
-    for p in parents {
-        table = table
-            .get_mut(p)
-            .and_then(|v| v.as_table_mut())
-            .unwrap_or_else(|| panic!("{}: no table [{p}]", path.display()));
+    for (key, value) in values {
+        let (parents, last) = match key.rsplit_once('.') {
+            Some((p, l)) => (p.split('.').collect::<Vec<_>>(), l),
+            None => (Vec::new(), key),
+        };
+        let mut table = &mut doc;
+        for p in parents {
+            table = table
+                .get_mut(p)
+                .and_then(|v| v.as_table_mut())
+                .unwrap_or_else(|| panic!("{}: no table [{p}]", path.display()));
+        }
+        let slot = table
+            .get_mut(last)
+            .unwrap_or_else(|| panic!("{}: no key {key}", path.display()));
+        *slot = value;
     }
-    let slot = table
-        .get_mut(last)
-        .unwrap_or_else(|| panic!("{}: no key {key}", path.display()));
-    *slot = value.into();
     toml::to_string(&doc).unwrap()
 }
 
