@@ -15,7 +15,8 @@
 //! on the inliers gives angle and height with their uncertainties. The floor's reverberations
 //! (probe face → floor → probe face → floor …) are lines too, and may be brighter: lines are
 //! found one after the other on the candidates left, and the shallowest one well apart from the
-//! others is the floor. Too few inliers is a [`LineResult::NoLine`] with the reason, never a
+//! others is the floor. Too few inliers, or no more than candidates scattered at random would
+//! line up (by four standard deviations), is a [`LineResult::NoLine`] with the reason, never a
 //! guess.
 
 use crate::signal::EnvelopeFrame;
