@@ -117,17 +117,9 @@ pub fn image_signal(lines: &[FrameLine], kind: ImageSignal) -> (Signal, ImageSig
     (s, count)
 }
 
-/// The median interval between frames (seconds).
+/// The median interval between frames (seconds; 1/30 with fewer than two frames).
 pub fn frame_interval(lines: &[FrameLine]) -> f64 {
-    let mut d: Vec<f64> = lines
-        .windows(2)
-        .map(|w| w[1].time_s - w[0].time_s)
-        .collect();
-    if d.is_empty() {
-        return 1.0 / 30.0;
-    }
-    let mid = d.len() / 2;
-    *d.select_nth_unstable_by(mid, f64::total_cmp).1
+    temporal::median_interval(lines.iter().map(|l| l.time_s)).unwrap_or(1.0 / 30.0)
 }
 
 /// Lines of every frame of a session directory's RF capture.

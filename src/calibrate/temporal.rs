@@ -67,12 +67,7 @@ impl Signal {
 
     /// The median interval between samples (seconds; 0 with fewer than two).
     pub fn median_interval(&self) -> f64 {
-        let mut d: Vec<f64> = self.times_s.windows(2).map(|w| w[1] - w[0]).collect();
-        if d.is_empty() {
-            return 0.0;
-        }
-        let mid = d.len() / 2;
-        *d.select_nth_unstable_by(mid, f64::total_cmp).1
+        median_interval(self.times_s.iter().copied()).unwrap_or(0.0)
     }
 
     /// The standard deviation of the values about their linear trend (0 for no values; never
@@ -116,6 +111,17 @@ fn project_principal(v: &[Vector3<f64>]) -> Vec<f64> {
     let eig = SymmetricEigen::new(c);
     let axis = eig.eigenvectors.column(eig.eigenvalues.imax()).into_owned();
     v.iter().map(|x| (x - mean).dot(&axis)).collect()
+}
+
+/// The median interval between successive times; `None` with fewer than two.
+pub fn median_interval(times: impl Iterator<Item = f64>) -> Option<f64> {
+    let times: Vec<f64> = times.collect();
+    let mut d: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    if d.is_empty() {
+        return None;
+    }
+    let mid = d.len() / 2;
+    Some(*d.select_nth_unstable_by(mid, f64::total_cmp).1)
 }
 
 /// Values minus their least-squares line in time.

@@ -353,11 +353,7 @@ pub fn export_scanner(
             }
         }
     }
-    let filtered = plus_filtered_timestamps(&numbers, &times);
-    for (k, f) in video.frames.iter_mut().enumerate() {
-        f.set("Timestamp", format!("{:.6}", filtered[k]));
-        f.set("UnfilteredTimestamp", format!("{:.6}", times[k]));
-    }
+    stamp(&mut video, &numbers, &times);
     video.write(video_out, compress)?;
 
     let mut tracker_samples = 0;
@@ -372,6 +368,16 @@ pub fn export_scanner(
         scan_area: sc.scan_area(),
         tracker_samples,
     })
+}
+
+/// Every frame's `UnfilteredTimestamp` (the host's receive stamp) and `Timestamp` filtered from
+/// them over the frame numbers, as PLUS does.
+fn stamp(seq: &mut Sequence, frame_numbers: &[f64], unfiltered: &[f64]) {
+    let filtered = plus_filtered_timestamps(frame_numbers, unfiltered);
+    for ((f, t), raw) in seq.frames.iter_mut().zip(&filtered).zip(unfiltered) {
+        f.set("Timestamp", format!("{t:.6}"));
+        f.set("UnfilteredTimestamp", format!("{raw:.6}"));
+    }
 }
 
 /// The tracker's buffer as PLUS records it; returns the samples written.
@@ -411,11 +417,7 @@ fn export_tracker_buffer(
         times.push(s.at.as_nanos() as f64 * 1e-9 + jitter.sample(rng));
         numbers.push(i as f64);
     }
-    let filtered = plus_filtered_timestamps(&numbers, &times);
-    for (k, f) in seq.frames.iter_mut().enumerate() {
-        f.set("Timestamp", format!("{:.6}", filtered[k]));
-        f.set("UnfilteredTimestamp", format!("{:.6}", times[k]));
-    }
+    stamp(&mut seq, &numbers, &times);
     seq.write(out, compress)?;
     Ok(samples.len())
 }
