@@ -10,10 +10,11 @@
 use super::sensorless::{elevation_and_tilt, part_error, sweep_parts, turns, PartError};
 use crate::sensorless::tracker::{PatchGrid, SensorlessTracker, TrackedFrame};
 use crate::sensorless::DecorrelationCurves;
-use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
+use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
 use crate::sim::phantom::{Inclusion, Plane, PointTarget};
 use crate::sim::trajectory::{Pause, TrajectorySpec};
 use crate::sim::{PhantomSpec, ProbeModel, Scenario};
+use nalgebra::Isometry3;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -360,45 +361,77 @@ pub fn run_sweep(
     let s = &sweep.scenario;
     let mut detector = EnvelopeDetector::new(s.probe.geometry(), &EnvelopeConfig::default())?;
     let mut envelope = detector.new_frame();
-    tracker.restart();
-    let mut truth = Vec::with_capacity(s.frames());
-    let mut states: Vec<TrackedFrame> = Vec::with_capacity(s.frames());
-    crate::sim::session::render_frames(s, |f, _, pose, rf| -> Result<(), EnvelopeError> {
+    let mut scoring = SweepScoring::new(sweep, tracker);
+    crate::sim::session::render_frames(s, |_, _, pose, rf| -> Result<(), EnvelopeError> {
         detector.process(rf, &mut envelope);
-        tracker.push(&envelope);
-        truth.push(*pose);
-        states.push(TrackedFrame::default());
+        scoring.push(&envelope, pose);
+        Ok(())
+    })?;
+    Ok(scoring.finish())
+}
+
+/// One sweep's frames tracked and compared with their truth as they come (what
+/// [`run_sweep`] does with the frames it renders; a stored sweep's frames can be fed the same).
+pub struct SweepScoring<'a> {
+    sweep: &'a StudySweep,
+    tracker: &'a mut SensorlessTracker,
+    truth: Vec<Isometry3<f64>>,
+    states: Vec<TrackedFrame>,
+}
+
+impl<'a> SweepScoring<'a> {
+    /// Restarts `tracker` for `sweep`.
+    pub fn new(sweep: &'a StudySweep, tracker: &'a mut SensorlessTracker) -> SweepScoring<'a> {
+        tracker.restart();
+        let n = sweep.scenario.frames();
+        SweepScoring {
+            sweep,
+            tracker,
+            truth: Vec::with_capacity(n),
+            states: Vec::with_capacity(n),
+        }
+    }
+
+    /// The next frame's envelope and its true pose.
+    pub fn push(&mut self, envelope: &EnvelopeFrame, pose: &Isometry3<f64>) {
+        let f = self.states.len();
+        self.tracker.push(envelope);
+        self.truth.push(*pose);
+        self.states.push(TrackedFrame::default());
         // The frames whose decisions are now settled, as they stand.
         let first = f.saturating_sub(DECISION_FRAMES);
-        for (i, state) in states.iter_mut().enumerate().skip(first) {
-            if let Some(now) = tracker.state(i) {
+        for (i, state) in self.states.iter_mut().enumerate().skip(first) {
+            if let Some(now) = self.tracker.state(i) {
                 *state = now;
             }
         }
-        Ok(())
-    })?;
-    let (true_elevation, true_tilt) = elevation_and_tilt(&truth, s.centre());
-    let elevation: Vec<f64> = states.iter().map(|t| t.elevation_mm).collect();
-    let tilt: Vec<f64> = states.iter().map(|t| t.tilt.to_degrees()).collect();
-    let parts = sweep_parts(&true_elevation)
-        .into_iter()
-        .map(|span| part_error(span, (&true_elevation, &true_tilt), (&elevation, &tilt)))
-        .collect();
-    let true_turns = turns(&true_elevation);
-    let believed_flips: Vec<usize> = (1..states.len())
-        .filter(|&i| states[i].direction != states[i - 1].direction)
-        .collect();
-    let (false_reversals, missed_reversals) = score_reversals(&true_turns, &believed_flips);
-    Ok(SweepResult {
-        cell: sweep.cell,
-        seed: s.seed,
-        frames: states.len(),
-        parts,
-        true_turns,
-        believed_flips,
-        false_reversals,
-        missed_reversals,
-    })
+    }
+
+    pub fn finish(self) -> SweepResult {
+        let (states, s) = (self.states, &self.sweep.scenario);
+        let (true_elevation, true_tilt) = elevation_and_tilt(&self.truth, s.centre());
+        let elevation: Vec<f64> = states.iter().map(|t| t.elevation_mm).collect();
+        let tilt: Vec<f64> = states.iter().map(|t| t.tilt.to_degrees()).collect();
+        let parts = sweep_parts(&true_elevation)
+            .into_iter()
+            .map(|span| part_error(span, (&true_elevation, &true_tilt), (&elevation, &tilt)))
+            .collect();
+        let true_turns = turns(&true_elevation);
+        let believed_flips: Vec<usize> = (1..states.len())
+            .filter(|&i| states[i].direction != states[i - 1].direction)
+            .collect();
+        let (false_reversals, missed_reversals) = score_reversals(&true_turns, &believed_flips);
+        SweepResult {
+            cell: self.sweep.cell,
+            seed: s.seed,
+            frames: states.len(),
+            parts,
+            true_turns,
+            believed_flips,
+            false_reversals,
+            missed_reversals,
+        }
+    }
 }
 
 /// False and missed reversals: each true turn at frame t (the furthest point; the first frame

@@ -22,11 +22,16 @@
 //! (patches that are not fully developed speckle left out) and noise compensation (per-patch
 //! S / (S + N) from the envelope's noise estimate); see their `with_…` constructors.
 //!
-//! Estimates from the references are combined by their variances. The sign of elevational motion
-//! comes from the pattern of distances: the step a = |f − (f−1)| taken forward or backward places
-//! f, and the distances a_k = |f − (f−k)| to the older references say which place fits (χ² with
-//! their uncertainties); a reversal is believed only when it fits clearly better and the step is
-//! above its noise (continuing motion gives a₂ ≈ a + a', a reversal a₂ ≈ |a − a'|).
+//! Where a frame is along the elevation comes from its pair distances: for every reference
+//! tried (used for the plane or not) the median of all its patches' curve distances, which reads
+//! from the floor two images of one place give (~0.07 mm) to where the curves end; the frame is
+//! placed where they fit best on the believed side of the frame before (small steps back cost
+//! as tremor does). Tilt and yaw are the references' plane slopes combined by their variances.
+//! The direction of motion turns only through `search_turn`, over the last frames: the frames
+//! since a candidate turn mirrored about it must explain the straddling pair distances clearly
+//! better, or the track must have come back from its furthest point by more than tremor does;
+//! either way the frames since are re-integrated the other way (a revision the hybrid tracker
+//! takes through [`SensorlessTracker::take_turn_revision`]).
 //! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
 //!
 //! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`] and
@@ -193,7 +198,23 @@ struct Made {
     fits: Vec<ReferenceFit>,
     own: Vec<OwnPlane>,
     used: usize,
+    /// Every reference tried, used or not: the distance its patches read as a whole (what
+    /// the search for turns weighs, `search_turn`).
+    pairs: Vec<PairDistance>,
+    /// Whether the direction of motion turns at this frame (against the frame before).
+    turn: bool,
     state: TrackedFrame,
+}
+
+/// A frame pair's distance read from all its patches: the median of their curve distances
+/// (each capped at the curves' reach), with its standard error from their spread. Unlike the
+/// plane fit it leaves no patch out, so it reads over the whole of the curves' range: from
+/// the floor two images of one place read ([`PAIR_FLOOR_MM`]) to where the curves end.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct PairDistance {
+    back: usize,
+    distance_mm: f64,
+    sigma_mm: f64,
 }
 
 /// Largest alignment search (the correlation grid is a fixed array).
@@ -224,6 +245,12 @@ pub struct SensorlessTracker {
     made: Vec<Made>,
     /// The earliest frame whose orientation was refined since the last re-integration.
     refined_from: Option<usize>,
+    /// The earliest frame re-integrated because a turn was found or withdrawn, since the last
+    /// [`SensorlessTracker::take_turn_revision`].
+    turned_from: Option<usize>,
+    /// The last pair distance `fit` read, and the distance where pair distances stop growing.
+    pair: PairDistance,
+    pair_reach_mm: f64,
     frames: usize,
     /// The elevational speed (mm per frame, unsigned) the last frame's references measured:
     /// what the adaptive references are chosen by.
@@ -278,9 +305,37 @@ const MIN_READ_PATCHES: usize = 3;
 /// A reference's offset is read well (it says how fast the probe moves) below this uncertainty.
 const WELL_READ_SIGMA_MM: f64 = 0.1;
 
-/// How much better (in χ², units of the distances' variances) the other direction must explain
-/// the distances to the older references before the tracker believes a reversal.
+/// How much better (in χ², units of the distances' variances) the other direction explains
+/// the distances to the older references for a frame to count as seen moving.
 pub const REVERSAL_EVIDENCE: f64 = 4.0;
+
+/// Turns are looked for this many frames back: the frames since a candidate turn are placed
+/// the other way (mirrored about it) and the pair distances that straddle it weighed.
+pub const TURN_SEARCH: usize = 12;
+
+/// How much better (χ²) the mirrored track must explain the straddling pair distances before
+/// a turn is believed (or an earlier one withdrawn).
+pub const TURN_EVIDENCE: f64 = 24.0;
+
+/// What a pair distance reads for two images of one place (measured on the robustness
+/// study's sweeps: the median of the patches' curve distances is 0.07 mm there, in-plane
+/// jitter, tremor and noise decorrelating what the calibration's pure translation did not), and
+/// the error model beyond its standard error: a floor and a part of the distance.
+const PAIR_FLOOR_MM: f64 = 0.07;
+const PAIR_SIGMA_MM: f64 = 0.015;
+const PAIR_RELATIVE_SIGMA: f64 = 0.05;
+
+/// A frame may be placed behind the one before it (against the believed direction) by about
+/// this much at no great cost: tremor while the probe is held.
+const BACK_STEP_SIGMA_MM: f64 = 0.02;
+
+/// The track having come back this far from its furthest point (within the last
+/// [`RETREAT_FRAMES`] frames) is a turn there: a held probe's track drifts as far, but slower.
+const RETREAT_MM: f64 = 0.1;
+const RETREAT_FRAMES: usize = 8;
+/// Only pairs whose frames are both this far (along the track) from a candidate turn weigh
+/// for it: nearer, the mirror moves them by less than a held probe's track creeps.
+const MIRROR_MIN_MM: f64 = 0.05;
 
 /// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
 /// correlation, inflated by the alignment search's maximum, cannot be scaled back — and is left
@@ -347,6 +402,8 @@ impl SensorlessTracker {
             )
         });
         let (lo, hi) = if lo < hi { (lo, hi) } else { (hi, lo) };
+        // Pair distances (medians over every depth) grow until the deepest depth's curve ends.
+        let reach = curves.distance(RHO_FLOOR, grid.max_depth_mm).0;
         SensorlessTracker {
             curves,
             grid,
@@ -356,6 +413,9 @@ impl SensorlessTracker {
             slots: Vec::new(),
             made: Vec::new(),
             refined_from: None,
+            turned_from: None,
+            pair: PairDistance::default(),
+            pair_reach_mm: reach,
             frames: 0,
             speed: 0.0,
             vectors: 0,
@@ -389,6 +449,7 @@ impl SensorlessTracker {
         self.frames = 0;
         self.speed = 0.0;
         self.refined_from = None;
+        self.turned_from = None;
         for s in &mut self.slots {
             s.index = usize::MAX;
         }
@@ -428,6 +489,12 @@ impl SensorlessTracker {
     /// refined. Allocation-free.
     pub fn reintegrate(&mut self) -> Option<usize> {
         let from = self.refined_from.take()?;
+        self.reintegrate_from(from);
+        Some(from)
+    }
+
+    /// Each frame from `from` on resolved and combined anew (its references as chosen).
+    fn reintegrate_from(&mut self, from: usize) {
         for index in from..self.frames {
             self.resolve(index);
             let mut state = self.combine(index);
@@ -436,7 +503,135 @@ impl SensorlessTracker {
             (state.speed_mm_per_frame, state.step_range) = (was.speed_mm_per_frame, was.step_range);
             self.made[index % HISTORY].state = state;
         }
-        Some(from)
+    }
+
+    /// The earliest frame whose state a push since the last call revised because a turn was
+    /// found (or an earlier one withdrawn): the states from it on, as [`SensorlessTracker::state`]
+    /// gives them, replace what was reported. `None` when no push revised anything.
+    pub fn take_turn_revision(&mut self) -> Option<usize> {
+        self.turned_from.take()
+    }
+
+    /// Looks for a turn among the last [`TURN_SEARCH`] frames before `f` (the newest): for
+    /// each candidate t the frames after it are mirrored about it (placed the other way, as if
+    /// the probe had turned there, or had not where it was believed to) and the pair distances
+    /// straddling t — frames after it against frames up to it, the only ones the mirror
+    /// changes — weighed against both tracks. The best candidate, when it explains them better
+    /// by [`TURN_EVIDENCE`], toggles the turn at t + 1 and re-integrates from there. A hold is
+    /// never mistaken for a turn: mirrored about a still place, every distance stays the same.
+    fn search_turn(&mut self, f: usize) {
+        let earliest = f.saturating_sub(TURN_SEARCH).max(1);
+        let mut best: (f64, Option<usize>) = (-TURN_EVIDENCE, None);
+        for t in earliest..f {
+            let zt = self.state_of(t).elevation_mm;
+            let mut change = 0.0;
+            for i in t + 1..=f {
+                let zi = self.state_of(i).elevation_mm;
+                for p in &self.made[i % HISTORY].pairs {
+                    let Some(j) = i.checked_sub(p.back).filter(|&j| j <= t) else {
+                        continue;
+                    };
+                    let zj = self.state_of(j).elevation_mm;
+                    if (zi - zt).abs().min((zt - zj).abs()) < MIRROR_MIN_MM {
+                        continue;
+                    }
+                    change += self.pair_misfit(p, (2.0 * zt - zi - zj).abs())
+                        - self.pair_misfit(p, (zi - zj).abs());
+                }
+            }
+            if change < best.0 {
+                best = (change, Some(t));
+            }
+        }
+        if best.1.is_none() {
+            // The track itself may have come back: the frames' own distances placed them
+            // behind the furthest point since the last turn, by more than tremor does.
+            let dir = self.state_of(f).direction;
+            let mut e = f;
+            let mut i = f;
+            while i > 0 && f - i < RETREAT_FRAMES {
+                if (self.state_of(i).elevation_mm - self.state_of(e).elevation_mm) * dir > 0.0 {
+                    e = i;
+                }
+                if self.made[i % HISTORY].turn {
+                    break;
+                }
+                i -= 1;
+            }
+            if e < f
+                && (self.state_of(e).elevation_mm - self.state_of(f).elevation_mm) * dir
+                    > RETREAT_MM
+            {
+                best.1 = Some(e);
+            }
+        }
+        if let Some(t) = best.1 {
+            let m = &mut self.made[(t + 1) % HISTORY];
+            m.turn = !m.turn;
+            self.reintegrate_from(t + 1);
+            self.turned_from = Some(self.turned_from.map_or(t + 1, |r| r.min(t + 1)));
+        }
+    }
+
+    /// Where frame `index` is, from its pair distances: the place on the believed side of the
+    /// frame before (`direction`; a turn is the business of `search_turn`) that explains them
+    /// best, and the variance of the step there (from the χ²'s curvature). `None` without a
+    /// pair read.
+    fn place_from_pairs(&self, index: usize, direction: f64) -> Option<(f64, f64)> {
+        let made = &self.made[index % HISTORY];
+        if made.pairs.iter().all(|p| !p.sigma_mm.is_finite()) {
+            return None;
+        }
+        let from = self.state_of(index - 1).elevation_mm;
+        let cost = |step: f64| {
+            let z = from + direction * step;
+            // A step back (trembling while held) costs as a tremor's worth of misfit would:
+            // the distances alone cannot tell a small step back from one on.
+            (step.min(0.0) / BACK_STEP_SIGMA_MM).powi(2)
+                + made
+                    .pairs
+                    .iter()
+                    .filter(|p| p.sigma_mm.is_finite())
+                    .map(|p| {
+                        let zj = self.state_of(index - p.back).elevation_mm;
+                        self.pair_misfit(p, (z - zj).abs())
+                    })
+                    .sum::<f64>()
+        };
+        // A coarse scan of the steps the curves can tell, then a parabola through the best.
+        // Steps back as far as the floor are allowed: a held probe trembles both ways, and a
+        // track made to step only forward would creep.
+        const STEP: f64 = 0.005;
+        let back = (PAIR_FLOOR_MM / STEP).round() as i64;
+        let steps = (self.pair_reach_mm / STEP).ceil() as i64;
+        let (mut k, mut c) = (0, f64::INFINITY);
+        for i in -back..=steps {
+            let ci = cost(i as f64 * STEP);
+            if ci < c {
+                (k, c) = (i, ci);
+            }
+        }
+        let (lo, hi) = (cost((k as f64 - 1.0) * STEP), cost((k as f64 + 1.0) * STEP));
+        let curvature = (lo + hi - 2.0 * c) / (STEP * STEP);
+        let mut step = k as f64 * STEP;
+        if curvature > 0.0 {
+            step += (STEP * (lo - hi) / (2.0 * (lo + hi - 2.0 * c))).clamp(-STEP, STEP);
+        }
+        let var = if curvature > 0.0 {
+            2.0 / curvature
+        } else {
+            STEP * STEP
+        };
+        Some((from + direction * step, var.max(STEP * STEP / 12.0)))
+    }
+
+    /// χ² of pair distance `p` for frames `separation` apart: what the pair would read there
+    /// (the floor of two images of one place added in quadrature, capped at the curves' reach)
+    /// against what it read.
+    fn pair_misfit(&self, p: &PairDistance, separation: f64) -> f64 {
+        let expected = separation.hypot(PAIR_FLOOR_MM).min(self.pair_reach_mm);
+        let sigma2 = p.sigma_mm.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
+        (p.distance_mm - expected).powi(2) / sigma2
     }
 
     /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
@@ -519,6 +714,8 @@ impl SensorlessTracker {
                         .collect(),
                     own: vec![OwnPlane::default(); references],
                     used: 0,
+                    pairs: Vec::with_capacity(references),
+                    turn: false,
                     state: TrackedFrame::default(),
                 })
                 .collect();
@@ -547,13 +744,19 @@ impl SensorlessTracker {
         self.made[h].index = index;
         self.made[h].measured = measured;
         self.made[h].used = 0;
+        self.made[h].pairs.clear();
+        self.made[h].turn = false;
         self.choose_lags(index);
         for r in 0..self.lags.len() {
             let k = self.lags[r];
             let u = self.made[h].used;
-            if self.slots[(index - k) % depth].index == index - k
-                && self.fit(slot, (index - k) % depth, h, u, k)
-            {
+            if self.slots[(index - k) % depth].index != index - k {
+                continue;
+            }
+            let used = self.fit(slot, (index - k) % depth, h, u, k);
+            let pair = self.pair;
+            self.made[h].pairs.push(pair);
+            if used {
                 self.made[h].used += 1;
             }
         }
@@ -571,7 +774,8 @@ impl SensorlessTracker {
             StepRange::Within
         };
         self.made[h].state = tracked;
-        tracked
+        self.search_turn(index);
+        self.made[h].state
     }
 
     /// Frame `index`'s references into `lags`: the fixed ones, then [`ADAPTIVE_REFERENCES`]
@@ -767,6 +971,9 @@ impl SensorlessTracker {
 
     fn combine(&mut self, index: usize) -> TrackedFrame {
         let mut direction = self.direction_before(index);
+        if self.made[index % HISTORY].turn {
+            direction = -direction;
+        }
         let mut t = TrackedFrame {
             index,
             direction,
@@ -810,18 +1017,14 @@ impl SensorlessTracker {
         // With no candidate on one side the references do not tell the directions apart
         // (held still long enough, every one is on the same side of where f was long ago).
         if best_on.is_finite() && best_back.is_finite() {
-            if best_back + REVERSAL_EVIDENCE < best_on {
-                direction = -direction;
-                t.direction_evidence = best_on - best_back;
-            } else {
-                t.direction_evidence = best_back - best_on;
-            }
+            t.direction_evidence = best_back - best_on;
         }
         t.moving = t.direction_evidence.abs() >= REVERSAL_EVIDENCE;
-        let predicted = if t.direction == direction {
-            predicted
-        } else {
-            self.expected(index, direction).0
+        let placed = self.place_from_pairs(index, direction);
+        let predicted = match placed {
+            Some((z, _)) => z,
+            None if t.direction == direction => predicted,
+            None => self.expected(index, direction).0,
         };
         // Each reference proposes base ± step on the side of it f is predicted on, with the
         // base's accumulated variance plus the step's; inverse-variance fusion then favours long
@@ -844,12 +1047,15 @@ impl SensorlessTracker {
             }
             (w_sum > 0.0).then(|| (v_sum / w_sum, 1.0 / w_sum))
         };
-        let z = fuse(&|b, f, _, s| {
-            (
-                b.elevation_mm + s * f.offset_mm,
-                b.elevation_var + f.offset_sigma_mm.powi(2),
-            )
-        });
+        let z = match placed {
+            Some((z, step_var)) => Some((z, prev.elevation_var + step_var)),
+            None => fuse(&|b, f, _, s| {
+                (
+                    b.elevation_mm + s * f.offset_mm,
+                    b.elevation_var + f.offset_sigma_mm.powi(2),
+                )
+            }),
+        };
         let tilt = fuse(&|b, f, _, s| (b.tilt + s * f.tilt, b.tilt_var + f.tilt_sigma.powi(2)));
         let yaw = fuse(&|b, f, _, s| (b.yaw + s * f.yaw, b.yaw_var + f.yaw_sigma.powi(2)));
         // The images' own yaw, weighted as the pairs' own planes are (the variance is only the
@@ -904,6 +1110,36 @@ impl SensorlessTracker {
         t
     }
 
+    /// The pair distance of the patches just matched (`matches`) against the frame `back`.
+    fn pair_distance(&mut self, back: usize) -> PairDistance {
+        let (curves, reach) = (&self.curves, self.pair_reach_mm);
+        let (d, dev) = &mut self.scratch;
+        d.clear();
+        d.extend(
+            self.matches
+                .iter()
+                .map(|m| curves.distance(m.correlation, m.depth_mm).0.min(reach)),
+        );
+        if d.is_empty() {
+            return PairDistance {
+                back,
+                distance_mm: reach,
+                sigma_mm: f64::INFINITY,
+            };
+        }
+        let n = d.len() as f64;
+        let median = median_in_place(d);
+        dev.clear();
+        dev.extend(d.iter().map(|x| (x - median).abs()));
+        // The median's standard error: 1.25 σ/√n, σ ≈ 1.4826 MAD.
+        let sigma = 1.2533 * 1.4826 * median_in_place(dev) / n.sqrt();
+        PairDistance {
+            back,
+            distance_mm: median,
+            sigma_mm: sigma,
+        }
+    }
+
     /// The images' plane fit of slot `cur` against slot `reference` into the patches of
     /// `made[h].fits[r]` and `made[h].own[r]`; false when the patches do not determine a plane.
     fn fit(&mut self, cur: usize, reference: usize, h: usize, r: usize, back: usize) -> bool {
@@ -922,6 +1158,7 @@ impl SensorlessTracker {
             self.spacing_mm,
             &mut self.matches,
         );
+        self.pair = self.pair_distance(back);
         let g = &self.grid;
         let fit = &mut self.made[h].fits[r];
         fit.back = back;
