@@ -373,11 +373,12 @@ fn each_frame_reports_motion_and_the_evidence_for_its_direction() {
             .map(|f| (f.elevation_mm * 1000.0).round() / 1000.0)
             .collect::<Vec<_>>()
     );
-    // Moving frames say so (from the third: the first has no older reference); the held
-    // frames are still.
-    // (A frame's evidence comes from its references: the first held frame still has moving
-    // ones behind it, and the first frames after the hold only held ones.)
-    assert!(moving[2..=15].iter().all(|&m| m), "{moving:?}");
+    // Moving frames say so (from the fourth: the evidence is a turn's against frames more
+    // than "near" the turn — 0.175 mm, more than a step here — before it); the held frames
+    // are still.
+    // (A frame's evidence comes from its recent history: the first held frame still has
+    // moving ones behind it, and the first frames after the hold only held ones.)
+    assert!(moving[3..=15].iter().all(|&m| m), "{moving:?}");
     assert!(
         moving[17..=23].iter().filter(|&&m| m).count() <= 1,
         "{moving:?}"
@@ -443,6 +444,9 @@ fn a_slice_of_the_robustness_study() {
     let all = &report.overall;
     assert_eq!((all.sweeps, all.true_turns), (4, 2));
     assert_eq!(all.false_reversals_monotonic, 0, "{all:?}");
+    // Both turns found within the study's 3 frames (the turn search; before it, turns after
+    // a pause were missed or found late).
+    assert_eq!(all.missed_reversals, 0, "{all:?}");
     assert!(all.median_length_error_percent < 10.0, "{all:?}");
     // The monotonic sweeps are one part each, those that turn back two.
     assert_eq!(all.parts, 6);

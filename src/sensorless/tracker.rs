@@ -28,10 +28,11 @@
 //! placed where they fit best on the believed side of the frame before (small steps back cost
 //! as tremor does). Tilt and yaw are the references' plane slopes combined by their variances.
 //! The direction of motion turns only through `search_turn`, over the last frames: the frames
-//! since a candidate turn mirrored about it must explain the straddling pair distances clearly
+//! since a candidate turn placed anew the other way must explain their pair distances clearly
 //! better, or the track must have come back from its furthest point by more than tremor does;
 //! either way the frames since are re-integrated the other way (a revision the hybrid tracker
-//! takes through [`SensorlessTracker::take_turn_revision`]).
+//! takes through [`SensorlessTracker::take_turn_revision`]). Pair distances near the floor are
+//! censored ("near"), so a trembling, held probe neither creeps nor turns.
 //! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
 //!
 //! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`] and
@@ -122,13 +123,14 @@ pub struct TrackedFrame {
     pub roll: f64,
     /// +1 or −1: the direction of elevational motion believed.
     pub direction: f64,
-    /// Whether the frame is seen to move: its references tell the two directions apart
-    /// (|`direction_evidence`| ≥ [`REVERSAL_EVIDENCE`]). Held still, both directions explain
-    /// the distances alike; false too when the references do not place it on both sides.
+    /// Whether the frame is seen to move: the other direction explains its recent frames
+    /// clearly worse (|`direction_evidence`| ≥ [`REVERSAL_EVIDENCE`]). Held still, both
+    /// explain them alike.
     pub moving: bool,
-    /// The direction's confidence: how much worse (χ², in units of the distances' variances) the
-    /// other direction explains the distances to the older references; 0 without them. A
-    /// reversal is believed only above [`REVERSAL_EVIDENCE`].
+    /// The direction's confidence when the frame was pushed: how much worse (χ², in units of
+    /// the pair distances' variances) the nearest other history — a turn at one of the last
+    /// [`TURN_SEARCH`] frames — explains them; 0 without one. A turn is believed only beyond
+    /// [`TURN_EVIDENCE`].
     pub direction_evidence: f64,
     /// The elevational speed its references measured (mm per frame, unsigned): what the next
     /// frame's adaptive references are chosen by.
@@ -289,12 +291,6 @@ pub const ADAPTIVE_REFERENCES: usize = 2;
 pub const RHO_CEIL: f64 = 0.85;
 pub const RHO_FLOOR: f64 = 0.3;
 
-/// The χ² of a direction's hypothesis gives each reference's distance this uncertainty besides
-/// its own: the curve's calibration error, a floor (mm) and a part of the distance (the bias of
-/// a scan unlike the calibration's: structure, hand rotation).
-const CURVE_SIGMA_MM: f64 = 0.02;
-const CURVE_RELATIVE_SIGMA: f64 = 0.1;
-
 /// A reference whose patches are beyond the curves' range for more than one in this many is
 /// not used.
 const BEYOND_RANGE_DENOMINATOR: usize = 4;
@@ -305,16 +301,16 @@ const MIN_READ_PATCHES: usize = 3;
 /// A reference's offset is read well (it says how fast the probe moves) below this uncertainty.
 const WELL_READ_SIGMA_MM: f64 = 0.1;
 
-/// How much better (in χ², units of the distances' variances) the other direction explains
-/// the distances to the older references for a frame to count as seen moving.
+/// How much worse (in χ², units of the pair distances' variances) the other direction must
+/// explain a frame's recent history for it to count as seen moving.
 pub const REVERSAL_EVIDENCE: f64 = 4.0;
 
 /// Turns are looked for this many frames back: the frames since a candidate turn are placed
-/// the other way (mirrored about it) and the pair distances that straddle it weighed.
+/// anew the other way and their pair distances weighed against the track believed.
 pub const TURN_SEARCH: usize = 12;
 
-/// How much better (χ²) the mirrored track must explain the straddling pair distances before
-/// a turn is believed (or an earlier one withdrawn).
+/// How much better (χ²) the track placed the other way must explain the frames' pair
+/// distances before a turn is believed (or an earlier one withdrawn).
 pub const TURN_EVIDENCE: f64 = 24.0;
 
 /// What a pair distance reads for two images of one place (measured on the robustness
@@ -324,18 +320,19 @@ pub const TURN_EVIDENCE: f64 = 24.0;
 const PAIR_FLOOR_MM: f64 = 0.07;
 const PAIR_SIGMA_MM: f64 = 0.015;
 const PAIR_RELATIVE_SIGMA: f64 = 0.05;
+/// Pair distances below this many floors are censored: they say only that the two frames are
+/// near (tremor between two frames of a held probe reads as up to twice the floor), and weigh
+/// only against a track that has them further apart than that.
+const PAIR_CENSOR: f64 = 2.5;
 
 /// A frame may be placed behind the one before it (against the believed direction) by about
 /// this much at no great cost: tremor while the probe is held.
 const BACK_STEP_SIGMA_MM: f64 = 0.02;
 
 /// The track having come back this far from its furthest point (within the last
-/// [`RETREAT_FRAMES`] frames) is a turn there: a held probe's track drifts as far, but slower.
-const RETREAT_MM: f64 = 0.1;
+/// [`RETREAT_FRAMES`] frames) is a turn there (a held probe's track may drift as far, slower).
+const RETREAT_MM: f64 = 0.085;
 const RETREAT_FRAMES: usize = 8;
-/// Only pairs whose frames are both this far (along the track) from a candidate turn weigh
-/// for it: nearer, the mirror moves them by less than a held probe's track creeps.
-const MIRROR_MIN_MM: f64 = 0.05;
 
 /// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
 /// correlation, inflated by the alignment search's maximum, cannot be scaled back — and is left
@@ -501,6 +498,7 @@ impl SensorlessTracker {
             // What the frame's references were chosen by stays what it was.
             let was = self.made[index % HISTORY].state;
             (state.speed_mm_per_frame, state.step_range) = (was.speed_mm_per_frame, was.step_range);
+            (state.direction_evidence, state.moving) = (was.direction_evidence, was.moving);
             self.made[index % HISTORY].state = state;
         }
     }
@@ -513,31 +511,58 @@ impl SensorlessTracker {
     }
 
     /// Looks for a turn among the last [`TURN_SEARCH`] frames before `f` (the newest): for
-    /// each candidate t the frames after it are mirrored about it (placed the other way, as if
-    /// the probe had turned there, or had not where it was believed to) and the pair distances
-    /// straddling t — frames after it against frames up to it, the only ones the mirror
-    /// changes — weighed against both tracks. The best candidate, when it explains them better
-    /// by [`TURN_EVIDENCE`], toggles the turn at t + 1 and re-integrates from there. A hold is
-    /// never mistaken for a turn: mirrored about a still place, every distance stays the same.
+    /// each candidate t the frames after it are placed anew the other way, each from the one
+    /// before it by its own pair distances (`place`), and that track's χ² weighed against the
+    /// believed one's; the best candidate, when it explains the frames better by
+    /// [`TURN_EVIDENCE`], toggles the turn at t + 1 (a turn believed, or an earlier one
+    /// withdrawn) and re-integrates from there. Failing that, a track that has come back from
+    /// its furthest point within the last [`RETREAT_FRAMES`] frames by more than [`RETREAT_MM`]
+    /// turned there. A hold is not taken for a turn: the pair distances among held frames sit
+    /// below the censoring level, where they say only "near" and weigh nothing either way.
     fn search_turn(&mut self, f: usize) {
         let earliest = f.saturating_sub(TURN_SEARCH).max(1);
         let mut best: (f64, Option<usize>) = (-TURN_EVIDENCE, None);
+        let mut closest = f64::INFINITY;
         for t in earliest..f {
-            let zt = self.state_of(t).elevation_mm;
-            let mut change = 0.0;
+            // The frames after t placed anew the other way, each from the one before: the
+            // χ² of that track against the one believed.
+            let mut z = [0.0f64; TURN_SEARCH + 1];
+            let (mut turned, mut believed) = (0.0, 0.0);
+            let mut from = self.state_of(t).elevation_mm;
+            // Whether a pair reaches across t to a frame beyond "near" it: without one the
+            // frames before t cannot tell the two histories apart (at the start of a track,
+            // nothing can).
+            let mut anchored = false;
             for i in t + 1..=f {
-                let zi = self.state_of(i).elevation_mm;
-                for p in &self.made[i % HISTORY].pairs {
-                    let Some(j) = i.checked_sub(p.back).filter(|&j| j <= t) else {
-                        continue;
-                    };
-                    let zj = self.state_of(j).elevation_mm;
-                    if (zi - zt).abs().min((zt - zj).abs()) < MIRROR_MIN_MM {
-                        continue;
+                let zt = self.state_of(t).elevation_mm;
+                anchored |= self.made[i % HISTORY].pairs.iter().any(|p| {
+                    p.back >= i - t
+                        && (self.state_of(i - p.back).elevation_mm - zt).abs()
+                            >= PAIR_CENSOR * PAIR_FLOOR_MM
+                });
+                let s = self.state_of(i);
+                let prev = self.state_of(i - 1).elevation_mm;
+                let actual = &|j: usize| self.state_of(j).elevation_mm;
+                believed += self.placement_cost(i, s.direction, prev, s.elevation_mm, actual);
+                let at = |j: usize| {
+                    if j > t {
+                        z[j - t - 1]
+                    } else {
+                        self.state_of(j).elevation_mm
                     }
-                    change += self.pair_misfit(p, (2.0 * zt - zi - zj).abs())
-                        - self.pair_misfit(p, (zi - zj).abs());
+                };
+                match self.place(i, -s.direction, from, &at) {
+                    Some((zi, _, c)) => {
+                        z[i - t - 1] = zi;
+                        turned += c;
+                    }
+                    None => z[i - t - 1] = from,
                 }
+                from = z[i - t - 1];
+            }
+            let change = turned - believed;
+            if anchored {
+                closest = closest.min(change);
             }
             if change < best.0 {
                 best = (change, Some(t));
@@ -570,7 +595,13 @@ impl SensorlessTracker {
             m.turn = !m.turn;
             self.reintegrate_from(t + 1);
             self.turned_from = Some(self.turned_from.map_or(t + 1, |r| r.min(t + 1)));
+            closest = -closest;
         }
+        // The direction's confidence: how much worse the nearest other history explains the
+        // frames (0 with no candidate, as at the start).
+        let state = &mut self.made[f % HISTORY].state;
+        state.direction_evidence = if closest.is_finite() { closest } else { 0.0 };
+        state.moving = state.direction_evidence.abs() >= REVERSAL_EVIDENCE;
     }
 
     /// Where frame `index` is, from its pair distances: the place on the believed side of the
@@ -578,26 +609,26 @@ impl SensorlessTracker {
     /// best, and the variance of the step there (from the χ²'s curvature). `None` without a
     /// pair read.
     fn place_from_pairs(&self, index: usize, direction: f64) -> Option<(f64, f64)> {
+        let from = self.state_of(index - 1).elevation_mm;
+        self.place(index, direction, from, &|j| self.state_of(j).elevation_mm)
+            .map(|(z, var, _)| (z, var))
+    }
+
+    /// [`Self::place_from_pairs`] for a track whose frames are at `at(j)` and frame `index − 1`
+    /// at `from`: the place, its step's variance and the χ² there.
+    fn place(
+        &self,
+        index: usize,
+        direction: f64,
+        from: f64,
+        at: &dyn Fn(usize) -> f64,
+    ) -> Option<(f64, f64, f64)> {
         let made = &self.made[index % HISTORY];
         if made.pairs.iter().all(|p| !p.sigma_mm.is_finite()) {
             return None;
         }
-        let from = self.state_of(index - 1).elevation_mm;
-        let cost = |step: f64| {
-            let z = from + direction * step;
-            // A step back (trembling while held) costs as a tremor's worth of misfit would:
-            // the distances alone cannot tell a small step back from one on.
-            (step.min(0.0) / BACK_STEP_SIGMA_MM).powi(2)
-                + made
-                    .pairs
-                    .iter()
-                    .filter(|p| p.sigma_mm.is_finite())
-                    .map(|p| {
-                        let zj = self.state_of(index - p.back).elevation_mm;
-                        self.pair_misfit(p, (z - zj).abs())
-                    })
-                    .sum::<f64>()
-        };
+        let cost =
+            |step: f64| self.placement_cost(index, direction, from, from + direction * step, at);
         // A coarse scan of the steps the curves can tell, then a parabola through the best.
         // Steps back as far as the floor are allowed: a held probe trembles both ways, and a
         // track made to step only forward would creep.
@@ -622,7 +653,29 @@ impl SensorlessTracker {
         } else {
             STEP * STEP
         };
-        Some((from + direction * step, var.max(STEP * STEP / 12.0)))
+        Some((from + direction * step, var.max(STEP * STEP / 12.0), c))
+    }
+
+    /// The χ² of frame `index` at `z` (the frame before at `from`, the others at `at(j)`): its
+    /// pair distances' misfits and the cost of a step back.
+    fn placement_cost(
+        &self,
+        index: usize,
+        direction: f64,
+        from: f64,
+        z: f64,
+        at: &dyn Fn(usize) -> f64,
+    ) -> f64 {
+        let step = (z - from) * direction;
+        // A step back (trembling while held) costs as a tremor's worth of misfit would:
+        // the distances alone cannot tell a small step back from one on.
+        (step.min(0.0) / BACK_STEP_SIGMA_MM).powi(2)
+            + self.made[index % HISTORY]
+                .pairs
+                .iter()
+                .filter(|p| p.sigma_mm.is_finite())
+                .map(|p| self.pair_misfit(p, (z - at(index - p.back)).abs()))
+                .sum::<f64>()
     }
 
     /// χ² of pair distance `p` for frames `separation` apart: what the pair would read there
@@ -631,6 +684,12 @@ impl SensorlessTracker {
     fn pair_misfit(&self, p: &PairDistance, separation: f64) -> f64 {
         let expected = separation.hypot(PAIR_FLOOR_MM).min(self.pair_reach_mm);
         let sigma2 = p.sigma_mm.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
+        let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
+        if p.distance_mm < censor {
+            // Near the floor a reading says only "near": tremor between the two frames reads
+            // as a distance that is not the probe's motion.
+            return (expected - censor).max(0.0).powi(2) / sigma2;
+        }
         (p.distance_mm - expected).powi(2) / sigma2
     }
 
@@ -985,41 +1044,9 @@ impl SensorlessTracker {
         let made = &self.made[index % HISTORY];
         let fits = &made.fits[..made.used];
         let prev = self.state_of(index - 1);
-        // Where f is: every reference r says |z − z_r| = d_r (distances are magnitudes), with
-        // its uncertainty. Each candidate place z_r ± d_r is scored by χ² over all references
-        // (f − 1 included) and the candidates split by the direction of motion they imply
-        // from the frame far enough back for the motion since to show (`expected`). A reversal needs clear evidence (hysteresis): the other direction's best
-        // place must explain the distances better by [`REVERSAL_EVIDENCE`]; near a slowdown or
-        // a hold both directions explain them alike and the sign holds.
-        let base = |f: &ReferenceFit| self.state_of(index - f.back).elevation_mm;
-        let chi2 = |z: f64| {
-            fits.iter()
-                .map(|f| {
-                    let sigma2 = f.offset_sigma_mm.powi(2)
-                        + (CURVE_SIGMA_MM + CURVE_RELATIVE_SIGMA * f.offset_mm).powi(2);
-                    ((z - base(f)).abs() - f.offset_mm).powi(2) / sigma2
-                })
-                .sum::<f64>()
-        };
-        let (predicted, anchor) = self.expected(index, direction);
-        let (mut best_on, mut best_back) = (f64::INFINITY, f64::INFINITY);
-        for f in fits {
-            for sign in [-1.0, 1.0] {
-                let z = base(f) + sign * f.offset_mm;
-                let c = chi2(z);
-                if (z - anchor) * direction >= 0.0 {
-                    best_on = best_on.min(c);
-                } else {
-                    best_back = best_back.min(c);
-                }
-            }
-        }
-        // With no candidate on one side the references do not tell the directions apart
-        // (held still long enough, every one is on the same side of where f was long ago).
-        if best_on.is_finite() && best_back.is_finite() {
-            t.direction_evidence = best_back - best_on;
-        }
-        t.moving = t.direction_evidence.abs() >= REVERSAL_EVIDENCE;
+        // Where f is: placed by its pair distances on the believed side (`place_from_pairs`);
+        // the direction turns only in `search_turn`.
+        let (predicted, _) = self.expected(index, direction);
         let placed = self.place_from_pairs(index, direction);
         let predicted = match placed {
             Some((z, _)) => z,
