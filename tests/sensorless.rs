@@ -333,9 +333,8 @@ fn refined_orientations_re_integrate_the_recent_frames_exactly() {
         length(&refined)
     );
     // Not vacuous: the extrapolated orientations alone track differently (the measured
-    // orientation fixes each pair's slopes; the place comes from the pair distances alone).
-    let tilt = |t: &SensorlessTracker| t.state(20).unwrap().tilt;
-    assert!((tilt(&wrong) - tilt(&right)).abs() > 1e-4);
+    // orientation fixes each pair's slopes and filters its distances).
+    assert!((length(&wrong) - length(&right)).abs() > 1e-3);
     // Beyond the kept history a frame cannot be refined.
     assert!(!refined.refine(n + 5, truth(0)));
 }

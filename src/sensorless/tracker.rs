@@ -26,7 +26,8 @@
 //! tried (used for the plane or not) the median of all its patches' curve distances, which reads
 //! from the floor two images of one place give (~0.07 mm) to where the curves end; the frame is
 //! placed where they fit best on the believed side of the frame before (small steps back cost
-//! as tremor does). Tilt and yaw are the references' plane slopes combined by their variances.
+//! as tremor does); with measured orientations at both frames a pair reads the RANSAC filter's
+//! offset instead. Tilt and yaw are the references' plane slopes combined by their variances.
 //! The direction of motion turns only through `search_turn`, over the last frames: the frames
 //! since a candidate turn placed anew the other way must explain their pair distances clearly
 //! better, or the track must have come back from its furthest point by more than tremor does;
@@ -217,6 +218,10 @@ struct PairDistance {
     back: usize,
     distance_mm: f64,
     sigma_mm: f64,
+    /// With an orientation measured at both frames, the RANSAC filter's offset and its
+    /// standard deviation (`resolve`): what the pair reads instead, without the floor (its
+    /// patches are those inside the curves' range).
+    filtered: Option<(f64, f64)>,
 }
 
 /// Largest alignment search (the correlation grid is a fixed array).
@@ -682,6 +687,15 @@ impl SensorlessTracker {
     /// (the floor of two images of one place added in quadrature, capped at the curves' reach)
     /// against what it read.
     fn pair_misfit(&self, p: &PairDistance, separation: f64) -> f64 {
+        if let Some((distance, sd)) = p.filtered {
+            let expected = separation.min(self.pair_reach_mm);
+            let sigma2 = sd.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
+            let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
+            if distance < censor {
+                return (expected - censor).max(0.0).powi(2) / sigma2;
+            }
+            return (distance - expected).powi(2) / sigma2;
+        }
         let expected = separation.hypot(PAIR_FLOOR_MM).min(self.pair_reach_mm);
         let sigma2 = p.sigma_mm.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
         let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
@@ -1003,6 +1017,7 @@ impl SensorlessTracker {
                 filter(&self.estimates, slopes, &mut self.inliers)
                     .map(|plane| (plane, s * tilt, s * yaw))
             });
+            let filtered = plane.map(|(p, _, _)| (p.a, p.a_sd));
             match plane {
                 Some((plane, tilt, yaw)) => {
                     fit.offset_mm = plane.a;
@@ -1024,6 +1039,12 @@ impl SensorlessTracker {
                     fit.yaw_sigma = own.yaw_sigma;
                     fit.outliers = 0;
                 }
+            }
+            // With the measured orientation the pair reads the filter's offset: the distances
+            // the images' own plane would have kept, less those the measured slopes refute.
+            let m = &mut self.made[h];
+            if let Some(p) = m.pairs.iter_mut().find(|p| p.back == back) {
+                p.filtered = filtered;
             }
         }
     }
@@ -1152,6 +1173,7 @@ impl SensorlessTracker {
                 back,
                 distance_mm: reach,
                 sigma_mm: f64::INFINITY,
+                filtered: None,
             };
         }
         let n = d.len() as f64;
@@ -1164,6 +1186,7 @@ impl SensorlessTracker {
             back,
             distance_mm: median,
             sigma_mm: sigma,
+            filtered: None,
         }
     }
 
