@@ -255,8 +255,7 @@ pub struct SensorlessTracker {
     /// The earliest frame re-integrated because a turn was found or withdrawn, since the last
     /// [`SensorlessTracker::take_turn_revision`].
     turned_from: Option<usize>,
-    /// The last pair distance `fit` read, and the distance where pair distances stop growing.
-    pair: PairDistance,
+    /// The distance where pair distances stop growing.
     pair_reach_mm: f64,
     frames: usize,
     /// The elevational speed (mm per frame, unsigned) the last frame's references measured:
@@ -416,7 +415,6 @@ impl SensorlessTracker {
             made: Vec::new(),
             refined_from: None,
             turned_from: None,
-            pair: PairDistance::default(),
             pair_reach_mm: reach,
             frames: 0,
             speed: 0.0,
@@ -533,13 +531,13 @@ impl SensorlessTracker {
             // χ² of that track against the one believed.
             let mut z = [0.0f64; TURN_SEARCH + 1];
             let (mut turned, mut believed) = (0.0, 0.0);
-            let mut from = self.state_of(t).elevation_mm;
+            let zt = self.state_of(t).elevation_mm;
+            let mut from = zt;
             // Whether a pair reaches across t to a frame beyond "near" it: without one the
             // frames before t cannot tell the two histories apart (at the start of a track,
             // nothing can).
             let mut anchored = false;
             for i in t + 1..=f {
-                let zt = self.state_of(t).elevation_mm;
                 anchored |= self.made[i % HISTORY].pairs.iter().any(|p| {
                     p.back >= i - t
                         && (self.state_of(i - p.back).elevation_mm - zt).abs()
@@ -687,24 +685,20 @@ impl SensorlessTracker {
     /// (the floor of two images of one place added in quadrature, capped at the curves' reach)
     /// against what it read.
     fn pair_misfit(&self, p: &PairDistance, separation: f64) -> f64 {
-        if let Some((distance, sd)) = p.filtered {
-            let expected = separation.min(self.pair_reach_mm);
-            let sigma2 = sd.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
-            let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
-            if distance < censor {
-                return (expected - censor).max(0.0).powi(2) / sigma2;
-            }
-            return (distance - expected).powi(2) / sigma2;
-        }
-        let expected = separation.hypot(PAIR_FLOOR_MM).min(self.pair_reach_mm);
-        let sigma2 = p.sigma_mm.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
+        // The filter's offset has no floor: its patches are those inside the curves' range.
+        let (distance, sd, floor) = match p.filtered {
+            Some((distance, sd)) => (distance, sd, 0.0),
+            None => (p.distance_mm, p.sigma_mm, PAIR_FLOOR_MM),
+        };
+        let expected = separation.hypot(floor).min(self.pair_reach_mm);
+        let sigma2 = sd.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
         let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
-        if p.distance_mm < censor {
+        if distance < censor {
             // Near the floor a reading says only "near": tremor between the two frames reads
             // as a distance that is not the probe's motion.
             return (expected - censor).max(0.0).powi(2) / sigma2;
         }
-        (p.distance_mm - expected).powi(2) / sigma2
+        (distance - expected).powi(2) / sigma2
     }
 
     /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
@@ -827,7 +821,8 @@ impl SensorlessTracker {
                 continue;
             }
             let used = self.fit(slot, (index - k) % depth, h, u, k);
-            let pair = self.pair;
+            // From the patches `fit` just matched.
+            let pair = self.pair_distance(k);
             self.made[h].pairs.push(pair);
             if used {
                 self.made[h].used += 1;
@@ -1050,10 +1045,12 @@ impl SensorlessTracker {
     }
 
     fn combine(&mut self, index: usize) -> TrackedFrame {
-        let mut direction = self.direction_before(index);
-        if self.made[index % HISTORY].turn {
-            direction = -direction;
-        }
+        let turn = if self.made[index % HISTORY].turn {
+            -1.0
+        } else {
+            1.0
+        };
+        let direction = turn * self.direction_before(index);
         let mut t = TrackedFrame {
             index,
             direction,
@@ -1067,11 +1064,9 @@ impl SensorlessTracker {
         let prev = self.state_of(index - 1);
         // Where f is: placed by its pair distances on the believed side (`place_from_pairs`);
         // the direction turns only in `search_turn`.
-        let (predicted, _) = self.expected(index, direction);
         let placed = self.place_from_pairs(index, direction);
         let predicted = match placed {
             Some((z, _)) => z,
-            None if t.direction == direction => predicted,
             None => self.expected(index, direction).0,
         };
         // Each reference proposes base ± step on the side of it f is predicted on, with the
@@ -1154,7 +1149,6 @@ impl SensorlessTracker {
             t.axial_mm -= my;
             t.roll -= if den > 0.0 { num / den } else { 0.0 };
         }
-        t.direction = direction;
         t
     }
 
@@ -1208,7 +1202,6 @@ impl SensorlessTracker {
             self.spacing_mm,
             &mut self.matches,
         );
-        self.pair = self.pair_distance(back);
         let g = &self.grid;
         let fit = &mut self.made[h].fits[r];
         fit.back = back;
