@@ -199,11 +199,12 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
     assert!((compensated - 3.0).abs() < 0.6, "{compensated}");
 }
 
-/// Bias reductions on the shipped sessions (docs/sensorless.md). Since the adaptive references
-/// (2026-12-17) the plain tissue sweep comes out at −2.7 %, +7.0° (it was −24.5 %, −4.2°) and
-/// speckle selection changes little (+0.4 %, +6.2°): it must not make things worse. On speckle
-/// scanned 15 dB noisier than the calibration the noise tilts the plane (+9.2°) and the noise
-/// compensation takes half of it out (+4.7°; it took +7.7° to +0.3° before).
+/// Bias reductions on the shipped sessions (docs/sensorless.md). Since the tilt is fitted to
+/// the correlations (2026-12-18) the plain tissue sweep comes out at −7.9 %, −0.17° (+7.0° with
+/// the distance fit's tilt) and speckle selection, which now acts on the distance fit only,
+/// changes little (−7.9 %, −0.07°): it must not make things worse. On speckle scanned 15 dB
+/// noisier than the calibration the noise tilts the plane (+8.3°) and the noise compensation
+/// takes most of it out (+2.8°).
 #[test]
 fn bias_reductions_on_the_shipped_sessions() {
     use freehand::evaluate::sensorless::{self as evaluate, BiasReduction};
@@ -456,4 +457,9 @@ fn a_slice_of_the_robustness_study() {
             .filter(|r| report.cells[r.cell].0.phantom == PhantomKind::Tissue),
     );
     assert_eq!(tissue.sweeps, 2);
+    // The image-based tilt meets the tissue goal (median ≤ 1°) on the slice: 0.63°
+    // with the plane's tilt fitted to the correlations, 3.37° with the distance fit's (its
+    // window's selection bias); the 432-sweep unseen grid gives 0.95° (docs/sensorless.md).
+    assert!(tissue.median_tilt_error_deg <= 1.0, "{tissue:?}");
+    assert!(all.median_tilt_error_deg < 1.5, "{all:?}");
 }

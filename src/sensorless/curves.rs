@@ -60,17 +60,21 @@ impl BandCurve {
 
     /// Correlation at distance `d`.
     pub fn correlation(&self, d: f64) -> f64 {
+        self.correlation_and_slope(d).0
+    }
+
+    /// Correlation at distance `d` and the slope dρ/dd of the segment there (0 beyond the
+    /// last point).
+    pub fn correlation_and_slope(&self, d: f64) -> (f64, f64) {
         let p = &self.points;
-        if d <= p[0].0 {
-            return p[0].1;
-        }
         for w in p.windows(2) {
             if d <= w[1].0 {
-                let t = (d - w[0].0) / (w[1].0 - w[0].0);
-                return w[0].1 + t * (w[1].1 - w[0].1);
+                let slope = (w[1].1 - w[0].1) / (w[1].0 - w[0].0);
+                let t = ((d - w[0].0) / (w[1].0 - w[0].0)).max(0.0);
+                return (w[0].1 + t * (w[1].1 - w[0].1), slope);
             }
         }
-        p[p.len() - 1].1
+        (p[p.len() - 1].1, 0.0)
     }
 
     /// Distance for correlation `rho`, and the curve's slope dρ/dd there (≤ 0). Beyond the
@@ -119,21 +123,32 @@ impl DecorrelationCurves {
         b[b.len() - 1].signal_fraction
     }
 
+    /// Correlation at distance `d` and `depth_mm`, and the curve's slope dρ/dd there
+    /// (interpolating between bands).
+    pub fn correlation(&self, d: f64, depth_mm: f64) -> (f64, f64) {
+        self.between_bands(depth_mm, |band| band.correlation_and_slope(d))
+    }
+
     /// Distance and slope for correlation `rho` at `depth_mm` (interpolating between bands).
     pub fn distance(&self, rho: f64, depth_mm: f64) -> (f64, f64) {
+        self.between_bands(depth_mm, |band| band.distance(rho))
+    }
+
+    /// A band's look-up `at` at `depth_mm`: the nearest band's outside the bands, linear in
+    /// depth between the two around it.
+    fn between_bands(&self, depth_mm: f64, at: impl Fn(&BandCurve) -> (f64, f64)) -> (f64, f64) {
         let b = &self.bands;
         if depth_mm <= b[0].depth_mm || b.len() == 1 {
-            return b[0].distance(rho);
+            return at(&b[0]);
         }
         for w in b.windows(2) {
             if depth_mm <= w[1].depth_mm {
                 let t = (depth_mm - w[0].depth_mm) / (w[1].depth_mm - w[0].depth_mm);
-                let (d0, s0) = w[0].distance(rho);
-                let (d1, s1) = w[1].distance(rho);
-                return (d0 + t * (d1 - d0), s0 + t * (s1 - s0));
+                let ((v0, s0), (v1, s1)) = (at(&w[0]), at(&w[1]));
+                return (v0 + t * (v1 - v0), s0 + t * (s1 - s0));
             }
         }
-        b[b.len() - 1].distance(rho)
+        at(&b[b.len() - 1])
     }
 
     pub fn save(&self, file: &Path) -> Result<(), CurveError> {
@@ -204,6 +219,27 @@ mod tests {
             assert!((back - d).abs() < 0.01, "{d} {back}");
             assert!(slope < 0.0);
         }
+        // The forward look-up, with its slope: at a band's depth the inverse of `distance`,
+        // between bands between the two bands' correlations (interpolated in correlation, where
+        // `distance` interpolates in distance), the slope a finite difference's (off the knots).
+        for d in [0.05, 0.33, 0.71] {
+            let (at_band, _) = c.correlation(d, 20.0);
+            assert!((c.distance(at_band, 20.0).0 - d).abs() < 1e-9, "{d}");
+            let (rho, slope) = c.correlation(d, 25.0);
+            let (lo, hi) = (c.correlation(d, 20.0).0, c.correlation(d, 30.0).0);
+            assert!(lo < rho && rho < hi, "{d}: {lo} {rho} {hi}");
+            let h = 1e-4;
+            let fd = (c.correlation(d + h, 25.0).0 - c.correlation(d - h, 25.0).0) / (2.0 * h);
+            assert!(
+                (slope - fd).abs() < 1e-6 && slope < 0.0,
+                "{d}: {slope} {fd}"
+            );
+        }
+        assert_eq!(
+            c.correlation(5.0, 25.0).1,
+            0.0,
+            "beyond the curves: no information"
+        );
         // Between bands: between the two answers.
         let (mid, _) = c.distance(0.5, 25.0);
         let (a, _) = c.distance(0.5, 20.0);

@@ -27,7 +27,10 @@
 //! from the floor two images of one place give (~0.07 mm) to where the curves end; the frame is
 //! placed where they fit best on the believed side of the frame before (small steps back cost
 //! as tremor does); with measured orientations at both frames a pair reads the RANSAC filter's
-//! offset instead. Tilt and yaw are the references' plane slopes combined by their variances.
+//! offset instead. Tilt and yaw are the references' plane slopes combined by their variances;
+//! each plane's tilt is fitted to the patches' correlations against the curves' (every usable
+//! patch, none selected on its measured value), its offset, yaw and uncertainties to their
+//! distances.
 //! The direction of motion turns only through `search_turn`, over the last frames: the frames
 //! since a candidate turn placed anew the other way must explain their pair distances clearly
 //! better, or the track must have come back from its furthest point by more than tremor does;
@@ -89,6 +92,10 @@ pub struct PatchEstimate {
     /// In-plane displacement found by the alignment, mm.
     pub dx_mm: f64,
     pub dy_mm: f64,
+    /// Not mostly noise (see `with_noise_compensation`): the correlation fit of the plane's
+    /// tilt uses it.
+    #[serde(skip)]
+    pub usable: bool,
 }
 
 /// The plane fit against one reference.
@@ -346,6 +353,13 @@ const MIN_NOISE_FACTOR: f64 = 0.5;
 /// The uncertainty given to a distance that carries no information (beyond the curve, or left
 /// out): it then weighs nothing in the plane fit.
 const EXCLUDED_SIGMA_MM: f64 = 10.0;
+/// Independent speckle cells in a patch: σ_ρ = (1 − ρ²) / √cells.
+const PATCH_SPECKLE_CELLS: f64 = 20.0;
+/// The curve's own uncertainty in correlation (calibration noise, a sweep's conditions not the
+/// calibration's), added to a patch's σ_ρ in the correlation fit.
+const CURVE_RHO_SIGMA: f64 = 0.01;
+/// Gauss–Newton steps of the correlation fit (it starts at the distance fit; 2–4 suffice).
+const CORRELATION_FIT_ITERATIONS: usize = 5;
 
 /// Speckle selection's default limit on a patch's intensity contrast (sd / mean): fully developed
 /// speckle has 1 (exponential intensity); 1.5 passes its estimation spread over a patch of ~20
@@ -1256,8 +1270,7 @@ impl SensorlessTracker {
                 }
                 let (d, slope) = self.curves.distance(rho, m.depth_mm);
 
-                // σ_ρ for a patch of ~20 independent speckle cells.
-                let sigma_rho = (1.0 - rho * rho).max(0.01) / 20f64.sqrt();
+                let sigma_rho = (1.0 - rho * rho).max(0.01) / PATCH_SPECKLE_CELLS.sqrt();
                 let mut sigma = if slope < -1e-6 {
                     sigma_rho / -slope
                 } else {
@@ -1267,7 +1280,11 @@ impl SensorlessTracker {
                 // `with_speckle_selection`, `with_noise_compensation`).
                 fit.below_range += usize::from(rho > RHO_CEIL);
                 fit.beyond_range += usize::from(rho < RHO_FLOOR);
-                if noisy
+                // Speckle selection leaves a patch out of the distance fit only: in the tilt's
+                // correlation fit (`correlation_tilt`) leaving patches out on their contrast
+                // tilted the plane (a patch's contrast and its correlation go together).
+                let usable = !noisy;
+                if !usable
                     || !(RHO_FLOOR..=RHO_CEIL).contains(&rho)
                     || self.max_contrast.is_some_and(|limit| m.contrast > limit)
                 {
@@ -1281,6 +1298,7 @@ impl SensorlessTracker {
                     sigma_mm: sigma.min(EXCLUDED_SIGMA_MM),
                     dx_mm: m.dv * self.pitch_mm,
                     dy_mm: m.ds * self.spacing_mm,
+                    usable,
                 });
             }
             // A depth row with more than a third of its patches out of the curves' range is left
@@ -1319,9 +1337,14 @@ impl SensorlessTracker {
             tilt = sol[2].atan();
             solution = Some((inv, sol));
         }
-        let Some((inv, sol)) = solution else {
+        let Some((inv, mut sol)) = solution else {
             return false;
         };
+        // The tilt from the correlations themselves; the offset, the yaw and the uncertainties
+        // stay the distance fit's (see `correlation_tilt`).
+        if let Some(c) = self.correlation_tilt(&self.made[h].fits[r].patches, sol) {
+            sol[2] = c;
+        }
         // Mostly beyond the curves' range: the few patches left in are the uncorrelated ones
         // that happened above the floor, read as too short a distance with too much confidence.
         // Not f − 1: faster than the curves can follow, its deep patches are all there is.
@@ -1346,6 +1369,58 @@ impl SensorlessTracker {
             tilt: sol[2].atan(),
         };
         true
+    }
+}
+
+impl SensorlessTracker {
+    /// The plane's depth slope c (tilt = atan c) fitted in the correlation domain: every usable
+    /// patch's correlation against the curve's at the plane's distance there, σ_ρ from the
+    /// curve's correlation (Gauss–Newton on a, b, c from the distance fit `start`); `None` when
+    /// it does not improve on the start.
+    ///
+    /// Why: the distance fit keeps only the patches whose correlation falls inside the curves'
+    /// window, a selection on the measured value that biases each depth differently — near the
+    /// window's top only the less correlated patches of a depth are in (read long), near its
+    /// floor only the better correlated (read short) — and the deep rows sit near the top
+    /// (their curves fall slowest), so every pair got the same spurious tilt, adding up along
+    /// the sweep. In the correlation domain nothing is selected on the measurement: a patch on
+    /// the curve's flat top weighs little because the curve's slope there is small, not because
+    /// it was dropped. Across the image (yaw) the window selects alike at every column, so the
+    /// distance fit's yaw has no such bias, and the correlation fit's was noisier (worst yaw
+    /// error on the paper's data sets 4.2° against 2.8°). The offset and the uncertainties stay
+    /// the distance fit's too: the direction logic, the speed and the fusion of references rest
+    /// on them (the correlation fit's own covariance trusts the short references more, whose
+    /// tilt errors add up more often).
+    fn correlation_tilt(&self, patches: &[PatchEstimate], start: Vector3<f64>) -> Option<f64> {
+        let cy = (self.samples - 1) as f64 * self.spacing_mm / 2.0;
+        // χ², normal matrix and gradient of the correlation misfit at plane `p`.
+        let misfit = |p: &Vector3<f64>| {
+            let (mut chi2, mut ata, mut atb) = (0.0, Matrix3::zeros(), Vector3::zeros());
+            for q in patches.iter().filter(|q| q.usable) {
+                let row = Vector3::new(1.0, q.x_mm, q.y_mm);
+                let d = row.dot(p);
+                let (model, slope) = self.curves.correlation(d.abs(), q.y_mm + cy);
+                let sigma =
+                    (1.0 - model * model).max(0.02) / PATCH_SPECKLE_CELLS.sqrt() + CURVE_RHO_SIGMA;
+                let (res, w) = (q.correlation - model, 1.0 / (sigma * sigma));
+                let j = row * (slope * d.signum());
+                chi2 += res * res * w;
+                ata += j * j.transpose() * w;
+                atb += j * (res * w);
+            }
+            (chi2, ata, atb)
+        };
+        let (start_chi2, mut ata, mut atb) = misfit(&start);
+        let (mut p, mut chi2) = (start, start_chi2);
+        for _ in 0..CORRELATION_FIT_ITERATIONS {
+            let step = ata.try_inverse()? * atb;
+            p += step;
+            (chi2, ata, atb) = misfit(&p);
+            if step.norm() < 1e-5 {
+                break;
+            }
+        }
+        (chi2 < start_chi2 && p.iter().all(|v| v.is_finite())).then_some(p[2])
     }
 }
 
