@@ -289,11 +289,12 @@ fn drift_corrected_volumes_are_closer_to_the_truth_than_the_images_alone() {
                 .unwrap_or_else(|| panic!("{method}: {session}"))
         };
         let images = ncc("sensorless");
-        // The MT9-B's corrections, batch and as the daemon publishes them. (The 6-DOF fit is
-        // not closer on the direction change: docs/reconstruction.md.)
+        // The MT9-B's corrections, batch and as the daemon publishes them, take out at least a
+        // third of what separates the images' volume from the truth's (1 − NCC). (The 6-DOF
+        // fit is not closer on the direction change: docs/reconstruction.md.)
         for corrected in ["orientation_filtered", "orientation_incremental"] {
             assert!(
-                ncc(corrected) > images + 0.05,
+                1.0 - ncc(corrected) < (1.0 - images) * 2.0 / 3.0,
                 "{corrected} {} against sensorless {images}: {session}",
                 ncc(corrected)
             );

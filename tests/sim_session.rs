@@ -70,7 +70,7 @@ fn same_seed_same_bytes() {
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     session::run(&s, &a).unwrap();
     session::run(&s, &b).unwrap();
-    for f in [
+    let files = [
         "rf.cap",
         "sensor.cap",
         "tracker.cap",
@@ -78,12 +78,35 @@ fn same_seed_same_bytes() {
         "truth/frames.csv",
         "truth/sensor.csv",
         "truth/tracker.csv",
-    ] {
+    ];
+    for f in files {
         assert!(
             std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(),
             "{f} differs"
         );
     }
+    // The bytes themselves against a digest kept in the repository: a change in what the
+    // simulator writes for this seed (physics, noise, file layout) shows here, not only a change
+    // between two runs. When the change is meant, FREEHAND_UPDATE_DIGEST=1 rewrites the file.
+    let digest: String = files
+        .iter()
+        .map(|f| {
+            let crc = crc32fast::hash(&std::fs::read(a.join(f)).unwrap());
+            format!("{crc:08x}  {f}\n")
+        })
+        .collect();
+    let stored = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/same-seed-session.crc32");
+    if std::env::var_os("FREEHAND_UPDATE_DIGEST").is_some() {
+        std::fs::write(&stored, &digest).unwrap();
+    }
+    let expected = std::fs::read_to_string(&stored).unwrap_or_default();
+    assert_eq!(
+        digest,
+        expected,
+        "the simulator's output for this seed is not what {} holds: if the change is meant, \
+         rerun with FREEHAND_UPDATE_DIGEST=1 and commit the file",
+        stored.display()
+    );
     s.seed += 1;
     let c = dir.path().join("c");
     session::run(&s, &c).unwrap();
