@@ -45,9 +45,6 @@ use freehand_clock::HostTime;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::collections::VecDeque;
 
-/// Segments made at construction: the live one, one closed and being finished, one spare.
-const SEGMENTS: usize = 3;
-
 /// The tracking stage's settings.
 #[derive(Clone, Debug)]
 pub struct HybridConfig {
@@ -63,6 +60,11 @@ pub struct HybridConfig {
     pub grid: PatchGrid,
     /// The elevational speeds the tracker is trusted at (mm/s), for the speed flags.
     pub speed_range_mm_s: [f64; 2],
+    /// Closed sweeps the caller may hold at once before it gives them back by
+    /// [`HybridTracker::recycle`] (waiting for refinements, being finished): the tracker makes
+    /// that many segments besides the live one and a spare, so that no sweep's buffers are made
+    /// after construction.
+    pub closed_sweeps_held: usize,
 }
 
 /// One frame's input.
@@ -277,8 +279,9 @@ impl HybridTracker {
     pub fn new(config: HybridConfig, curves: Option<DecorrelationCurves>) -> HybridTracker {
         let tracker = curves
             .map(|c| SensorlessTracker::new(c, config.grid.clone(), config.references.clone()));
-        let mut spare = Vec::with_capacity(2 * SEGMENTS);
-        spare.extend((0..SEGMENTS).map(|_| Segment::new(&config)));
+        let segments = config.closed_sweeps_held + 2;
+        let mut spare = Vec::with_capacity(segments);
+        spare.extend((0..segments).map(|_| Segment::new(&config)));
         HybridTracker {
             boundaries: SweepBoundaries::new(config.sweep),
             heading: HeadingMonitor::new(HeadingConfig::default()),
@@ -670,6 +673,7 @@ mod tests {
                 references: vec![1, 2],
                 grid: PatchGrid::default(),
                 speed_range_mm_s: [1.0, 10.0],
+                closed_sweeps_held: 1,
             },
             None,
         )
@@ -845,6 +849,6 @@ mod tests {
             .first
             .values()
             .all(|u| u.flags & flags::SENSORLESS_LOST != 0));
-        assert!(h.spare.len() >= SEGMENTS - 1);
+        assert!(h.spare.len() > h.config.closed_sweeps_held);
     }
 }

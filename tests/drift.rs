@@ -214,6 +214,7 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
             references: vec![1, 2, 3],
             grid: PatchGrid::default(),
             speed_range_mm_s: [0.5, 20.0],
+            closed_sweeps_held: 1,
         },
         Some(DecorrelationCurves::load(&curves).unwrap()),
     );

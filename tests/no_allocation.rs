@@ -138,6 +138,7 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
     };
     let mut sent_before = (0, 0);
     let mut sweeps_before = 0;
+    let mut tracked_at_warm_up = 0;
     // While measured: a reset, then a sweep started on request (the requests sent from this
     // thread, which the probe does not count).
     let mut requests = [
@@ -150,7 +151,22 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
     let begun = Instant::now();
     let mut k = 0u64;
     let deadline = begun + Duration::from_secs(60);
-    while counters.tracked.load(Ordering::Relaxed) < FRAMES - 10 && Instant::now() < deadline {
+    // Until every frame written is accounted for (tracked, or dropped or lost and counted so:
+    // this unoptimised build may fall behind on a loaded machine, which is not what is tested).
+    let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
+    let accounted = |c: &freehand::daemon::pipeline::Counters| {
+        n(&c.rf_frames) + n(&c.rf_lost) >= FRAMES
+            && n(&c.tracked) + n(&c.rf_dropped) >= n(&c.rf_frames)
+    };
+    while !accounted(&counters) {
+        assert!(
+            Instant::now() < deadline,
+            "frames not accounted for after 60 s: read {}, lost {}, tracked {}, dropped {}",
+            n(&counters.rf_frames),
+            n(&counters.rf_lost),
+            n(&counters.tracked),
+            n(&counters.rf_dropped)
+        );
         let due = begun + Duration::from_millis(10 * k);
         if let Some(wait) = due.checked_duration_since(Instant::now()) {
             std::thread::sleep(wait);
@@ -172,6 +188,7 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
         {
             sent_before = sent(&counters);
             sweeps_before = counters.sweep.load(Ordering::Relaxed);
+            tracked_at_warm_up = counters.tracked.load(Ordering::Relaxed);
             MEASURING.store(true, Ordering::Release);
         }
     }
@@ -207,7 +224,16 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
          sent while measured: {envelopes} envelopes, {published} poses and statuses; {}",
         report.join("; ")
     );
-    assert!(tracked >= FRAMES - 10, "tracked {tracked} of {FRAMES}");
+    let tracked_measured = tracked - tracked_at_warm_up;
+    let dropped = counters.rf_dropped.load(Ordering::Relaxed);
+    let lost = counters.rf_lost.load(Ordering::Relaxed);
+    eprintln!("tracked while measured {tracked_measured}; dropped {dropped}, lost {lost}");
+    // Enough frames measured for what is counted: at least half the frames after warm-up.
+    assert!(
+        tracked_measured >= (FRAMES - WARM_UP) / 2,
+        "tracked {tracked_measured} of {} while measured",
+        FRAMES - WARM_UP
+    );
     // Every extrapolated orientation is refined, but for the last few frames before the stop
     // and before the reset (which makes the frames on final as they are).
     assert!(

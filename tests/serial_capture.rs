@@ -23,7 +23,14 @@ impl LinkObserver for Shared {
     }
 }
 
-fn record_live(capture: &Path, link: &Path, seconds: u64) -> Vec<Sample> {
+/// Longer than any recording here takes on a loaded machine: reached only when the samples
+/// awaited never come.
+const DEADLINE: Duration = Duration::from_secs(90);
+
+/// Records a live session: unplugged for 0.4 s after 80 samples, stopped once `after_replug`
+/// samples have come since (counts, not times: a loaded machine makes the run slower, not
+/// different).
+fn record_live(capture: &Path, link: &Path, after_replug: usize) -> Vec<Sample> {
     let mut options = EmulatorOptions::new(link);
     options.corrupt_rate = 1e-3;
     let emulator = emulator::spawn(options).unwrap();
@@ -42,12 +49,23 @@ fn record_live(capture: &Path, link: &Path, seconds: u64) -> Vec<Sample> {
             .with_observer(Box::new(Shared(recorder.clone())))
             .unwrap();
         let task = tokio::spawn(driver.run(tx, stop_rx));
-        tokio::time::sleep(Duration::from_millis(1200)).await;
-        emulator.unplug(Duration::from_millis(400));
-        tokio::time::sleep(Duration::from_secs(seconds)).await;
+        let start = std::time::Instant::now();
+        let mut samples: Vec<Sample> = Vec::new();
+        let mut unplugged = false;
+        while samples.iter().filter(|s| s.epoch >= 2).count() < after_replug {
+            assert!(start.elapsed() < DEADLINE, "{} samples", samples.len());
+            if let Ok(Some(Event::Sample(s))) =
+                tokio::time::timeout(Duration::from_millis(20), rx.recv()).await
+            {
+                samples.push(s);
+            }
+            if !unplugged && samples.len() >= 80 {
+                emulator.unplug(Duration::from_millis(400));
+                unplugged = true;
+            }
+        }
         stop_tx.send(true).unwrap();
         task.await.unwrap();
-        let mut samples = Vec::new();
         while let Ok(e) = rx.try_recv() {
             if let Event::Sample(s) = e {
                 samples.push(s);
@@ -79,12 +97,7 @@ fn replayed(capture: &Path) -> (Vec<Sample>, freehand::capture::serial::ReplaySu
 fn replay_gives_the_live_samples_and_the_same_every_time() {
     let dir = tempfile::tempdir().unwrap();
     let capture = dir.path().join("mt9b.cap");
-    let live = record_live(&capture, &dir.path().join("mt9b"), 2);
-    assert!(live.len() > 150, "{}", live.len());
-    assert!(
-        live.iter().any(|s| s.epoch >= 2),
-        "the unplug is in the capture"
-    );
+    let live = record_live(&capture, &dir.path().join("mt9b"), 150);
 
     let (first, summary) = replayed(&capture);
     let (second, _) = replayed(&capture);
@@ -99,7 +112,7 @@ fn replay_gives_the_live_samples_and_the_same_every_time() {
 fn truncated_capture_replays_up_to_its_last_complete_record() {
     let dir = tempfile::tempdir().unwrap();
     let capture = dir.path().join("cut.cap");
-    record_live(&capture, &dir.path().join("mt9b-cut"), 1);
+    record_live(&capture, &dir.path().join("mt9b-cut"), 60);
     let (full, _) = replayed(&capture);
     let bytes = std::fs::read(&capture).unwrap();
     // Cut inside the record that spans two thirds of the file (docs/capture-format.md: a

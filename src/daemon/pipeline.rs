@@ -68,7 +68,7 @@ const POSE_QUEUE: usize = 4096;
 const IDLE: Duration = Duration::from_millis(20);
 /// Closed sweeps queued for the finish thread (a sweep is seconds long, its fit a fraction of
 /// a second: more means the finish thread cannot keep up, and the tracking stage finishes it).
-const CLOSED_QUEUE: usize = super::track::CLOSING;
+const CLOSED_QUEUE: usize = super::track::WITH_FINISHER;
 /// Final revisions the publisher sends between two looks at the first poses' queue (a send
 /// takes tens of microseconds; a sweep's final revisions come 1800 at once).
 const FINALS_PER_TURN: usize = 16;

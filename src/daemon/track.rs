@@ -18,8 +18,13 @@ use std::collections::VecDeque;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-/// Closed sweeps held until their frames' orientations are refined.
-pub const CLOSING: usize = 4;
+/// Closed sweeps held until their frames' orientations are refined (a sweep ends by a held
+/// probe, a length or a request: two within the refinement window are already a flood of
+/// requests; a third finishes the oldest here).
+pub const CLOSING: usize = 2;
+/// Closed sweeps with the finish thread at most: queued, being finished, or finished and on
+/// their way back. More, and the tracking stage finishes the sweep itself.
+pub const WITH_FINISHER: usize = 3;
 /// Frames whose orientation waits for its refinement (2 s at 30 frames/s).
 const REFINE_QUEUE: usize = 64;
 
@@ -76,6 +81,11 @@ pub struct TrackCore {
     /// A frame's refinement is given up when the sensor has said nothing about it by then.
     give_up: Duration,
     closing: VecDeque<ClosedSweep>,
+    /// Closed sweeps finished here because `closing` was full, their buffers to go back to the
+    /// tracker once the call that ended them returns.
+    finished_here: Vec<ClosedSweep>,
+    /// Closed sweeps handed to the finish thread and not yet back.
+    with_finisher: usize,
     skipped: bool,
     early_start: bool,
     /// Sweeps before this core's (a core restarted for a recording numbers on).
@@ -87,6 +97,7 @@ pub struct TrackCore {
 fn emitter<'a, S: TrackSink>(
     sink: &'a mut S,
     closing: &'a mut VecDeque<ClosedSweep>,
+    finished_here: &'a mut Vec<ClosedSweep>,
     lost: &'a mut bool,
 ) -> impl FnMut(Output<'_>) + 'a {
     move |o| match o {
@@ -96,9 +107,14 @@ fn emitter<'a, S: TrackSink>(
         }
         Output::SweepEnded(closed) => {
             if closing.len() == closing.capacity() {
-                // Cannot happen (sweeps go on as their frames are refined), but never grow.
+                // Sweeps ending faster than their frames are refined (requests): the oldest is
+                // final as it is, and its buffers go back to the tracker after this call.
                 let mut oldest = closing.pop_front().expect("full");
                 oldest.finish(&mut |u| sink.pose(u));
+                // One call ends one sweep (room for a second: a new geometry's reset).
+                if finished_here.len() < finished_here.capacity() {
+                    finished_here.push(oldest);
+                }
             }
             closing.push_back(closed);
         }
@@ -116,6 +132,8 @@ impl TrackCore {
             to_refine: VecDeque::with_capacity(REFINE_QUEUE),
             give_up: a.missing_after + a.smoothing + a.offset,
             closing: VecDeque::with_capacity(CLOSING),
+            finished_here: Vec::with_capacity(2),
+            with_finisher: 0,
             skipped: false,
             early_start: false,
             first_sweep: 0,
@@ -137,7 +155,7 @@ impl TrackCore {
     pub fn request(&mut self, request: Request, sink: &mut impl TrackSink) {
         tracing::info!(?request, "control request");
         let mut lost = false;
-        let mut out = emitter(sink, &mut self.closing, &mut lost);
+        let mut out = emitter(sink, &mut self.closing, &mut self.finished_here, &mut lost);
         match self.hybrid.as_mut() {
             Some(h) => match request {
                 Request::StartSweep => h.request_start(&mut out),
@@ -147,6 +165,8 @@ impl TrackCore {
             // Before the first frame: a start waits for it; an end or a reset undoes it.
             None => self.early_start = request == Request::StartSweep,
         }
+        drop(out);
+        self.keep_finished_here();
         if request == Request::Reset {
             self.aligner.clear();
             self.to_refine.clear();
@@ -197,19 +217,43 @@ impl TrackCore {
             }
             let c = self.closing.pop_front().expect("a front");
             changed = true;
-            if let Err(mut c) = sink.finish(c) {
-                add(&counters.sweeps_finished_inline);
-                c.finish(&mut |u| sink.pose(u));
-                self.recycle(c);
+            // The finish thread takes at most `WITH_FINISHER` (a starved one — it runs at idle
+            // priority — would otherwise hold every sweep's buffers, and the next sweeps' would
+            // be made on the frame path); where the sweep is finished changes no pose.
+            let handed = if self.with_finisher < WITH_FINISHER {
+                sink.finish(c)
+            } else {
+                Err(c)
+            };
+            match handed {
+                Ok(()) => self.with_finisher += 1,
+                Err(mut c) => {
+                    add(&counters.sweeps_finished_inline);
+                    c.finish(&mut |u| sink.pose(u));
+                    self.keep(c);
+                }
             }
         }
         changed
     }
 
-    /// A finished sweep's buffers, for a next sweep.
+    /// A sweep the finish thread has finished, back: its buffers for a next sweep.
     pub fn recycle(&mut self, closed: ClosedSweep) {
+        self.with_finisher = self.with_finisher.saturating_sub(1);
+        self.keep(closed);
+    }
+
+    /// A finished sweep's buffers to the tracker, for a next sweep.
+    fn keep(&mut self, closed: ClosedSweep) {
         if let Some(h) = self.hybrid.as_mut() {
             h.recycle(closed);
+        }
+    }
+
+    /// The sweeps the last call's emitter finished, back to the tracker.
+    fn keep_finished_here(&mut self) {
+        while let Some(c) = self.finished_here.pop() {
+            self.keep(c);
         }
     }
 
@@ -241,7 +285,7 @@ impl TrackCore {
         }
         let envelope = &slot.envelope;
         let mut lost = false;
-        let mut out = emitter(sink, &mut self.closing, &mut lost);
+        let mut out = emitter(sink, &mut self.closing, &mut self.finished_here, &mut lost);
         if self
             .tracked_geometry
             .is_some_and(|g| g != envelope.geometry)
@@ -269,6 +313,9 @@ impl TrackCore {
                     references: config.tracking.references.clone(),
                     grid: Default::default(),
                     speed_range_mm_s: config.tracking.speed_range_mm_s,
+                    // Closing, with the finish thread, or finished here and not yet back (one
+                    // call ends one sweep: a frame's, a request's).
+                    closed_sweeps_held: CLOSING + WITH_FINISHER + 1,
                 },
                 config.curves.clone(),
             )
@@ -301,13 +348,19 @@ impl TrackCore {
         counters.sweep.store(sweep, Ordering::Relaxed);
         counters.in_sweep.store(on as u32, Ordering::Relaxed);
         add(&counters.tracked);
+        self.keep_finished_here();
     }
 
     /// The stage stops: the frames not yet final get their final revision, here.
     pub fn finish(&mut self, sink: &mut impl TrackSink) {
         let mut lost = false;
         if let Some(h) = self.hybrid.as_mut() {
-            h.reset(&mut emitter(sink, &mut self.closing, &mut lost));
+            h.reset(&mut emitter(
+                sink,
+                &mut self.closing,
+                &mut self.finished_here,
+                &mut lost,
+            ));
         }
         while let Some(mut c) = self.closing.pop_front() {
             c.finish(&mut |u| sink.pose(u));

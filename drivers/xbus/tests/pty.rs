@@ -1,28 +1,72 @@
 //! End to end over a pseudo-terminal: the serial driver against the emulated MT9-B, with the
 //! faults a cart sees — corrupted bytes, the wrong baud rate, an unplugged cable.
+//!
+//! The runs end on what they wait for (a count of samples, samples after a fault), not after a
+//! time, and the faults are put in on a count too: a loaded machine makes them slower, not
+//! different. `DEADLINE` only stops a run that would otherwise never end. The one wall-clock
+//! claim left is the driver's own: streaming resumes within 2 s of a replug, timed from the
+//! replug itself.
 
+use freehand_clock::HostTime;
 use freehand_xbus::emulator::{
     self, DeviceSpec, EmittedSample, EmulatorOptions, SensorErrors, StoredSettings,
 };
-use freehand_xbus::{Baud, Driver, Event, PortSettings, Session, SessionConfig};
+use freehand_xbus::{
+    Baud, Driver, DriverStats, Event, PortSettings, Sample, Session, SessionConfig,
+};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use tokio::sync::{mpsc, watch};
 
+/// Longer than any run takes on a loaded machine; reached only when the awaited never comes.
+const DEADLINE: Duration = Duration::from_secs(90);
+
 struct Run {
-    events: Vec<(Instant, Event)>,
+    /// Each event with the host time it reached the consumer.
+    events: Vec<(HostTime, Event)>,
     session: Session,
 }
 
-/// Something to do to the emulator part way through a run.
-type Intervention<'a> = (Duration, &'a dyn Fn(&emulator::EmulatorHandle));
+impl Run {
+    fn samples(&self) -> Vec<Sample> {
+        samples_in(&self.events)
+    }
+}
 
-/// Runs the driver against `emulator` for `duration`, calling `during` once after its time.
+fn samples_in(events: &[(HostTime, Event)]) -> Vec<Sample> {
+    events
+        .iter()
+        .filter_map(|(_, e)| match e {
+            Event::Sample(s) => Some(*s),
+            _ => None,
+        })
+        .collect()
+}
+
+/// Samples of connection `epoch` or later.
+fn samples_from_epoch(events: &[(HostTime, Event)], epoch: u32) -> usize {
+    events
+        .iter()
+        .filter(|(_, e)| matches!(e, Event::Sample(s) if s.epoch >= epoch))
+        .count()
+}
+
+/// A condition on the events so far, each with the time it reached the consumer.
+type Condition<'a> = &'a dyn Fn(&[(HostTime, Event)]) -> bool;
+
+/// Something to do to the emulator once the events so far satisfy a condition.
+struct Intervention<'a> {
+    when: Condition<'a>,
+    then: &'a dyn Fn(&emulator::EmulatorHandle),
+}
+
+/// Runs the driver against `emulator` until the events satisfy `until`, doing `during` once
+/// on the way.
 fn drive(
     emulator: &emulator::EmulatorHandle,
     port: PortSettings,
     config: SessionConfig,
-    duration: Duration,
+    until: Condition<'_>,
     during: Option<Intervention<'_>>,
 ) -> Run {
     let _ = tracing_subscriber::fmt()
@@ -41,38 +85,40 @@ fn drive(
         let start = Instant::now();
         let mut events = Vec::new();
         let mut pending = during;
-        while start.elapsed() < duration {
-            if let Some((at, f)) = pending {
-                if start.elapsed() >= at {
-                    f(emulator);
+        while !until(&events) {
+            assert!(
+                start.elapsed() < DEADLINE,
+                "not there after {DEADLINE:?}: {} events, {} samples",
+                events.len(),
+                samples_in(&events).len()
+            );
+            if let Some(i) = &pending {
+                if (i.when)(&events) {
+                    (i.then)(emulator);
                     pending = None;
                 }
             }
             if let Ok(Some(e)) = tokio::time::timeout(Duration::from_millis(20), rx.recv()).await {
-                events.push((Instant::now(), e));
+                events.push((HostTime::now(), e));
             }
         }
+        assert!(pending.is_none(), "the intervention was never made");
         stop_tx.send(true).unwrap();
         let session = task.await.unwrap();
         while let Ok(e) = rx.try_recv() {
-            events.push((Instant::now(), e));
+            events.push((HostTime::now(), e));
         }
         Run { events, session }
     })
 }
 
-fn samples(run: &Run) -> Vec<freehand_xbus::Sample> {
-    run.events
-        .iter()
-        .filter_map(|(_, e)| match e {
-            Event::Sample(s) => Some(*s),
-            _ => None,
-        })
-        .collect()
-}
-
 fn link(name: &str) -> std::path::PathBuf {
     std::env::temp_dir().join(format!("freehand-test-{}-{name}", std::process::id()))
+}
+
+/// True once `n` samples have come.
+fn samples_at_least(n: usize) -> impl Fn(&[(HostTime, Event)]) -> bool {
+    move |events| samples_in(events).len() >= n
 }
 
 #[test]
@@ -87,7 +133,7 @@ fn configures_and_streams_over_a_pty() {
         &emulator,
         PortSettings::new(emulator.link()),
         SessionConfig::default(),
-        Duration::from_secs(3),
+        &samples_at_least(250),
         None,
     );
     assert!(
@@ -97,8 +143,7 @@ fn configures_and_streams_over_a_pty() {
         "{:?}",
         run.events.first()
     );
-    let s = samples(&run);
-    assert!(s.len() > 200, "{} samples in 3 s", s.len());
+    let s = run.samples();
     assert!(s.windows(2).all(|w| w[1].time.counter > w[0].time.counter));
     assert!(s.iter().all(|x| x.time.acquired <= x.time.arrival));
     assert_eq!(run.session.stats().decoder.checksum_errors, 0);
@@ -117,11 +162,10 @@ fn corrupted_bytes_never_make_a_corrupt_sample() {
         &emulator,
         PortSettings::new(emulator.link()),
         SessionConfig::default(),
-        Duration::from_secs(5),
+        &samples_at_least(400),
         None,
     );
-    let s = samples(&run);
-    assert!(s.len() > 300, "{}", s.len());
+    let s = run.samples();
     let truth = truth.lock().unwrap();
     for x in &s {
         // The device's counter restarts when measurement starts; match on the raw counter and
@@ -145,42 +189,44 @@ fn corrupted_bytes_never_make_a_corrupt_sample() {
 fn unplug_and_replug_resumes_within_two_seconds_and_reports_the_gap() {
     let emulator = emulator::spawn(EmulatorOptions::new(link("unplug"))).unwrap();
     let unplug_for = Duration::from_millis(1500);
-    let unplugged_at = Duration::from_secs(2);
+    let unplugged_at = Mutex::new(None);
     let run = drive(
         &emulator,
         PortSettings::new(emulator.link()),
         SessionConfig::default(),
-        Duration::from_secs(7),
-        Some((unplugged_at, &move |e: &emulator::EmulatorHandle| {
-            e.unplug(unplug_for)
-        })),
+        &|events| samples_from_epoch(events, 2) >= 100,
+        Some(Intervention {
+            when: &samples_at_least(150),
+            then: &|e| {
+                *unplugged_at.lock().unwrap() = Some(HostTime::now());
+                e.unplug(unplug_for)
+            },
+        }),
     );
-    let start = run.events[0].0;
     let gap = run
         .events
         .iter()
-        .find_map(|(at, e)| match e {
-            Event::Gap(g) => Some((*at, *g)),
+        .find_map(|(_, e)| match e {
+            Event::Gap(g) => Some(*g),
             _ => None,
         })
         .expect("the gap is reported");
-    assert!(gap.1.duration() >= unplug_for, "{:?}", gap.1);
-    assert!(gap.1.missed_samples >= 140, "{:?}", gap.1);
-    // Streaming resumed within 2 s of the replug.
-    let replugged = start + unplugged_at + unplug_for;
+    assert!(gap.duration() >= unplug_for, "{gap:?}");
+    assert!(gap.missed_samples >= 140, "{gap:?}");
+    // Streaming resumed within 2 s of the replug (the emulator replugs `unplug_for` after the
+    // call, which it returns from at once).
+    let replugged = unplugged_at.lock().unwrap().expect("unplugged") + unplug_for;
     let resumed = run
         .events
         .iter()
-        .find(|(at, e)| *at > replugged && matches!(e, Event::Sample(_)))
+        .find(|(_, e)| matches!(e, Event::Sample(s) if s.epoch >= 2))
         .expect("samples after the replug")
         .0;
+    let after = resumed.saturating_duration_since(replugged);
     assert!(
-        resumed - replugged < Duration::from_secs(2),
-        "resumed {:?} after the replug",
-        resumed - replugged
+        after < Duration::from_secs(2),
+        "resumed {after:?} after the replug"
     );
-    let s = samples(&run);
-    assert!(s.last().unwrap().epoch >= 2);
 }
 
 #[test]
@@ -200,16 +246,11 @@ fn baud_rate_is_autodetected() {
         &emulator,
         port,
         SessionConfig::default(),
-        Duration::from_secs(6),
+        &samples_at_least(100),
         None,
     );
-    let s = samples(&run);
-    assert!(
-        s.len() > 100,
-        "{} samples; events {:?}",
-        s.len(),
-        run.events.iter().take(5).collect::<Vec<_>>()
-    );
+    let s = run.samples();
+    assert!(s.windows(2).all(|w| w[1].time.counter > w[0].time.counter));
 }
 
 #[test]
@@ -219,11 +260,11 @@ fn a_stalled_device_is_reopened_and_the_gap_reported() {
         &emulator,
         PortSettings::new(emulator.link()),
         SessionConfig::default(),
-        Duration::from_secs(6),
-        Some((
-            Duration::from_millis(1500),
-            &|e: &emulator::EmulatorHandle| e.stall(Duration::from_millis(1500)),
-        )),
+        &|events| samples_from_epoch(events, 2) >= 150,
+        Some(Intervention {
+            when: &samples_at_least(100),
+            then: &|e| e.stall(Duration::from_millis(1500)),
+        }),
     );
     assert!(
         run.events
@@ -239,9 +280,20 @@ fn a_stalled_device_is_reopened_and_the_gap_reported() {
         gap.is_some_and(|g| g.duration() >= Duration::from_millis(1400)),
         "{gap:?}"
     );
-    let s = samples(&run);
-    let after = s.iter().filter(|x| x.epoch >= 2).count();
-    assert!(after > 150, "{after} samples after the stall");
+}
+
+/// The driver's statistics once they satisfy `f`.
+async fn wait_for(
+    stats: &watch::Receiver<DriverStats>,
+    what: &str,
+    f: impl Fn(&DriverStats) -> bool,
+) -> DriverStats {
+    let mut stats = stats.clone();
+    let seen = tokio::time::timeout(DEADLINE, stats.wait_for(|s| f(s)))
+        .await
+        .unwrap_or_else(|_| panic!("never {what}"))
+        .expect("the driver runs");
+    *seen
 }
 
 #[test]
@@ -251,31 +303,41 @@ fn a_consumer_that_stops_reading_loses_old_samples_never_a_control_event() {
         .enable_all()
         .build()
         .unwrap();
-    let events = rt.block_on(async {
-        // A consumer with room for 8 events that reads nothing for 6 s, while the device is
-        // unplugged (1.5 s) and comes back.
+    let (events, dropped) = rt.block_on(async {
+        // A consumer with room for 8 events that reads nothing while the device streams, is
+        // unplugged (1.5 s), comes back and streams on until the driver's backlog has overflowed;
+        // the driver's statistics say when each has happened.
         let (tx, mut rx) = mpsc::channel(8);
         let (stop_tx, stop_rx) = watch::channel(false);
         let driver = Driver::new(
             PortSettings::new(emulator.link()),
             Session::new(SessionConfig::default()),
         );
+        let stats = driver.stats();
         let task = tokio::spawn(driver.run(tx, stop_rx));
-        tokio::time::sleep(Duration::from_secs(2)).await;
+        wait_for(&stats, "100 samples", |s| s.session.samples >= 100).await;
         emulator.unplug(Duration::from_millis(1500));
-        tokio::time::sleep(Duration::from_secs(4)).await;
+        wait_for(&stats, "the link lost", |s| s.link_losses >= 1).await;
+        let now = wait_for(&stats, "the backlog overflowed after the replug", |s| {
+            s.session.gaps >= 1 && s.dropped_events >= 150
+        })
+        .await;
+        // Read what was kept: every sample made so far but those dropped (a few more may go
+        // before the reading catches up), and every event before them.
+        let kept = (now.session.samples - now.dropped_events) as usize - 16;
+        let start = Instant::now();
         let mut events = Vec::new();
-        let until = Instant::now() + Duration::from_millis(500);
-        while Instant::now() < until {
-            if let Ok(Some(e)) = tokio::time::timeout(Duration::from_millis(20), rx.recv()).await {
-                events.push(e);
+        while samples_in(&events).len() < kept {
+            assert!(start.elapsed() < DEADLINE, "{} events read", events.len());
+            if let Some(e) = rx.recv().await {
+                events.push((HostTime::now(), e));
             }
         }
         stop_tx.send(true).unwrap();
         task.await.unwrap();
-        events
+        (events, now.dropped_events)
     });
-    let count = |f: fn(&Event) -> bool| events.iter().filter(|e| f(e)).count();
+    let count = |f: fn(&Event) -> bool| events.iter().filter(|(_, e)| f(e)).count();
     let identified = count(|e| matches!(e, Event::Identified(_)));
     let measuring = count(|e| matches!(e, Event::Measuring(_)));
     let gaps = count(|e| matches!(e, Event::Gap(_)));
@@ -284,15 +346,27 @@ fn a_consumer_that_stops_reading_loses_old_samples_never_a_control_event() {
         (2, 2, 1),
         "every control event kept: identified and measuring before and after the unplug, the gap"
     );
-    // The samples kept are the newest: the last ones come from after the replug.
-    let s: Vec<_> = events
-        .iter()
-        .filter_map(|e| match e {
-            Event::Sample(s) => Some(*s),
-            _ => None,
-        })
-        .collect();
-    assert!(s.last().is_some_and(|x| x.epoch >= 2), "{:?}", s.last());
+    // The samples dropped are the oldest: every one from before the unplug but those the
+    // consumer's queue held, then the first since the replug (more than the backlog's room had
+    // to go, so the control events were among the oldest held: checked, the test fails when the
+    // backlog drops its oldest event whatever it is). Those kept run on to the newest, one
+    // counter after another.
+    assert!(dropped >= 150);
+    let s = samples_in(&events);
+    let after: Vec<_> = s.iter().filter(|x| x.epoch >= 2).collect();
+    let before = s.len() - after.len();
+    assert!(before <= 8, "{before} samples kept from before the unplug");
+    assert!(
+        after.len() > 900,
+        "{} samples after the replug",
+        after.len()
+    );
+    assert!(
+        after
+            .windows(2)
+            .all(|w| w[1].time.counter == w[0].time.counter + 1),
+        "a sample between the oldest and the newest kept was dropped"
+    );
 }
 
 /// An observer as slow as a capture disk that stalls: 30 ms per read chunk.
@@ -315,7 +389,7 @@ fn a_slow_observer_does_not_hold_up_the_samples() {
         .enable_all()
         .build()
         .unwrap();
-    let (samples, after_stop) = rt.block_on(async {
+    let (mut delays, after_stop, unobserved) = rt.block_on(async {
         let (tx, mut rx) = mpsc::channel(4096);
         let (stop_tx, stop_rx) = watch::channel(false);
         let driver = Driver::new(
@@ -324,22 +398,33 @@ fn a_slow_observer_does_not_hold_up_the_samples() {
         )
         .with_observer(Box::new(SlowObserver(observed.clone())))
         .unwrap();
+        let stats = driver.stats();
         let task = tokio::spawn(driver.run(tx, stop_rx));
+        // How long each sample took from its last byte's arrival to the consumer.
+        let mut delays = Vec::new();
         let start = Instant::now();
-        let mut samples = 0;
-        while start.elapsed() < Duration::from_secs(4) {
-            if let Ok(Some(Event::Sample(_))) =
-                tokio::time::timeout(Duration::from_millis(20), rx.recv()).await
-            {
-                samples += 1;
+        while delays.len() < 300 {
+            assert!(start.elapsed() < DEADLINE, "{} samples", delays.len());
+            if let Some(Event::Sample(s)) = rx.recv().await {
+                delays.push(HostTime::now().saturating_duration_since(s.time.arrival));
             }
         }
         stop_tx.send(true).unwrap();
         task.await.unwrap();
-        (samples, *observed.lock().unwrap())
+        let unobserved = stats.borrow().unobserved_events;
+        (delays, *observed.lock().unwrap(), unobserved)
     });
-    // 100 Hz after a handshake of well under a second: nearly 400 samples, in time, whatever
-    // the observer does; it catches up by the driver's end (every event observed).
-    assert!(samples > 280, "{samples} samples in 4 s");
+    // A sample reaches the consumer 10-20 ms after its last byte (the session holds it until
+    // its neighbour has confirmed its counter). Were the observer on the driver's path (checked:
+    // a blocking hand-over to it), every chunk read would wait its 30 ms and the samples fall
+    // seconds behind (median 5.4 s). The observer catches up by the driver's end (every event it
+    // took observed) or counts what it could not take.
+    delays.sort();
+    let median = delays[delays.len() / 2];
+    assert!(
+        median < Duration::from_millis(100),
+        "median delay {median:?}"
+    );
     assert!(after_stop > 10, "{after_stop} events observed");
+    eprintln!("median delay {median:?}, {after_stop} observed, {unobserved} unobserved");
 }
