@@ -146,7 +146,9 @@ fn sensor_streams_reproduce_noise_latency_and_calibration() {
     assert!(samples.len() > 380, "{}", samples.len());
     // Stamps: each replayed sample's estimated acquisition time against the time the simulator
     // took it (truth/sensor.csv, by counter; one connection here), after the clock model's first
-    // second. docs/simulator.md: within 1 ms (measured: mean −0.79 ms, sd 0.28 ms).
+    // second. docs/simulator.md: within 0.1 ms — the link's 0.1 ms steps — (measured: worst
+    // 0.058 ms, mean +0.021 ms, sd 0.010 ms; before the clock model fitted the device's drift
+    // from the first second, mean −0.79 ms, sd 0.28 ms, worst 1.28 ms).
     let truth: std::collections::HashMap<u64, u64> =
         freehand::session_dir::SessionDir::new(dir.path())
             .read_truth_sensor()
@@ -180,7 +182,7 @@ fn sensor_streams_reproduce_noise_latency_and_calibration() {
         .sqrt();
     eprintln!("replayed stamps: median |error| {median:.4} ms, worst {worst:.4} ms, mean {mean:+.4} ms, sd {sd:.4} ms");
     assert!(
-        worst <= 1.5 && mean.abs() <= 1.0 && sd <= 0.5,
+        worst <= 0.1 && mean.abs() <= 0.05 && sd <= 0.05,
         "stamp errors: mean {mean} ms, sd {sd} ms, worst {worst} ms"
     );
     let o = s.sensor.global_from_phantom();

@@ -15,6 +15,9 @@
 use crate::HostTime;
 use std::collections::VecDeque;
 
+/// The clock drift a device may have (Xsens: up to a millisecond per second), as a fraction.
+pub const MAX_DRIFT: f64 = 1e-3;
+
 /// A straight-line map from device ticks to host time.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ClockFit {
@@ -48,9 +51,16 @@ pub struct ClockModel {
     /// The rate used while the window is too short to fit one: the nominal rate, or the last
     /// rate fitted before a reset (a device's clock keeps its rate across a reconnect).
     prior_ns_per_tick: f64,
-    /// True when the current fit's slope was fitted (not the prior).
+    /// True when the current fit's slope was fitted over a long enough window to be reported
+    /// and kept as the prior.
     rate_fitted: bool,
+    /// True when `prior_ns_per_tick` was fitted before a reset (not the nominal rate).
+    prior_fitted: bool,
     max_rate_error: f64,
+    /// Pairs from which the slope is fitted for the estimates, while the prior is the nominal
+    /// rate (clamped to the devices' drift bound, `MAX_DRIFT`).
+    min_slope_points: usize,
+    /// Pairs from which the fitted slope is reported, kept across resets and left unclamped.
     min_points: usize,
     capacity: usize,
     window: VecDeque<(u64, u64)>,
@@ -67,12 +77,19 @@ impl ClockModel {
             nominal_ns_per_tick,
             prior_ns_per_tick: nominal_ns_per_tick,
             rate_fitted: false,
+            prior_fitted: false,
             // A fitted rate further than 2% from nominal is not drift but a bad window (a
             // stall): fall back to the prior rate.
             max_rate_error: 0.02,
-            // Over a short window the arrival jitter swamps the drift (seen: ±2600 ppm for
-            // seconds after a reconnect): only the offset is fitted until the window is half
-            // full.
+            // Over a short window the arrival jitter can swamp the drift (seen: ±2600 ppm for
+            // seconds after a reconnect): the rate is reported (and kept as the prior) once the
+            // window is half full. Before, the nominal rate alone is worse: a device drifting
+            // 300 ppm put every stamp of the first 5 s (a 1000-pair window) up to 1.5 ms early
+            // (tests/sim_session.rs measured −0.79 ms on average), so from a tenth of the window
+            // on the slope is fitted for the estimates too, clamped to the drift a device may
+            // have: a bad short window then costs at most what the nominal rate costs a device
+            // at that bound.
+            min_slope_points: (capacity / 10).max(8).min(capacity),
             min_points: (capacity / 2).max(8).min(capacity),
             capacity,
             window: VecDeque::with_capacity(capacity),
@@ -86,6 +103,7 @@ impl ClockModel {
     pub fn reset(&mut self) {
         if let (Some(fit), true) = (self.fit, self.rate_fitted) {
             self.prior_ns_per_tick = fit.ns_per_tick;
+            self.prior_fitted = true;
         }
         self.window.clear();
         self.fit = None;
@@ -140,7 +158,13 @@ impl ClockModel {
         let mut slope = self.prior_ns_per_tick;
         self.rate_fitted = false;
         let mut intercept = None;
-        if self.window.len() >= self.min_points {
+        // A rate fitted before a reset is better than a short window's.
+        let min_points = if self.prior_fitted {
+            self.min_points
+        } else {
+            self.min_slope_points
+        };
+        if self.window.len() >= min_points {
             // Lower convex hull, monotone chain (ticks are non-decreasing).
             self.hull.clear();
             for p in self.window.iter().map(rel) {
@@ -175,13 +199,20 @@ impl ClockModel {
             {
                 let s = (edge[1].1 - edge[0].1) / (edge[1].0 - edge[0].0);
                 if (s / nominal - 1.0).abs() <= self.max_rate_error {
-                    slope = s;
-                    intercept = Some(edge[0].1 - s * edge[0].0);
-                    self.rate_fitted = true;
+                    if self.window.len() >= self.min_points {
+                        slope = s;
+                        intercept = Some(edge[0].1 - s * edge[0].0);
+                        self.rate_fitted = true;
+                    } else {
+                        // The lowest line of the clamped slope (the edge's own intercept is
+                        // the edge's slope's).
+                        slope = s.clamp(nominal * (1.0 - MAX_DRIFT), nominal * (1.0 + MAX_DRIFT));
+                    }
                 }
             }
         }
-        // The prior rate (short window, implausible fit): the lowest line of that slope.
+        // The prior rate (short window, implausible fit) or the clamped short-window slope: the
+        // lowest line of that slope.
         let intercept = intercept.unwrap_or_else(|| {
             self.window
                 .iter()
@@ -218,6 +249,26 @@ mod tests {
                 let flush = on_wire.div_ceil(16_000_000) * 16_000_000;
                 let arrival = flush + jitter.sample(&mut rng) as u64 + rng.gen_range(0..50_000);
                 (k as u64, truth, arrival)
+            })
+            .collect()
+    }
+
+    /// A device sampling every 10 ms on a clock slow by `drift`, its messages 2 ms on the wire,
+    /// delivered by an adapter whose bursts come every 3.5–4.5 ms (random: a fixed burst grid
+    /// beats with the sample period, and the lower envelope follows the beat, not the drift).
+    fn jittered_stream(n: usize, seed: u64, drift: f64) -> Vec<(u64, u64, u64)> {
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let period = 10_000_000.0 * (1.0 + drift);
+        let t0 = 5_000_000_000u64;
+        let mut burst = t0;
+        (0..n)
+            .map(|k| {
+                let truth = t0 + (k as f64 * period) as u64;
+                let on_wire = truth + 2_000_000;
+                while burst < on_wire {
+                    burst += rng.gen_range(3_500_000..4_500_000);
+                }
+                (k as u64, truth, burst)
             })
             .collect()
     }
@@ -281,6 +332,29 @@ mod tests {
         model.push(0, HostTime::from_nanos(100_000_000_000));
         assert!(!model.rate_known());
         assert_eq!(model.fit().unwrap().ns_per_tick, fitted);
+    }
+
+    #[test]
+    fn the_first_seconds_follow_the_drift_too() {
+        // A 300 ppm device, seconds 1 to 4.5 of a 1000-pair window (before its rate is reported):
+        // the nominal rate alone puts the last of them 1 ms earlier than the first.
+        for seed in [3, 4, 5, 6, 7, 8, 9, 10] {
+            let stream = jittered_stream(450, seed, 300e-6);
+            let mut model = ClockModel::new(10_000_000.0, 1000);
+            let mut errors = Vec::new();
+            for &(k, truth, arrival) in &stream {
+                let est = model.push(k, HostTime::from_nanos(arrival));
+                if k >= 100 {
+                    errors.push(est.as_nanos() as f64 - truth as f64);
+                }
+            }
+            assert!(!model.rate_known());
+            let lo = errors.iter().copied().fold(f64::INFINITY, f64::min);
+            let hi = errors.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            // About the 2 ms on the wire (the minimum delay) throughout: measured 1.79-2.48 ms
+            // over seeds 3-10; the nominal rate alone gave 0.71-2.00 ms.
+            assert!(lo > 1.4e6 && hi < 2.6e6, "seed {seed}: {lo} … {hi} ns");
+        }
     }
 
     #[test]
