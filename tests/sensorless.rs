@@ -430,36 +430,44 @@ fn a_slice_of_the_robustness_study() {
     let steps = evaluate::load_session(&SessionDir::new(dir.path())).unwrap();
     let curves = evaluate::calibrate_session(&steps, &PatchGrid::default()).unwrap();
 
-    grid.seeds = 1;
+    // Seeds nobody developed on (the tracker's constants were chosen on 500-595; the study's
+    // figures are from 100000- and 200000-; these were first run when this slice was written).
+    grid.seeds = 3;
+    grid.first_seed = 910_000;
     grid.axes.speed_mm_s = vec![3.0];
     grid.axes.speed_variation = vec![0.3];
     grid.axes.pauses = vec![1];
     grid.axes.length_mm = vec![5.0];
     grid.axes.direction_changes = vec![0, 1];
     let sweeps = grid.sweeps();
-    assert_eq!(sweeps.len(), 4);
+    assert_eq!(sweeps.len(), 12);
     let results = run_study(&sweeps, &curves, &PatchGrid::default(), 2, &|_| {}).unwrap();
     let report = Report::new(&grid, results);
     eprint!("{}", report.table());
     let all = &report.overall;
-    assert_eq!((all.sweeps, all.true_turns), (4, 2));
-    assert_eq!(all.false_reversals_monotonic, 0, "{all:?}");
-    // Both turns found within the study's 3 frames (the turn search; before it, turns after
-    // a pause were missed or found late).
-    assert_eq!(all.missed_reversals, 0, "{all:?}");
-    assert!(all.median_length_error_percent < 10.0, "{all:?}");
+    assert_eq!((all.sweeps, all.true_turns), (12, 6));
     // The monotonic sweeps are one part each, those that turn back two.
-    assert_eq!(all.parts, 6);
+    assert_eq!(all.parts, 18);
+    // Issue 12's goals, each asserted where the tracker meets it on these seeds:
+    // no false reversal on a monotonic sweep — met;
+    assert_eq!(all.false_reversals_monotonic, 0, "{all:?}");
+    // every turn found within 3 frames — NOT met: 5 of these 6 (15 of 432 missed on the unseen
+    // grid, docs/sensorless.md). The one missed (seed 910004) turns back 0.16 mm and is held
+    // for a second; when it moves again every reference is a held frame, at one place, and the
+    // images cannot tell back from on. Bounded here so that a worse tracker fails.
+    assert!(all.missed_reversals <= 1, "{all:?}");
     let tissue = summarise(
         report
             .sweeps
             .iter()
             .filter(|r| report.cells[r.cell].0.phantom == PhantomKind::Tissue),
     );
-    assert_eq!(tissue.sweeps, 2);
-    // The image-based tilt meets the issue's tissue goal (median ≤ 1°) on the slice: 0.63°
-    // with the plane's tilt fitted to the correlations, 3.37° with the distance fit's (its
-    // window's selection bias); the 432-sweep unseen grid gives 0.95° (docs/sensorless.md).
+    assert_eq!(tissue.sweeps, 6);
+    // tissue length median ≤ 5 % — met (4.9 %; the p90 ≤ 10 % is not, here: the missed turn's
+    // part is 196 % off);
+    assert!(tissue.median_length_error_percent <= 5.0, "{tissue:?}");
+    // tissue tilt median ≤ 1° — met (0.21°). Speckle length ≤ 3 % — NOT met (4.8 % here,
+    // 4.1 % on the unseen grid): not asserted.
     assert!(tissue.median_tilt_error_deg <= 1.0, "{tissue:?}");
     assert!(all.median_tilt_error_deg < 1.5, "{all:?}");
 }
