@@ -451,11 +451,15 @@ fn a_slice_of_the_robustness_study() {
     // Issue 12's goals, each asserted where the tracker meets it on these seeds:
     // no false reversal on a monotonic sweep — met;
     assert_eq!(all.false_reversals_monotonic, 0, "{all:?}");
-    // every turn found within 3 frames — NOT met: 5 of these 6 (15 of 432 missed on the unseen
-    // grid, docs/sensorless.md). The one missed (seed 910004) turns back 0.16 mm and is held
-    // for a second; when it moves again every reference is a held frame, at one place, and the
-    // images cannot tell back from on. Bounded here so that a worse tracker fails.
+    // every turn found within 3 frames — NOT met: 5 of these 6 (14 and 15 of 432 missed on the
+    // two unseen grids, docs/sensorless.md). The one missed (seed 910004) turns back 0.16 mm and is held for
+    // a second: the turn is found when the probe moves again, against the frame kept from
+    // before the hold (the hold's anchor: without it the images cannot tell back from on, and
+    // the part read −196 %), 28 frames after the furthest point where the scoring puts the
+    // turn — so missed, and its flip false — with both parts' lengths right. Bounded here so
+    // that a worse tracker fails.
     assert!(all.missed_reversals <= 1, "{all:?}");
+    assert!(all.worst_length_error_percent < 15.0, "{all:?}");
     let tissue = summarise(
         report
             .sweeps
@@ -463,9 +467,9 @@ fn a_slice_of_the_robustness_study() {
             .filter(|r| report.cells[r.cell].0.phantom == PhantomKind::Tissue),
     );
     assert_eq!(tissue.sweeps, 6);
-    // tissue length median ≤ 5 % — met (4.9 %; the p90 ≤ 10 % is not, here: the missed turn's
-    // part is 196 % off);
+    // tissue length median ≤ 5 %, p90 ≤ 10 % — met (4.3 %, 7.4 %);
     assert!(tissue.median_length_error_percent <= 5.0, "{tissue:?}");
+    assert!(tissue.p90_length_error_percent <= 10.0, "{tissue:?}");
     // tissue tilt median ≤ 1° — met (0.21°). Speckle length ≤ 3 % — NOT met (4.8 % here,
     // 4.1 % on the unseen grid): not asserted.
     assert!(tissue.median_tilt_error_deg <= 1.0, "{tissue:?}");

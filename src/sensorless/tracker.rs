@@ -36,7 +36,10 @@
 //! better, or the track must have come back from its furthest point by more than tremor does;
 //! either way the frames since are re-integrated the other way (a revision the hybrid tracker
 //! takes through [`SensorlessTracker::take_turn_revision`]). Pair distances near the floor are
-//! censored ("near"), so a trembling, held probe neither creeps nor turns.
+//! censored ("near"), so a trembling, held probe neither creeps nor turns. A hold that would
+//! outlast the ring keeps one frame from before it (the anchor, beyond the ring): once the probe
+//! moves again, its pair with each new frame tells a turn from going on, which the held frames,
+//! all at one place, cannot.
 //! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
 //!
 //! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`] and
@@ -182,6 +185,30 @@ struct Slot {
     noise: PrefixSums,
 }
 
+impl Slot {
+    fn new(vectors: usize, samples: usize, noise: bool) -> Slot {
+        Slot {
+            index: usize::MAX,
+            intensity: vec![0.0; vectors * samples],
+            sums: PrefixSums::zeroed(vectors, samples),
+            // Noise tables only for noise compensation (they are the size of the frame).
+            noise: if noise {
+                PrefixSums::zeroed(vectors, samples)
+            } else {
+                PrefixSums::zeroed(0, 0)
+            },
+        }
+    }
+
+    /// `other`'s frame into this slot, sized alike (no allocation).
+    fn copy_from(&mut self, other: &Slot) {
+        self.index = other.index;
+        self.intensity.copy_from_slice(&other.intensity);
+        self.sums.copy_from(&other.sums);
+        self.noise.copy_from(&other.noise);
+    }
+}
+
 /// Frames whose making is kept (see [`SensorlessTracker::refine`]): a refined orientation
 /// re-integrates from its frame on, if it comes within this many frames.
 pub const HISTORY: usize = 64;
@@ -255,6 +282,14 @@ pub struct SensorlessTracker {
     window: (f64, f64),
     /// Ring of the last [`MAX_LAG`] + 1 frames' images.
     slots: Vec<Slot>,
+    /// A frame from before a hold, kept beyond the ring (`pin_anchor`): once the probe moves
+    /// again every frame of the ring is a held one, at one place, and only a pair reaching
+    /// across the hold tells a turn from going on.
+    anchor: Slot,
+    /// Frames in a row held, up to the newest, and the place of the hold the anchor was kept
+    /// for.
+    held_frames: usize,
+    hold_mm: f64,
     /// Ring of the last [`HISTORY`] frames' making (buffers reused).
     made: Vec<Made>,
     /// The earliest frame whose orientation was refined since the last re-integration.
@@ -344,6 +379,18 @@ const BACK_STEP_SIGMA_MM: f64 = 0.02;
 /// [`RETREAT_FRAMES`] frames) is a turn there (a held probe's track may drift as far, slower).
 const RETREAT_MM: f64 = 0.085;
 const RETREAT_FRAMES: usize = 8;
+/// The anchor of a hold lies at least this far from the held frame (mm): beyond what two
+/// images of one place read when censored ([`PAIR_CENSOR`] × [`PAIR_FLOOR_MM`]) and tremor.
+const ANCHOR_SEPARATION_MM: f64 = 0.25;
+/// A hold is anchored once this many frames in a row are not seen to move: half the ring, so
+/// that the frames before it are still there. A shorter slowdown (a slow turn) is not: a pair
+/// across a second or more reads the hand's in-plane motion as distance, and the ring's own
+/// frames tell its direction.
+const ANCHOR_AFTER_HELD: usize = 4;
+/// A frame not seen to move is held when its references also measured less than this step
+/// (mm per frame; 0.45 mm/s at 30 frames/s): at 1 mm/s a frame's direction is often not seen
+/// either, and such a creep is no hold.
+const HELD_MM_PER_FRAME: f64 = 0.02;
 
 /// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
 /// correlation, inflated by the alignment search's maximum, cannot be scaled back — and is left
@@ -426,6 +473,9 @@ impl SensorlessTracker {
             short: references,
             window: (lo, hi),
             slots: Vec::new(),
+            anchor: Slot::new(0, 0, false),
+            held_frames: 0,
+            hold_mm: 0.0,
             made: Vec::new(),
             refined_from: None,
             turned_from: None,
@@ -467,6 +517,8 @@ impl SensorlessTracker {
         for s in &mut self.slots {
             s.index = usize::MAX;
         }
+        self.anchor.index = usize::MAX;
+        self.held_frames = 0;
         for m in &mut self.made {
             m.index = usize::MAX;
         }
@@ -759,18 +811,9 @@ impl SensorlessTracker {
             self.vectors = nv;
             self.samples = ns;
             self.slots = (0..depth)
-                .map(|_| Slot {
-                    index: usize::MAX,
-                    intensity: vec![0.0; nv * ns],
-                    sums: PrefixSums::zeroed(nv, ns),
-                    // Noise tables only for noise compensation (they are the size of the frame).
-                    noise: if self.noise_compensation {
-                        PrefixSums::zeroed(nv, ns)
-                    } else {
-                        PrefixSums::zeroed(0, 0)
-                    },
-                })
+                .map(|_| Slot::new(nv, ns, self.noise_compensation))
                 .collect();
+            self.anchor = Slot::new(nv, ns, self.noise_compensation);
             let patches = patch_count(&self.grid, nv, ns, g.axial_spacing_mm);
             self.matches = Vec::with_capacity(patches);
             let references = self.short.len() + ADAPTIVE_REFERENCES;
@@ -795,7 +838,8 @@ impl SensorlessTracker {
                         .collect(),
                     own: vec![OwnPlane::default(); references],
                     used: 0,
-                    pairs: Vec::with_capacity(references),
+                    // One more: the anchor's.
+                    pairs: Vec::with_capacity(references + 1),
                     turn: false,
                     state: TrackedFrame::default(),
                 })
@@ -842,6 +886,16 @@ impl SensorlessTracker {
                 self.made[h].used += 1;
             }
         }
+        if let Some(back) = self.anchor_back(index) {
+            match_slots(
+                &self.grid,
+                (&self.slots[slot], &self.anchor),
+                (nv, ns, self.spacing_mm),
+                &mut self.matches,
+            );
+            let pair = self.pair_distance(back);
+            self.made[h].pairs.push(pair);
+        }
         self.frames += 1;
         self.resolve(index);
         self.measure_speed(h);
@@ -857,7 +911,56 @@ impl SensorlessTracker {
         };
         self.made[h].state = tracked;
         self.search_turn(index);
+        self.pin_anchor(index);
         self.made[h].state
+    }
+
+    /// How far back the anchor is from frame `index`, when the frame needs it — every one of
+    /// its references lies at the hold's place, where none can tell a turn from going on (a
+    /// slow turn is told by the ring's frames before it; a pair across a second or more reads
+    /// the hand's in-plane motion as distance) — and it is beyond the ring, its place still
+    /// among the kept states (for [`TURN_SEARCH`] frames more: the search re-places them
+    /// against it).
+    fn anchor_back(&self, index: usize) -> Option<usize> {
+        let a = self.anchor.index;
+        let needed = self.lags.iter().all(|&k| {
+            (self.state_of(index - k).elevation_mm - self.hold_mm).abs() < ANCHOR_SEPARATION_MM
+        });
+        (a != usize::MAX && index > a && needed)
+            .then(|| index - a)
+            .filter(|&back| back > MAX_LAG && back < HISTORY - TURN_SEARCH)
+    }
+
+    /// After [`ANCHOR_AFTER_HELD`] frames in a row held (a hold that will outlast
+    /// the ring), keeps the newest frame of the ring at least [`ANCHOR_SEPARATION_MM`] from
+    /// the held one as the anchor, unless the anchor kept is still usable and within the
+    /// curves' window of it. Copies one frame per hold.
+    fn pin_anchor(&mut self, index: usize) {
+        let s = self.state_of(index);
+        if s.speed_mm_per_frame >= HELD_MM_PER_FRAME {
+            self.held_frames = 0;
+            return;
+        }
+        self.held_frames += 1;
+        if self.held_frames < ANCHOR_AFTER_HELD {
+            return;
+        }
+        let a = self.anchor.index;
+        let kept = a != usize::MAX
+            && index - a < HISTORY - TURN_SEARCH
+            && (self.state_of(a).elevation_mm - s.elevation_mm).abs() <= self.window.1;
+        if kept {
+            return;
+        }
+        let depth = self.slots.len();
+        let found = (1..depth.min(index + 1)).map(|k| index - k).find(|&j| {
+            self.slots[j % depth].index == j
+                && (self.state_of(j).elevation_mm - s.elevation_mm).abs() >= ANCHOR_SEPARATION_MM
+        });
+        if let Some(j) = found {
+            self.anchor.copy_from(&self.slots[j % depth]);
+            self.hold_mm = s.elevation_mm;
+        }
     }
 
     /// Frame `index`'s references into `lags`: the fixed ones, then [`ADAPTIVE_REFERENCES`]
@@ -1206,14 +1309,10 @@ impl SensorlessTracker {
             (nv - 1) as f64 * self.pitch_mm / 2.0,
             (ns - 1) as f64 * self.spacing_mm / 2.0,
         );
-        let (c, rf) = (&self.slots[cur], &self.slots[reference]);
-        match_patches_into(
+        match_slots(
             &self.grid,
-            (&c.intensity, &c.sums),
-            (&rf.intensity, &rf.sums),
-            nv,
-            ns,
-            self.spacing_mm,
+            (&self.slots[cur], &self.slots[reference]),
+            (nv, ns, self.spacing_mm),
             &mut self.matches,
         );
         let g = &self.grid;
@@ -1515,6 +1614,25 @@ fn depth_range(g: &PatchGrid, samples: usize, spacing_mm: f64) -> (usize, usize)
 
 /// `match_patches` into `out` (cleared first), with the frames' summed-area tables.
 #[allow(clippy::too_many_arguments)]
+/// The patches of the first slot's frame matched against the second's into `out`
+/// ([`match_patches_into`]; the frames `vectors × samples`, `spacing_mm` apart axially).
+fn match_slots(
+    g: &PatchGrid,
+    (cur, reference): (&Slot, &Slot),
+    (vectors, samples, spacing_mm): (usize, usize, f64),
+    out: &mut Vec<PatchMatch>,
+) {
+    match_patches_into(
+        g,
+        (&cur.intensity, &cur.sums),
+        (&reference.intensity, &reference.sums),
+        vectors,
+        samples,
+        spacing_mm,
+        out,
+    );
+}
+
 fn match_patches_into(
     g: &PatchGrid,
     (cur, cur_sums): (&[f32], &PrefixSums),
@@ -1566,6 +1684,13 @@ impl PrefixSums {
             sum: vec![0.0; (vectors + 1) * w],
             sq: vec![0.0; (vectors + 1) * w],
         }
+    }
+
+    /// `other`'s tables, sized alike.
+    fn copy_from(&mut self, other: &PrefixSums) {
+        self.samples = other.samples;
+        self.sum.copy_from_slice(&other.sum);
+        self.sq.copy_from_slice(&other.sq);
     }
 
     /// The tables of `data` (`vectors × samples`, as sized by `zeroed`).
