@@ -382,14 +382,12 @@ const RETREAT_FRAMES: usize = 8;
 /// The anchor of a hold lies at least this far from the held frame (mm): beyond what two
 /// images of one place read when censored ([`PAIR_CENSOR`] × [`PAIR_FLOOR_MM`]) and tremor.
 const ANCHOR_SEPARATION_MM: f64 = 0.25;
-/// A hold is anchored once this many frames in a row are not seen to move: half the ring, so
-/// that the frames before it are still there. A shorter slowdown (a slow turn) is not: a pair
-/// across a second or more reads the hand's in-plane motion as distance, and the ring's own
-/// frames tell its direction.
+/// A hold is anchored once this many frames in a row are held: early, while the frames before
+/// it are still in the ring (the speed its references measure lags the probe by several frames).
 const ANCHOR_AFTER_HELD: usize = 4;
-/// A frame not seen to move is held when its references also measured less than this step
-/// (mm per frame; 0.45 mm/s at 30 frames/s): at 1 mm/s a frame's direction is often not seen
-/// either, and such a creep is no hold.
+/// A frame is held when its references measured less than this step (mm per frame; 0.6 mm/s
+/// at 30 frames/s). The direction evidence (`moving`) is no guide: during a hold it swings with
+/// half-believed turns, and at 1 mm/s a moving frame's direction is often not seen.
 const HELD_MM_PER_FRAME: f64 = 0.02;
 
 /// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
@@ -923,17 +921,20 @@ impl SensorlessTracker {
     /// against it).
     fn anchor_back(&self, index: usize) -> Option<usize> {
         let a = self.anchor.index;
-        let needed = self.lags.iter().all(|&k| {
-            (self.state_of(index - k).elevation_mm - self.hold_mm).abs() < ANCHOR_SEPARATION_MM
-        });
-        (a != usize::MAX && index > a && needed)
+        (a != usize::MAX && index > a)
             .then(|| index - a)
             .filter(|&back| back > MAX_LAG && back < HISTORY - TURN_SEARCH)
+            .filter(|_| {
+                self.lags.iter().all(|&k| {
+                    (self.state_of(index - k).elevation_mm - self.hold_mm).abs()
+                        < ANCHOR_SEPARATION_MM
+                })
+            })
     }
 
-    /// After [`ANCHOR_AFTER_HELD`] frames in a row held (a hold that will outlast
-    /// the ring), keeps the newest frame of the ring at least [`ANCHOR_SEPARATION_MM`] from
-    /// the held one as the anchor, unless the anchor kept is still usable and within the
+    /// After [`ANCHOR_AFTER_HELD`] frames in a row held ([`HELD_MM_PER_FRAME`]), keeps the
+    /// newest frame of the ring at least [`ANCHOR_SEPARATION_MM`] from the held one as the
+    /// anchor, unless the anchor kept is still usable and within the
     /// curves' window of it. Copies one frame per hold.
     fn pin_anchor(&mut self, index: usize) {
         let s = self.state_of(index);
