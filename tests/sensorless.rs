@@ -108,6 +108,126 @@ fn smoke_speckle_sweeps_are_reconstructed_from_decorrelation() {
     assert!(back < -1.0 && back > -2.0, "back {back}");
 }
 
+/// Intensity (envelope²) of a scanner frame.
+fn intensity(frame: &EnvelopeFrame) -> Vec<f32> {
+    frame.data.iter().map(|e| e * e).collect()
+}
+
+/// A probe pressed half an envelope sample deeper sees the same speckle, shifted axially: the
+/// alignment must find it as correlated as the unshifted frame, or pressure reads as elevational
+/// distance. Both frames against the same reference, with electronic noise of their own.
+#[test]
+fn an_axial_shift_between_samples_costs_no_correlation() {
+    use freehand::sensorless::tracker::match_patches;
+    let mut scanner = Scanner::new(8);
+    let reference = scanner.frame(40.0, 1);
+    let g = reference.geometry;
+    let (nv, ns, spacing) = (g.vectors as usize, g.samples as usize, g.axial_spacing_mm);
+    let mut median_correlation = |axial_mm: f64, k: u64| {
+        let pose = Isometry3::from_parts(
+            Translation3::new(0.0, axial_mm, 40.0),
+            UnitQuaternion::identity(),
+        );
+        scanner.renderer.render(&pose, k, &mut scanner.rf);
+        let mut shifted = scanner.detector.new_frame();
+        scanner.detector.process(&scanner.rf, &mut shifted);
+        let mut rho: Vec<f64> = match_patches(
+            &grid(),
+            &intensity(&shifted),
+            &intensity(&reference),
+            nv,
+            ns,
+            spacing,
+        )
+        .iter()
+        .map(|m| m.correlation)
+        .collect();
+        rho.sort_by(f64::total_cmp);
+        rho[rho.len() / 2]
+    };
+    let unshifted = median_correlation(0.0, 2);
+    for (k, fraction) in [(3, 0.5), (4, 0.3), (5, -0.5)] {
+        let shifted = median_correlation(fraction * spacing, k);
+        eprintln!("shift {fraction} sample: median ρ {shifted:.4} against {unshifted:.4}");
+        assert!(
+            (unshifted - shifted).abs() < 0.01,
+            "a {fraction}-sample shift changed the correlation by {:.4}",
+            shifted - unshifted
+        );
+    }
+}
+
+/// The contrast factor the calibration measures, on patches it did not see: curve distance /
+/// true distance falls with the patch's intensity contrast (high-contrast patches stay
+/// correlated longer), and divided by the factor most of that is gone.
+#[test]
+fn the_contrast_factor_takes_out_what_contrast_does_to_a_distance() {
+    use freehand::sensorless::tracker::match_patches;
+    let mut scanner = Scanner::new(12);
+    let curves = scanner.calibrated_curves();
+    let k = curves
+        .contrast_slope
+        .expect("the calibration measures a contrast slope");
+    // 12 mm in 0.15 mm steps: each patch place sees some 40 independent speckle patterns.
+    let frames: Vec<(f64, Vec<f32>)> = (0..=80)
+        .map(|i| {
+            let z = 300.0 + i as f64 * 0.15;
+            (z, intensity(&scanner.frame(z, 500 + i)))
+        })
+        .collect();
+    let g = scanner.frame(0.0, 0).geometry;
+    // Ratios (raw, corrected) by contrast, 0.15–0.45 mm apart: below 1.1 and above 1.25.
+    let (mut low, mut high) = (Vec::new(), Vec::new());
+    for (i, (zi, fi)) in frames.iter().enumerate() {
+        for (zj, fj) in frames.iter().skip(i + 1) {
+            let d = zj - zi;
+            if d > 0.451 {
+                continue;
+            }
+            for m in match_patches(
+                &grid(),
+                fj,
+                fi,
+                g.vectors as usize,
+                g.samples as usize,
+                g.axial_spacing_mm,
+            ) {
+                let raw = curves.distance(m.correlation, m.depth_mm).0 / d;
+                let corrected = raw / curves.contrast_factor(m.contrast);
+                if m.contrast < 1.1 {
+                    low.push((raw, corrected));
+                } else if m.contrast > 1.25 {
+                    high.push((raw, corrected));
+                }
+            }
+        }
+    }
+    let median = |v: &[(f64, f64)], pick: fn(&(f64, f64)) -> f64| {
+        let mut x: Vec<f64> = v.iter().map(pick).collect();
+        x.sort_by(f64::total_cmp);
+        x[x.len() / 2]
+    };
+    let (raw_low, raw_high) = (median(&low, |p| p.0), median(&high, |p| p.0));
+    let (cor_low, cor_high) = (median(&low, |p| p.1), median(&high, |p| p.1));
+    eprintln!(
+        "k {k:.3}; {} patches below contrast 1.1, {} above 1.25: raw {raw_low:.3} / {raw_high:.3}, \
+         corrected {cor_low:.3} / {cor_high:.3}",
+        low.len(),
+        high.len()
+    );
+    assert!(low.len() > 500 && high.len() > 100);
+    assert!(
+        raw_low - raw_high > 0.08,
+        "contrast should shorten a distance"
+    );
+    // Measured 2026-12-18: raw 1.000 / 0.828, corrected 1.007 / 1.042 (k 0.65, from a
+    // calibration over 1.5 mm: few speckle patterns per place, so k is uncertain).
+    assert!(
+        (cor_low - cor_high).abs() < 0.3 * (raw_low - raw_high),
+        "corrected: {cor_low:.3} against {cor_high:.3} (raw {raw_low:.3} / {raw_high:.3})"
+    );
+}
+
 #[test]
 fn tracking_a_frame_allocates_nothing_after_the_first() {
     let mut scanner = Scanner::new(4);
@@ -334,8 +454,10 @@ fn refined_orientations_re_integrate_the_recent_frames_exactly() {
         length(&refined)
     );
     // Not vacuous: the extrapolated orientations alone track differently (the measured
-    // orientation fixes each pair's slopes and filters its distances).
-    assert!((length(&wrong) - length(&right)).abs() > 1e-3);
+    // orientation fixes each pair's slopes; the frames are placed by their pair distances,
+    // which it does not change).
+    let tilt = |t: &SensorlessTracker| t.state(20).unwrap().tilt;
+    assert!((tilt(&wrong) - tilt(&right)).abs() > 1e-5);
     // Beyond the kept history a frame cannot be refined.
     assert!(!refined.refine(n + 5, truth(0)));
 }
@@ -451,8 +573,8 @@ fn a_slice_of_the_robustness_study() {
     // Issue 12's goals, each asserted where the tracker meets it on these seeds:
     // no false reversal on a monotonic sweep — met;
     assert_eq!(all.false_reversals_monotonic, 0, "{all:?}");
-    // every turn found within 3 frames — NOT met: 5 of these 6 (14 and 15 of 432 missed on the
-    // two unseen grids, docs/sensorless.md). The one missed (seed 910004) turns back 0.16 mm and is held for
+    // every turn found within 3 frames — NOT met: 5 of these 6 (3 and 5 of 432 missed on the
+    // two unseen grids since the references by place, docs/sensorless.md). The one missed (seed 910004) turns back 0.16 mm and is held for
     // a second: the turn is found when the probe moves again, against the frame kept from
     // before the hold (the hold's anchor: without it the images cannot tell back from on, and
     // the part read −196 %), 28 frames after the furthest point where the scoring puts the
@@ -460,18 +582,26 @@ fn a_slice_of_the_robustness_study() {
     // that a worse tracker fails.
     assert!(all.missed_reversals <= 1, "{all:?}");
     assert!(all.worst_length_error_percent < 15.0, "{all:?}");
-    let tissue = summarise(
-        report
-            .sweeps
-            .iter()
-            .filter(|r| report.cells[r.cell].0.phantom == PhantomKind::Tissue),
-    );
+    let of_phantom = |kind: PhantomKind| {
+        summarise(
+            report
+                .sweeps
+                .iter()
+                .filter(|r| report.cells[r.cell].0.phantom == kind),
+        )
+    };
+    let tissue = of_phantom(PhantomKind::Tissue);
     assert_eq!(tissue.sweeps, 6);
-    // tissue length median ≤ 5 %, p90 ≤ 10 % — met (4.3 %, 7.4 %);
+    // tissue length median ≤ 5 %, p90 ≤ 10 % — met (4.0 %, 6.0 %);
     assert!(tissue.median_length_error_percent <= 5.0, "{tissue:?}");
     assert!(tissue.p90_length_error_percent <= 10.0, "{tissue:?}");
-    // tissue tilt median ≤ 1° — met (0.21°). Speckle length ≤ 3 % — NOT met (4.8 % here,
-    // 4.1 % on the unseen grid): not asserted.
+    // tissue tilt median ≤ 1° — met (0.66°);
     assert!(tissue.median_tilt_error_deg <= 1.0, "{tissue:?}");
-    assert!(all.median_tilt_error_deg < 1.5, "{all:?}");
+    // speckle length median ≤ 3 %, p90 ≤ 6 % — met since the contrast factor (0.7 %, 2.5 %;
+    // 2.5 % / 4.9 % on the 432 unseen sweeps of docs/sensorless.md; before: 4.8 % here).
+    let speckle = of_phantom(PhantomKind::Speckle);
+    assert_eq!(speckle.sweeps, 6);
+    assert!(speckle.median_length_error_percent <= 3.0, "{speckle:?}");
+    assert!(speckle.p90_length_error_percent <= 6.0, "{speckle:?}");
+    assert!(all.median_tilt_error_deg < 1.0, "{all:?}");
 }

@@ -46,15 +46,18 @@ fn every_kind_the_project_writes_reads_back_the_same() {
         }
         run_ok(&mut cmd);
         let mut v = info(&out);
-        assert_eq!(v["frames"], 31, "{name}: {v}");
-        assert_eq!(v["dim_size"][2], 31, "{name}: {v}");
+        assert_eq!(v["frames"], 121, "{name}: {v}");
+        assert_eq!(v["dim_size"][2], 121, "{name}: {v}");
         assert_eq!(v["element_type"], "MET_UCHAR", "{name}: {v}");
         assert_eq!(v["orientation"], "MF", "{name}: {v}");
         assert!(
             (v["mean_rate_hz"].as_f64().unwrap() - 30.0).abs() < 0.5,
             "{name}: {v}"
         );
-        assert_eq!(v["transforms"]["ProbeToReference"]["ok"], 31, "{name}: {v}");
+        assert_eq!(
+            v["transforms"]["ProbeToReference"]["ok"], 121,
+            "{name}: {v}"
+        );
         for field in ["Timestamp", "ImageStatus"] {
             assert!(
                 v["fields"].as_array().unwrap().iter().any(|f| f == field),
@@ -67,7 +70,7 @@ fn every_kind_the_project_writes_reads_back_the_same() {
             tracker["transforms"]["ProbeToTracker"]["ok"]
                 .as_u64()
                 .unwrap()
-                > 31
+                > 121
         );
         v["file"] = serde_json::Value::Null;
         seen.push((name, v));

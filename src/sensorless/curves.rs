@@ -5,6 +5,12 @@
 //! Look-up inverts the curve: correlation → distance, by monotone piecewise-linear interpolation
 //! between calibrated points (the measured points are first made non-increasing, so the inverse
 //! is a function), and interpolated linearly in depth between band centres.
+//!
+//! A patch's correlation also depends on its intensity contrast (sd / mean, 1 for fully developed
+//! speckle): a patch that happens to be dominated by a few bright scatterers stays correlated
+//! longer and reads short. The curves describe a patch of contrast 1; a calibration measures how
+//! a patch's distance goes with its contrast ([`DecorrelationCurves::contrast_slope`]) and the
+//! tracker divides that out ([`DecorrelationCurves::contrast_factor`]).
 
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -28,7 +34,15 @@ pub struct BandCurve {
 pub struct DecorrelationCurves {
     pub format: String,
     pub bands: Vec<BandCurve>,
+    /// k in a patch's (curve distance) / (true distance) = 1 − k (contrast − 1), measured on the
+    /// calibration's speckle. Absent in curves calibrated before it was measured: no correction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub contrast_slope: Option<f64>,
 }
+
+/// The contrast factor's bounds: beyond them a patch is not speckle the calibration saw (a layer,
+/// a lone bright point), and its correction would be a guess.
+const CONTRAST_FACTOR: (f64, f64) = (0.5, 1.3);
 
 #[derive(Debug, thiserror::Error)]
 pub enum CurveError {
@@ -104,6 +118,16 @@ impl DecorrelationCurves {
         Ok(DecorrelationCurves {
             format: Self::FORMAT.into(),
             bands,
+            contrast_slope: None,
+        })
+    }
+
+    /// What a patch of intensity contrast `contrast` reads of a distance, as a fraction of what a
+    /// patch of contrast 1 reads: 1 − k (contrast − 1), bounded; 1 without a measured slope.
+    /// A patch's curve distance divided by it is the distance.
+    pub fn contrast_factor(&self, contrast: f64) -> f64 {
+        self.contrast_slope.map_or(1.0, |k| {
+            (1.0 - k * (contrast - 1.0)).clamp(CONTRAST_FACTOR.0, CONTRAST_FACTOR.1)
         })
     }
 
@@ -173,7 +197,7 @@ impl DecorrelationCurves {
                 Self::FORMAT
             )));
         }
-        DecorrelationCurves::new(
+        let curves = DecorrelationCurves::new(
             c.bands
                 .into_iter()
                 .map(|b| BandCurve {
@@ -182,7 +206,11 @@ impl DecorrelationCurves {
                 })
                 .collect(),
         )
-        .map_err(|e| err(e.to_string()))
+        .map_err(|e| err(e.to_string()))?;
+        Ok(DecorrelationCurves {
+            contrast_slope: c.contrast_slope,
+            ..curves
+        })
     }
 }
 

@@ -252,10 +252,6 @@ struct PairDistance {
     back: usize,
     distance_mm: f64,
     sigma_mm: f64,
-    /// With an orientation measured at both frames, the RANSAC filter's offset and its
-    /// standard deviation (`resolve`): what the pair reads instead, without the floor (its
-    /// patches are those inside the curves' range).
-    filtered: Option<(f64, f64)>,
 }
 
 /// Largest alignment search (the correlation grid is a fixed array).
@@ -749,11 +745,7 @@ impl SensorlessTracker {
     /// (the floor of two images of one place added in quadrature, capped at the curves' reach)
     /// against what it read.
     fn pair_misfit(&self, p: &PairDistance, separation: f64) -> f64 {
-        // The filter's offset has no floor: its patches are those inside the curves' range.
-        let (distance, sd, floor) = match p.filtered {
-            Some((distance, sd)) => (distance, sd, 0.0),
-            None => (p.distance_mm, p.sigma_mm, PAIR_FLOOR_MM),
-        };
+        let (distance, sd, floor) = (p.distance_mm, p.sigma_mm, PAIR_FLOOR_MM);
         let expected = separation.hypot(floor).min(self.pair_reach_mm);
         let sigma2 = sd.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
         let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
@@ -787,7 +779,8 @@ impl SensorlessTracker {
     /// orientation fixes the tilt and yaw, and the distance estimates go through the RANSAC
     /// filter ([`crate::drift::ransac`]): the patches inconsistent with the measured plane
     /// (correlation lost to structure, noise or rotation, read as extra distance) are left out,
-    /// and the offset is refitted on the rest.
+    /// and the plane's offset is refitted on the rest. The frame is still placed by its pair
+    /// distances (all patches' median), which read better than the filtered offset.
     pub fn push_oriented(
         &mut self,
         frame: &EnvelopeFrame,
@@ -870,6 +863,9 @@ impl SensorlessTracker {
         self.made[h].pairs.clear();
         self.made[h].turn = false;
         self.choose_lags(index);
+        // The adaptive references left out of the plane still say which way they missed the
+        // curves' range (held still, every patch reads above it and none is read).
+        let mut missed = (0, 0);
         for r in 0..self.lags.len() {
             let k = self.lags[r];
             let u = self.made[h].used;
@@ -882,6 +878,9 @@ impl SensorlessTracker {
             self.made[h].pairs.push(pair);
             if used {
                 self.made[h].used += 1;
+            } else if !self.short.contains(&k) {
+                let f = &self.made[h].fits[u];
+                missed = (missed.0 + f.below_range, missed.1 + f.beyond_range);
             }
         }
         if let Some(back) = self.anchor_back(index) {
@@ -896,7 +895,7 @@ impl SensorlessTracker {
         }
         self.frames += 1;
         self.resolve(index);
-        self.measure_speed(h);
+        self.measure_speed(h, missed);
         let mut tracked = self.combine(index);
         tracked.speed_mm_per_frame = self.speed;
         let (lo, hi) = self.window;
@@ -965,9 +964,10 @@ impl SensorlessTracker {
     }
 
     /// Frame `index`'s references into `lags`: the fixed ones, then [`ADAPTIVE_REFERENCES`]
-    /// lags whose separation at the speed the last frame measured (`measure_speed`) falls at
-    /// the thirds of the curves' informative window — the oldest frames when there is no
-    /// speed yet or the probe is held — each distinct and at most [`MAX_LAG`] back.
+    /// lags whose believed separation from it (the last frame's place plus the speed it
+    /// measured, `measure_speed`) reaches the thirds of the curves' informative window — the
+    /// oldest frames when none does (held, or at the start) — each distinct and at most
+    /// [`MAX_LAG`] back.
     fn choose_lags(&mut self, index: usize) {
         self.lags.clear();
         self.lags
@@ -977,11 +977,20 @@ impl SensorlessTracker {
         let (lo, hi) = self.window;
         for j in 0..ADAPTIVE_REFERENCES {
             let target = lo + (hi - lo) * (j + 1) as f64 / (ADAPTIVE_REFERENCES + 1) as f64;
-            let wanted = if speed > 1e-6 {
-                ((target / speed).round() as usize).clamp(1, oldest)
-            } else {
-                oldest
-            };
+            // By place, not by lag: the newest frame believed at least `target` from where this
+            // one is expected (a step on from the last). Held or creeping, that reaches back to
+            // before the hold, so the first frames moving again are read against frames that
+            // tell on from back; from the speed alone (target / speed frames back) a hold's
+            // decaying speed sent them to frames beyond the curves' reach, or to held ones.
+            let wanted = index
+                .checked_sub(1)
+                .and_then(|last| {
+                    let from = self.state_of(last).elevation_mm;
+                    (2..=oldest).find(|&k| {
+                        (from - self.state_of(index - k).elevation_mm).abs() + speed >= target
+                    })
+                })
+                .unwrap_or(oldest);
             // The nearest lag not taken yet, older first.
             let free = (wanted..=oldest)
                 .chain((1..wanted).rev())
@@ -995,8 +1004,9 @@ impl SensorlessTracker {
     /// The speed for the next frame's references from frame `h`'s fits: the median of
     /// distance / frames back over the references the curves read well; with none, faster
     /// when most patches were beyond the range (the references were too far back), slower
-    /// when below it (too near) down to a standstill, unchanged otherwise.
-    fn measure_speed(&mut self, h: usize) {
+    /// when below it (too near) down to a standstill, unchanged otherwise — counted over the
+    /// adaptive references whether or not they were used (`missed`: those left out).
+    fn measure_speed(&mut self, h: usize, missed: (usize, usize)) {
         let m = &self.made[h];
         let fits = &m.fits[..m.used];
         self.scratch.0.clear();
@@ -1015,7 +1025,7 @@ impl SensorlessTracker {
             let (below, beyond) = fits
                 .iter()
                 .filter(|f| !self.short.contains(&f.back))
-                .fold((0, 0), |(a, b), f| (a + f.below_range, b + f.beyond_range));
+                .fold(missed, |(a, b), f| (a + f.below_range, b + f.beyond_range));
             if beyond > below {
                 self.speed = (self.speed * 2.0).max(slowest);
             } else if below > beyond {
@@ -1130,7 +1140,6 @@ impl SensorlessTracker {
                 filter(&self.estimates, slopes, &mut self.inliers)
                     .map(|plane| (plane, s * tilt, s * yaw))
             });
-            let filtered = plane.map(|(p, _, _)| (p.a, p.a_sd));
             match plane {
                 Some((plane, tilt, yaw)) => {
                     fit.offset_mm = plane.a;
@@ -1153,12 +1162,9 @@ impl SensorlessTracker {
                     fit.outliers = 0;
                 }
             }
-            // With the measured orientation the pair reads the filter's offset: the distances
-            // the images' own plane would have kept, less those the measured slopes refute.
-            let m = &mut self.made[h];
-            if let Some(p) = m.pairs.iter_mut().find(|p| p.back == back) {
-                p.filtered = filtered;
-            }
+            // The frame is placed by its pair distances, not by the filter's offset: the offset
+            // is censored to the curves' window and, with the contrast factor, read 3 % longer
+            // than the pairs and missed a turn on the paper's data sets (docs/drift-correction.md).
         }
     }
 
@@ -1275,17 +1281,15 @@ impl SensorlessTracker {
         let (curves, reach) = (&self.curves, self.pair_reach_mm);
         let (d, dev) = &mut self.scratch;
         d.clear();
-        d.extend(
-            self.matches
-                .iter()
-                .map(|m| curves.distance(m.correlation, m.depth_mm).0.min(reach)),
-        );
+        d.extend(self.matches.iter().map(|m| {
+            let d = curves.distance(m.correlation, m.depth_mm).0;
+            (d / curves.contrast_factor(m.contrast)).min(reach)
+        }));
         if d.is_empty() {
             return PairDistance {
                 back,
                 distance_mm: reach,
                 sigma_mm: f64::INFINITY,
-                filtered: None,
             };
         }
         let n = d.len() as f64;
@@ -1298,7 +1302,6 @@ impl SensorlessTracker {
             back,
             distance_mm: median,
             sigma_mm: sigma,
-            filtered: None,
         }
     }
 
@@ -1368,6 +1371,16 @@ impl SensorlessTracker {
                         rho = (rho * cal * cal / loss.max(MIN_NOISE_FACTOR)).min(0.999);
                     }
                 }
+                // The correlation a patch of contrast 1 would have read (the curves' own).
+                let factor = self.curves.contrast_factor(m.contrast);
+                if factor != 1.0 {
+                    let (read, _) = self.curves.distance(rho, m.depth_mm);
+                    rho = self
+                        .curves
+                        .correlation(read / factor, m.depth_mm)
+                        .0
+                        .min(0.999);
+                }
                 let (d, slope) = self.curves.distance(rho, m.depth_mm);
 
                 let sigma_rho = (1.0 - rho * rho).max(0.01) / PATCH_SPECKLE_CELLS.sqrt();
@@ -1380,10 +1393,13 @@ impl SensorlessTracker {
                 // `with_speckle_selection`, `with_noise_compensation`).
                 fit.below_range += usize::from(rho > RHO_CEIL);
                 fit.beyond_range += usize::from(rho < RHO_FLOOR);
-                // Speckle selection leaves a patch out of the distance fit only: in the tilt's
-                // correlation fit (`correlation_tilt`) leaving patches out on their contrast
-                // tilted the plane (+1.8° on linear-sweep-tissue, every seed of six tried).
-                let usable = !noisy;
+                // The tilt's correlation fit (`correlation_tilt`) leaves out the patches that are
+                // not speckle — once their contrast is divided out: without that, a patch's
+                // contrast and its correlation go together, and leaving patches out on their
+                // contrast tilted the plane (+1.8° on linear-sweep-tissue, every seed of six).
+                let speckle =
+                    self.curves.contrast_slope.is_none() || m.contrast <= MAX_SPECKLE_CONTRAST;
+                let usable = !noisy && speckle;
                 if !usable
                     || !(RHO_FLOOR..=RHO_CEIL).contains(&rho)
                     || self.max_contrast.is_some_and(|limit| m.contrast > limit)
@@ -1809,8 +1825,25 @@ fn patch(
         }
         _ => (0.0, rho),
     };
-    let (ov, pv) = refine(at(dv - 1, ds), at(dv + 1, ds));
-    let (os, ps) = refine(at(dv, ds - 1), at(dv, ds + 1));
-    let peak = (pv + ps - rho).clamp(-1.0, 1.0);
+    // Axially, a parabola through the logarithms (a Gaussian peak): the envelope's axial
+    // correlation is a narrow pulse, and a parabola through it understates the peak when the
+    // shift falls between samples — axial motion (probe pressure) then read as elevational
+    // distance (docs/sensorless.md).
+    let gaussian = |lo: Option<f64>, hi: Option<f64>| match (lo, hi) {
+        (Some(l), Some(h)) if l > 0.0 && h > 0.0 && rho > 0.0 => {
+            let (l, c, h) = (l.ln(), rho.ln(), h.ln());
+            let den = l - 2.0 * c + h;
+            if den < 0.0 {
+                let off = (0.5 * (l - h) / den).clamp(-0.5, 0.5);
+                (off, (-0.25 * (l - h) * off).exp())
+            } else {
+                (0.0, 1.0)
+            }
+        }
+        _ => (refine(lo, hi).0, 1.0),
+    };
+    let (ov, lateral) = refine(at(dv - 1, ds), at(dv + 1, ds));
+    let (os, axial_gain) = gaussian(at(dv, ds - 1), at(dv, ds + 1));
+    let peak = (lateral * axial_gain).clamp(-1.0, 1.0);
     Some((peak, dv as f64 + ov, ds as f64 + os, s1 / m1))
 }
