@@ -1,7 +1,7 @@
 //! Calibrating decorrelation curves from envelope frames at known elevational positions.
 
 use super::curves::{BandCurve, CurveError, DecorrelationCurves};
-use super::tracker::{match_patches, PatchGrid, RHO_CEIL, RHO_FLOOR};
+use super::tracker::{match_patches, median_in_place, PatchGrid, RHO_CEIL, RHO_FLOOR};
 use crate::signal::EnvelopeFrame;
 
 /// Curves from `frames` (elevational position in mm, frame) of speckle moved only in elevation:
@@ -104,8 +104,9 @@ pub fn calibrate(
 }
 
 /// How the patches' curve distances go with their contrast, per band through the patches of the
-/// pairs whose true distance lies in the curves' informative range: ratio = curve distance / true distance against x = contrast − 1,
-/// a line through the medians (x̃, ỹ) of the band's lower and upper halves in contrast — robust,
+/// pairs whose true distance lies in the curves' informative range: ratio = curve distance /
+/// true distance against x = contrast − 1, a line through the medians (x̃, ỹ) of the band's
+/// lower and upper halves in contrast — robust,
 /// where a least-squares line follows the ratios' long upper tail (a patch near the window's
 /// floor reads far) — ratio = a + s x; k = −s / a pooled over the bands, weighted by their
 /// patches.
@@ -126,10 +127,6 @@ fn contrast_slope(
                 .push((contrast - 1.0, ratio));
         }
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
     let (mut k_sum, mut n_sum) = (0.0, 0.0);
     for mut points in by_band.into_values() {
         // Too few patches to split.
@@ -140,8 +137,8 @@ fn contrast_slope(
         let (lower, upper) = points.split_at(points.len() / 2);
         let half = |h: &[(f64, f64)]| {
             (
-                median(&mut h.iter().map(|p| p.0).collect()),
-                median(&mut h.iter().map(|p| p.1).collect()),
+                median_in_place(&mut h.iter().map(|p| p.0).collect::<Vec<_>>()),
+                median_in_place(&mut h.iter().map(|p| p.1).collect::<Vec<_>>()),
             )
         };
         let ((x0, y0), (x1, y1)) = (half(lower), half(upper));

@@ -745,16 +745,15 @@ impl SensorlessTracker {
     /// (the floor of two images of one place added in quadrature, capped at the curves' reach)
     /// against what it read.
     fn pair_misfit(&self, p: &PairDistance, separation: f64) -> f64 {
-        let (distance, sd, floor) = (p.distance_mm, p.sigma_mm, PAIR_FLOOR_MM);
-        let expected = separation.hypot(floor).min(self.pair_reach_mm);
-        let sigma2 = sd.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
+        let expected = separation.hypot(PAIR_FLOOR_MM).min(self.pair_reach_mm);
+        let sigma2 = p.sigma_mm.powi(2) + (PAIR_SIGMA_MM + PAIR_RELATIVE_SIGMA * expected).powi(2);
         let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
-        if distance < censor {
+        if p.distance_mm < censor {
             // Near the floor a reading says only "near": tremor between the two frames reads
             // as a distance that is not the probe's motion.
             return (expected - censor).max(0.0).powi(2) / sigma2;
         }
-        (distance - expected).powi(2) / sigma2
+        (p.distance_mm - expected).powi(2) / sigma2
     }
 
     /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
@@ -1541,7 +1540,7 @@ impl SensorlessTracker {
 }
 
 /// The median of `v` (reordered; not empty), without allocating.
-fn median_in_place(v: &mut [f64]) -> f64 {
+pub(super) fn median_in_place(v: &mut [f64]) -> f64 {
     let n = v.len();
     let (_, m, _) = v.select_nth_unstable_by(n / 2, f64::total_cmp);
     *m
