@@ -195,6 +195,34 @@ pub fn turns(true_elevation: &[f64]) -> Vec<usize> {
     turns
 }
 
+/// How far a held probe's place wanders (the hand's tremor): frames that all stay within this
+/// of each other are held at one place.
+pub const HOLD_BAND_MM: f64 = 0.06;
+
+/// The fewest frames that make a hold (0.27 s at 30 frames/s): fewer are a turn's own
+/// slowing down.
+pub const HOLD_MIN_FRAMES: usize = 8;
+
+/// The last frame of the hold at turn `t` (a [`turns`] frame): the last of the frames after it
+/// that all stay within [`HOLD_BAND_MM`] of each other, when there are at least
+/// [`HOLD_MIN_FRAMES`] — `t` itself otherwise (the probe goes straight back). While held the
+/// probe goes neither on nor back, so a turn through a hold is decided when it leaves.
+pub fn turn_hold_end(true_elevation: &[f64], t: usize) -> usize {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let held = true_elevation[t + 1..]
+        .iter()
+        .take_while(|&&z| {
+            (lo, hi) = (lo.min(z), hi.max(z));
+            hi - lo <= HOLD_BAND_MM
+        })
+        .count();
+    if held >= HOLD_MIN_FRAMES {
+        t + held
+    } else {
+        t
+    }
+}
+
 /// The parts of a sweep, split at its [`turns`]: "forward", then "reverse", "forward" … .
 pub fn sweep_parts(true_elevation: &[f64]) -> Vec<(&'static str, usize, usize)> {
     let n = true_elevation.len();
@@ -326,20 +354,22 @@ mod tests {
     #[test]
     fn turns_are_the_furthest_points_of_legs_that_come_back_more_than_half_a_millimetre() {
         let tremor = |i: usize| 0.02 * (i as f64 * 2.1).sin();
+        // Frames 0..=n at `base(frame)` with `scale` of the tremor.
+        let trembling = |n: usize, scale: f64, base: &dyn Fn(f64) -> f64| -> Vec<f64> {
+            (0..=n)
+                .map(|i| base(i as f64) + scale * tremor(i))
+                .collect()
+        };
         // Out to 5 at frame 50, back to 2 at frame 80, out again to 4 at frame 100.
-        let z: Vec<f64> = (0..=100)
-            .map(|i| {
-                let i_f = i as f64;
-                let base = if i <= 50 {
-                    0.1 * i_f
-                } else if i <= 80 {
-                    5.0 - 0.1 * (i_f - 50.0)
-                } else {
-                    2.0 + 0.1 * (i_f - 80.0)
-                };
-                base + tremor(i)
-            })
-            .collect();
+        let z = trembling(100, 1.0, &|i| {
+            if i <= 50.0 {
+                0.1 * i
+            } else if i <= 80.0 {
+                5.0 - 0.1 * (i - 50.0)
+            } else {
+                2.0 + 0.1 * (i - 80.0)
+            }
+        });
         let t = super::turns(&z);
         assert_eq!(t.len(), 2, "{t:?}");
         assert!(t[0].abs_diff(50) <= 1 && t[1].abs_diff(80) <= 1, "{t:?}");
@@ -352,5 +382,21 @@ mod tests {
         // Tremor alone, and a sweep backwards from the start: no turn.
         assert!(super::turns(&(0..100).map(tremor).collect::<Vec<_>>()).is_empty());
         assert!(super::turns(&(0..100).map(|i| -0.1 * i as f64).collect::<Vec<_>>()).is_empty());
+        // Straight back: the turn is its own hold's end; held 20 frames (trembling) first: the
+        // hold ends at the last held frame.
+        assert_eq!(super::turn_hold_end(&z, t[0]), t[0]);
+        let held = trembling(80, 0.8, &|i| {
+            if i <= 40.0 {
+                0.1 * i
+            } else if i <= 60.0 {
+                4.0
+            } else {
+                4.0 - 0.1 * (i - 60.0)
+            }
+        });
+        let t = super::turns(&held);
+        assert_eq!(t.len(), 1, "{t:?}");
+        assert!((40..=60).contains(&t[0]), "{t:?}");
+        assert_eq!(super::turn_hold_end(&held, t[0]), 60);
     }
 }

@@ -7,7 +7,9 @@
 //! phantom's structure, hand rotation, pause positions and return lengths; the same grid file
 //! gives the same sweeps.
 
-use super::sensorless::{elevation_and_tilt, part_error, sweep_parts, turns, PartError};
+use super::sensorless::{
+    elevation_and_tilt, part_error, sweep_parts, turn_hold_end, turns, PartError,
+};
 use crate::sensorless::tracker::{PatchGrid, SensorlessTracker, TrackedFrame};
 use crate::sensorless::DecorrelationCurves;
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
@@ -344,9 +346,11 @@ pub struct SweepResult {
     pub seed: u64,
     pub frames: usize,
     pub parts: Vec<PartError>,
-    /// Frames where the true motion turns back, and where the tracker's believed direction
-    /// flipped.
+    /// Frames where the true motion turns back (the furthest points), the last frame of the
+    /// hold at each (the turn itself when the probe goes straight back), and where the
+    /// tracker's believed direction flipped.
     pub true_turns: Vec<usize>,
+    pub turn_hold_ends: Vec<usize>,
     pub believed_flips: Vec<usize>,
     /// Flips matching no true turn within [`DECISION_FRAMES`] frames, and turns with no flip.
     pub false_reversals: usize,
@@ -417,16 +421,22 @@ impl<'a> SweepScoring<'a> {
             .map(|span| part_error(span, (&true_elevation, &true_tilt), (&elevation, &tilt)))
             .collect();
         let true_turns = turns(&true_elevation);
+        let turn_hold_ends: Vec<usize> = true_turns
+            .iter()
+            .map(|&t| turn_hold_end(&true_elevation, t))
+            .collect();
         let believed_flips: Vec<usize> = (1..states.len())
             .filter(|&i| states[i].direction != states[i - 1].direction)
             .collect();
-        let (false_reversals, missed_reversals) = score_reversals(&true_turns, &believed_flips);
+        let (false_reversals, missed_reversals) =
+            score_reversals(&true_turns, &turn_hold_ends, &believed_flips);
         SweepResult {
             cell: self.sweep.cell,
             seed: s.seed,
             frames: states.len(),
             parts,
             true_turns,
+            turn_hold_ends,
             believed_flips,
             false_reversals,
             missed_reversals,
@@ -435,17 +445,26 @@ impl<'a> SweepScoring<'a> {
 }
 
 /// False and missed reversals: each true turn at frame t (the furthest point; the first frame
-/// back is t + 1) takes the nearest believed flip within [`DECISION_FRAMES`] frames of t + 1;
-/// flips left over are false, turns left without one missed.
-pub fn score_reversals(turns: &[usize], flips: &[usize]) -> (usize, usize) {
+/// back is t + 1) held until frame h (`hold_ends`, h = t when it goes straight back) takes the
+/// nearest believed flip within [`DECISION_FRAMES`] frames of t + 1 … h + 1 — a held probe is
+/// neither going on nor back, so the turn may be decided anywhere in its hold, and must be
+/// within the decision frames of its leaving it; flips left over are false, turns left without
+/// one missed.
+pub fn score_reversals(turns: &[usize], hold_ends: &[usize], flips: &[usize]) -> (usize, usize) {
     let mut taken = vec![false; flips.len()];
     let mut missed = 0;
-    for &t in turns {
+    for (&t, &h) in turns.iter().zip(hold_ends) {
+        // Frames from the span t + 1 ..= h + 1.
+        let off = |f: usize| {
+            (t + 1)
+                .saturating_sub(f)
+                .max(f.saturating_sub(h.max(t) + 1))
+        };
         let nearest = flips
             .iter()
             .enumerate()
-            .filter(|&(i, &f)| !taken[i] && f.abs_diff(t + 1) <= DECISION_FRAMES)
-            .min_by_key(|&(_, &f)| f.abs_diff(t + 1));
+            .filter(|&(i, &f)| !taken[i] && off(f) <= DECISION_FRAMES)
+            .min_by_key(|&(_, &f)| off(f));
         match nearest {
             Some((i, _)) => taken[i] = true,
             None => missed += 1,
@@ -644,10 +663,16 @@ mod tests {
 
     #[test]
     fn a_reversal_is_found_within_the_decision_frames_and_extra_flips_are_false() {
-        assert_eq!(score_reversals(&[10], &[12]), (0, 0));
-        assert_eq!(score_reversals(&[10], &[15]), (1, 1));
-        assert_eq!(score_reversals(&[], &[5, 9]), (2, 0));
-        assert_eq!(score_reversals(&[10, 30], &[11, 20, 31]), (1, 0));
-        assert_eq!(score_reversals(&[10], &[]), (0, 1));
+        assert_eq!(score_reversals(&[10], &[10], &[12]), (0, 0));
+        assert_eq!(score_reversals(&[10], &[10], &[15]), (1, 1));
+        assert_eq!(score_reversals(&[10], &[10], &[7]), (1, 1));
+        assert_eq!(score_reversals(&[], &[], &[5, 9]), (2, 0));
+        assert_eq!(score_reversals(&[10, 30], &[10, 30], &[11, 20, 31]), (1, 0));
+        assert_eq!(score_reversals(&[10], &[10], &[]), (0, 1));
+        // Held from 10 to 30: decided anywhere in the hold, or within 3 frames of leaving it.
+        assert_eq!(score_reversals(&[10], &[30], &[20]), (0, 0));
+        assert_eq!(score_reversals(&[10], &[30], &[34]), (0, 0));
+        assert_eq!(score_reversals(&[10], &[30], &[35]), (1, 1));
+        assert_eq!(score_reversals(&[10], &[30], &[8, 25]), (1, 0));
     }
 }

@@ -936,7 +936,14 @@ impl SensorlessTracker {
     /// curves' window of it. Copies one frame per hold.
     fn pin_anchor(&mut self, index: usize) {
         let s = self.state_of(index);
-        if s.speed_mm_per_frame >= HELD_MM_PER_FRAME {
+        // Held: its references measure less than HELD_MM_PER_FRAME a frame, or the track moved
+        // less than that over the last ANCHOR_AFTER_HELD frames — a hold's references read the
+        // floor's tremor as motion for as long as the ring holds frames from before it, and an
+        // anchor pinned only after those are gone finds none to keep.
+        let track_held = index >= ANCHOR_AFTER_HELD
+            && (s.elevation_mm - self.state_of(index - ANCHOR_AFTER_HELD).elevation_mm).abs()
+                < HELD_MM_PER_FRAME * ANCHOR_AFTER_HELD as f64;
+        if s.speed_mm_per_frame >= HELD_MM_PER_FRAME && !track_held {
             self.held_frames = 0;
             return;
         }
