@@ -385,6 +385,11 @@ const ANCHOR_AFTER_HELD: usize = 4;
 /// at 30 frames/s). The direction evidence (`moving`) is no guide: during a hold it swings with
 /// half-believed turns, and at 1 mm/s a moving frame's direction is often not seen.
 const HELD_MM_PER_FRAME: f64 = 0.02;
+/// Or when its track moved less than this a frame over the last [`ANCHOR_AFTER_HELD`] frames
+/// (0.3 mm/s): half the references' limit, as a slow hand's track (1 mm/s less half) must not
+/// count as held — at 0.02 it did, and the anchor's pair across a second or more made false
+/// flips and moved lengths by up to 3 % on 1 mm/s sweeps.
+const HELD_TRACK_MM_PER_FRAME: f64 = 0.01;
 
 /// Noise compensation: below this correlation factor η₁η₂ a patch pair is mostly noise — its
 /// correlation, inflated by the alignment search's maximum, cannot be scaled back — and is left
@@ -937,12 +942,12 @@ impl SensorlessTracker {
     fn pin_anchor(&mut self, index: usize) {
         let s = self.state_of(index);
         // Held: its references measure less than HELD_MM_PER_FRAME a frame, or the track moved
-        // less than that over the last ANCHOR_AFTER_HELD frames — a hold's references read the
-        // floor's tremor as motion for as long as the ring holds frames from before it, and an
-        // anchor pinned only after those are gone finds none to keep.
+        // less than HELD_TRACK_MM_PER_FRAME a frame over the last ANCHOR_AFTER_HELD frames — a
+        // hold's references read the floor's tremor as motion for as long as the ring holds
+        // frames from before it, and an anchor pinned only after those are gone finds none.
         let track_held = index >= ANCHOR_AFTER_HELD
             && (s.elevation_mm - self.state_of(index - ANCHOR_AFTER_HELD).elevation_mm).abs()
-                < HELD_MM_PER_FRAME * ANCHOR_AFTER_HELD as f64;
+                < HELD_TRACK_MM_PER_FRAME * ANCHOR_AFTER_HELD as f64;
         if s.speed_mm_per_frame >= HELD_MM_PER_FRAME && !track_held {
             self.held_frames = 0;
             return;
