@@ -420,16 +420,15 @@ impl<'a> SweepScoring<'a> {
             .into_iter()
             .map(|span| part_error(span, (&true_elevation, &true_tilt), (&elevation, &tilt)))
             .collect();
-        let true_turns = turns(&true_elevation);
-        let turn_hold_ends: Vec<usize> = true_turns
-            .iter()
-            .map(|&t| turn_hold_end(&true_elevation, t))
+        let spans: Vec<(usize, usize)> = turns(&true_elevation)
+            .into_iter()
+            .map(|t| (t, turn_hold_end(&true_elevation, t)))
             .collect();
+        let (true_turns, turn_hold_ends) = spans.iter().copied().unzip();
         let believed_flips: Vec<usize> = (1..states.len())
             .filter(|&i| states[i].direction != states[i - 1].direction)
             .collect();
-        let (false_reversals, missed_reversals) =
-            score_reversals(&true_turns, &turn_hold_ends, &believed_flips);
+        let (false_reversals, missed_reversals) = score_reversals(&spans, &believed_flips);
         SweepResult {
             cell: self.sweep.cell,
             seed: s.seed,
@@ -445,15 +444,15 @@ impl<'a> SweepScoring<'a> {
 }
 
 /// False and missed reversals: each true turn at frame t (the furthest point; the first frame
-/// back is t + 1) held until frame h (`hold_ends`, h = t when it goes straight back) takes the
-/// nearest believed flip within [`DECISION_FRAMES`] frames of t + 1 … h + 1 — a held probe is
-/// neither going on nor back, so the turn may be decided anywhere in its hold, and must be
-/// within the decision frames of its leaving it; flips left over are false, turns left without
-/// one missed.
-pub fn score_reversals(turns: &[usize], hold_ends: &[usize], flips: &[usize]) -> (usize, usize) {
+/// back is t + 1) held until frame h (`turns` are (t, h); h = t when it goes straight back)
+/// takes the nearest believed flip within [`DECISION_FRAMES`] frames of t + 1 … h + 1 — a held
+/// probe is neither going on nor back, so the turn may be decided anywhere in its hold, and
+/// must be within the decision frames of its leaving it; flips left over are false, turns left
+/// without one missed.
+pub fn score_reversals(turns: &[(usize, usize)], flips: &[usize]) -> (usize, usize) {
     let mut taken = vec![false; flips.len()];
     let mut missed = 0;
-    for (&t, &h) in turns.iter().zip(hold_ends) {
+    for &(t, h) in turns {
         // Frames from the span t + 1 ..= h + 1.
         let off = |f: usize| {
             (t + 1)
@@ -663,16 +662,19 @@ mod tests {
 
     #[test]
     fn a_reversal_is_found_within_the_decision_frames_and_extra_flips_are_false() {
-        assert_eq!(score_reversals(&[10], &[10], &[12]), (0, 0));
-        assert_eq!(score_reversals(&[10], &[10], &[15]), (1, 1));
-        assert_eq!(score_reversals(&[10], &[10], &[7]), (1, 1));
-        assert_eq!(score_reversals(&[], &[], &[5, 9]), (2, 0));
-        assert_eq!(score_reversals(&[10, 30], &[10, 30], &[11, 20, 31]), (1, 0));
-        assert_eq!(score_reversals(&[10], &[10], &[]), (0, 1));
+        assert_eq!(score_reversals(&[(10, 10)], &[12]), (0, 0));
+        assert_eq!(score_reversals(&[(10, 10)], &[15]), (1, 1));
+        assert_eq!(score_reversals(&[(10, 10)], &[7]), (1, 1));
+        assert_eq!(score_reversals(&[], &[5, 9]), (2, 0));
+        assert_eq!(
+            score_reversals(&[(10, 10), (30, 30)], &[11, 20, 31]),
+            (1, 0)
+        );
+        assert_eq!(score_reversals(&[(10, 10)], &[]), (0, 1));
         // Held from 10 to 30: decided anywhere in the hold, or within 3 frames of leaving it.
-        assert_eq!(score_reversals(&[10], &[30], &[20]), (0, 0));
-        assert_eq!(score_reversals(&[10], &[30], &[34]), (0, 0));
-        assert_eq!(score_reversals(&[10], &[30], &[35]), (1, 1));
-        assert_eq!(score_reversals(&[10], &[30], &[8, 25]), (1, 0));
+        assert_eq!(score_reversals(&[(10, 30)], &[20]), (0, 0));
+        assert_eq!(score_reversals(&[(10, 30)], &[34]), (0, 0));
+        assert_eq!(score_reversals(&[(10, 30)], &[35]), (1, 1));
+        assert_eq!(score_reversals(&[(10, 30)], &[8, 25]), (1, 0));
     }
 }
