@@ -273,7 +273,7 @@ fn tracking_a_frame_allocates_nothing_after_the_first() {
 #[test]
 #[ignore = "rotation compensation was derived for the Gaussian amplitude beam; with the curved \
             wavefront (docs/simulator.md) tilt is overestimated and the compensation no longer \
-            recovers it (plain 5.25°, compensated 5.03° for 3°): to be re-derived or dropped"]
+            recovers it (plain 5.70°, compensated 5.36° for 3°, 2026-12-18): to be re-derived or dropped"]
 fn rotation_compensation_recovers_a_deliberate_tilt() {
     use freehand::sim::trajectory::rotation;
     use nalgebra::Vector3;
@@ -319,12 +319,10 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
     assert!((compensated - 3.0).abs() < 0.6, "{compensated}");
 }
 
-/// Bias reductions on the shipped sessions (docs/sensorless.md). Since the tilt is fitted to
-/// the correlations (2026-12-18) the plain tissue sweep comes out at −7.9 %, −0.17° (+7.0° with
-/// the distance fit's tilt) and speckle selection, which now acts on the distance fit only,
-/// changes little (−7.9 %, −0.07°): it must not make things worse. On speckle scanned 15 dB
-/// noisier than the calibration the noise tilts the plane (+8.3°) and the noise compensation
-/// takes most of it out (+2.8°).
+/// Bias reductions on the shipped sessions (docs/sensorless.md), smoke cases. On speckle scanned
+/// 15 dB noisier than the calibration the noise tilts the plane (+8.27°, 2026-12-18) and the
+/// noise compensation takes most of it out (+2.51°); on the tissue sweep (+2.4 %, +0.77° plain)
+/// speckle selection, which acts on the distance fit only, must not make things worse.
 #[test]
 fn bias_reductions_on_the_shipped_sessions() {
     use freehand::evaluate::sensorless::{self as evaluate, BiasReduction};
@@ -601,6 +599,10 @@ fn a_slice_of_the_robustness_study() {
     assert_eq!(speckle.sweeps, 6);
     assert!(speckle.median_length_error_percent <= 3.0, "{speckle:?}");
     assert!(speckle.p90_length_error_percent <= 6.0, "{speckle:?}");
+    // speckle tilt median ≤ 0.3° (issue 5's goal on its one speckle session) — not met: 0.49°
+    // here, 0.54–0.57° on the 432-sweep unseen grids (docs/sensorless.md). Bounded so that a
+    // worse tracker fails, not asserted as met.
+    assert!(speckle.median_tilt_error_deg <= 0.75, "{speckle:?}");
     assert!(all.median_tilt_error_deg < 1.0, "{all:?}");
 
     // A regression case, not a goal on unseen seeds (it was found on a development grid): out
