@@ -605,28 +605,40 @@ fn a_slice_of_the_robustness_study() {
     assert!(speckle.median_tilt_error_deg <= 0.75, "{speckle:?}");
     assert!(all.median_tilt_error_deg < 1.0, "{all:?}");
 
-    // A regression case, not a goal on unseen seeds (it was found on a development grid): out
-    // 5 mm at 6 mm/s, back 0.15 mm, held 0.9 s, then back 3 mm. While the ring still held the
-    // frames from before the hold, its references read the floor's tremor as 0.04–0.16 mm
-    // steps, so the hold was not seen as one until those frames were gone and no anchor was
-    // kept: the return was integrated forward (−200 %). Held now also when the track stays put.
-    let mut held = grid.clone();
-    held.seeds = 1;
-    held.first_seed = 600_164;
-    held.axes.speed_mm_s = vec![6.0];
-    held.axes.speed_variation = vec![0.5];
-    held.axes.phantom = vec![PhantomKind::Speckle];
-    held.axes.direction_changes = vec![1];
-    let sweeps = held.sweeps();
-    assert_eq!(sweeps.len(), 1);
-    let r = &run_study(&sweeps, &curves, &PatchGrid::default(), 1, &|_| {}).unwrap()[0];
-    assert_eq!(r.true_turns.len(), 1, "{r:?}");
+    // Regression cases, not goals on unseen seeds (each found on a grid named below).
+    let regression = |seed: u64, speed: f64, variation: f64, turns: usize| {
+        let mut one = grid.clone();
+        one.seeds = 1;
+        one.first_seed = seed;
+        one.axes.speed_mm_s = vec![speed];
+        one.axes.speed_variation = vec![variation];
+        one.axes.phantom = vec![PhantomKind::Speckle];
+        one.axes.direction_changes = vec![turns];
+        let sweeps = one.sweeps();
+        assert_eq!(sweeps.len(), 1);
+        let r = run_study(&sweeps, &curves, &PatchGrid::default(), 1, &|_| {}).unwrap();
+        let r = r.into_iter().next().unwrap();
+        assert_eq!(r.true_turns.len(), turns, "{r:?}");
+        assert_eq!((r.false_reversals, r.missed_reversals), (0, 0), "{r:?}");
+        for p in &r.parts {
+            assert!(p.length_error_percent.abs() < 10.0, "{r:?}");
+        }
+        r
+    };
+    // From the development grid (600000–): out 5 mm at 6 mm/s, back 0.15 mm, held 0.9 s, then
+    // back 3 mm. While the ring still held the frames from before the hold, its references
+    // read the floor's tremor as 0.04–0.16 mm steps, so the hold was not seen as one until
+    // those frames were gone and no anchor was kept: the return was integrated forward
+    // (−200 %). Held now also when the track stays put.
+    let r = regression(600_164, 6.0, 0.5, 1);
     assert!(
         r.turn_hold_ends[0] > r.true_turns[0] + 20,
         "held at the turn: {r:?}"
     );
-    assert_eq!((r.false_reversals, r.missed_reversals), (0, 0), "{r:?}");
-    for p in &r.parts {
-        assert!(p.length_error_percent.abs() < 10.0, "{r:?}");
-    }
+    // From the validation grid 700000–: 5 mm at 6 mm/s without a turn, held 0.9 s mid-sweep.
+    // One frame of the hold was placed 0.088 mm on (a misread pair, at 0.012 mm a frame), the
+    // frames after it came back to the held place, and the retreat rule took that for a turn
+    // (withdrawn a frame later: two false reversals). The step into the furthest point now
+    // counts only up to twice the speed before it, plus 0.02 mm.
+    regression(700_230, 6.0, 0.0, 0);
 }

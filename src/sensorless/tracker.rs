@@ -372,9 +372,16 @@ const PAIR_CENSOR: f64 = 2.5;
 const BACK_STEP_SIGMA_MM: f64 = 0.02;
 
 /// The track having come back this far from its furthest point (within the last
-/// [`RETREAT_FRAMES`] frames) is a turn there (a held probe's track may drift as far, slower).
-const RETREAT_MM: f64 = 0.085;
+/// [`RETREAT_FRAMES`] frames) is a turn there (a held probe's track may drift as far, slower:
+/// at 0.06 mm holds and the first frames of slow sweeps made false turns on the development
+/// grids; 0.085 before the step into the furthest point was capped, which found 1 mm/s turns a
+/// frame or two later).
+const RETREAT_MM: f64 = 0.07;
 const RETREAT_FRAMES: usize = 8;
+/// The step into the furthest point counts for the retreat up to this many times the speed
+/// before it, plus [`RETREAT_STEP_MM`].
+const RETREAT_STEP_SPEEDS: f64 = 2.0;
+const RETREAT_STEP_MM: f64 = 0.02;
 /// The anchor of a hold lies at least this far from the held frame (mm): beyond what two
 /// images of one place read when censored ([`PAIR_CENSOR`] × [`PAIR_FLOOR_MM`]) and tremor.
 const ANCHOR_SEPARATION_MM: f64 = 0.25;
@@ -640,10 +647,21 @@ impl SensorlessTracker {
             // The track itself may have come back: the frames' own distances placed them
             // behind the furthest point since the last turn, by more than tremor does.
             let dir = self.state_of(f).direction;
+            let z = |j: usize| self.state_of(j).elevation_mm * dir;
+            // How far frame i reached: a step into it far beyond the speed before (one pair
+            // misread while held) counts only up to [`RETREAT_STEP_SPEEDS`] times that speed.
+            let reached = |i: usize| {
+                if i == 0 || self.made[i % HISTORY].turn {
+                    return z(i);
+                }
+                let before = self.state_of(i - 1);
+                let cap = RETREAT_STEP_SPEEDS * before.speed_mm_per_frame + RETREAT_STEP_MM;
+                z(i).min(z(i - 1) + cap)
+            };
             let mut e = f;
             let mut i = f;
             while i > 0 && f - i < RETREAT_FRAMES {
-                if (self.state_of(i).elevation_mm - self.state_of(e).elevation_mm) * dir > 0.0 {
+                if z(i) > z(e) {
                     e = i;
                 }
                 if self.made[i % HISTORY].turn {
@@ -651,10 +669,7 @@ impl SensorlessTracker {
                 }
                 i -= 1;
             }
-            if e < f
-                && (self.state_of(e).elevation_mm - self.state_of(f).elevation_mm) * dir
-                    > RETREAT_MM
-            {
+            if e < f && reached(e) - z(f) > RETREAT_MM {
                 best.1 = Some(e);
             }
         }
