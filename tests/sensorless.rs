@@ -571,8 +571,8 @@ fn a_slice_of_the_robustness_study() {
     // Issue 12's goals, each asserted where the tracker meets it on these seeds:
     // no false reversal on a monotonic sweep — met;
     assert_eq!(all.false_reversals_monotonic, 0, "{all:?}");
-    // every turn found within 3 frames — met here (6 of 6; 1 of 432 missed on an unseen grid,
-    // docs/sensorless.md). Seed 910004 turns back 0.16 mm and is held for a second: the turn
+    // every turn found within 3 frames — met here (6 of 6; and on the grids of
+    // docs/sensorless.md since the sixth change). Seed 910004 turns back 0.16 mm and is held for a second: the turn
     // is found against the hold's anchor when the probe moves again, which the scoring counts
     // since a held probe goes neither on nor back (before that scoring it counted as missed,
     // 28 frames after the furthest point, with both parts' lengths right).
@@ -641,4 +641,21 @@ fn a_slice_of_the_robustness_study() {
     // (withdrawn a frame later: two false reversals). The step into the furthest point now
     // counts only up to twice the speed before it, plus 0.02 mm.
     regression(700_230, 6.0, 0.0, 0);
+}
+
+/// The shipped study grids parse, with the sizes their headers state: the whole grid at the
+/// small geometry, and the full-geometry subset whose figures docs/sensorless.md reports.
+#[test]
+fn shipped_study_grids_parse() {
+    use freehand::evaluate::study::StudyGrid;
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config/studies");
+    for (file, geometry, cells, sweeps) in [
+        ("sensorless.toml", (32, 2600), 432, 2160),
+        ("sensorless-full.toml", (127, 3818), 24, 48),
+    ] {
+        let grid = StudyGrid::load(&root.join(file)).unwrap();
+        assert_eq!((grid.probe.vectors, grid.probe.samples), geometry, "{file}");
+        assert_eq!(grid.cells().len(), cells, "{file}");
+        assert_eq!(grid.sweeps().len(), sweeps, "{file}");
+    }
 }
