@@ -324,7 +324,7 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
 /// noise compensation takes most of it out (+2.51°); on the tissue sweep (+2.4 %, +0.77° plain)
 /// speckle selection, which acts on the distance fit only, must not make things worse.
 #[test]
-fn bias_reductions_on_the_shipped_sessions() {
+fn smoke_bias_reductions_on_the_shipped_sessions() {
     use freehand::evaluate::sensorless::{self as evaluate, BiasReduction};
     use freehand::session_dir::SessionDir;
     use freehand::sim::{session, Scenario};
