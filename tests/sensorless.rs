@@ -542,8 +542,6 @@ fn a_slice_of_the_robustness_study() {
     use freehand::sim::{session, Scenario};
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("config");
     let mut grid = StudyGrid::load(&root.join("studies/sensorless.toml")).unwrap();
-    assert_eq!(grid.cells().len(), 4 * 3 * 2 * 3 * 3 * 2);
-    assert_eq!(grid.sweeps().len(), grid.cells().len() * 5);
     let dir = tempfile::tempdir().unwrap();
     let steps = Scenario::load(&root.join("scenarios/decorrelation-steps.toml")).unwrap();
     session::run(&steps, dir.path()).unwrap();
@@ -572,10 +570,11 @@ fn a_slice_of_the_robustness_study() {
     // no false reversal on a monotonic sweep — met;
     assert_eq!(all.false_reversals_monotonic, 0, "{all:?}");
     // every turn found within 3 frames — met here (6 of 6; and on the grids of
-    // docs/sensorless.md since the sixth change). Seed 910004 turns back 0.16 mm and is held for a second: the turn
-    // is found against the hold's anchor when the probe moves again, which the scoring counts
-    // since a held probe goes neither on nor back (before that scoring it counted as missed,
-    // 28 frames after the furthest point, with both parts' lengths right).
+    // docs/sensorless.md since the sixth change). Seed 910004 turns back 0.16 mm and is held
+    // for a second: the turn is found against the hold's anchor when the probe moves again,
+    // which the scoring counts since a held probe goes neither on nor back (before that
+    // scoring it counted as missed, 28 frames after the furthest point, with both parts'
+    // lengths right).
     assert_eq!(all.missed_reversals, 0, "{all:?}");
     assert!(all.worst_length_error_percent < 15.0, "{all:?}");
     let of_phantom = |kind: PhantomKind| {

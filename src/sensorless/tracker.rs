@@ -648,16 +648,6 @@ impl SensorlessTracker {
             // behind the furthest point since the last turn, by more than tremor does.
             let dir = self.state_of(f).direction;
             let z = |j: usize| self.state_of(j).elevation_mm * dir;
-            // How far frame i reached: a step into it far beyond the speed before (one pair
-            // misread while held) counts only up to [`RETREAT_STEP_SPEEDS`] times that speed.
-            let reached = |i: usize| {
-                if i == 0 || self.made[i % HISTORY].turn {
-                    return z(i);
-                }
-                let before = self.state_of(i - 1);
-                let cap = RETREAT_STEP_SPEEDS * before.speed_mm_per_frame + RETREAT_STEP_MM;
-                z(i).min(z(i - 1) + cap)
-            };
             let mut e = f;
             let mut i = f;
             while i > 0 && f - i < RETREAT_FRAMES {
@@ -669,7 +659,15 @@ impl SensorlessTracker {
                 }
                 i -= 1;
             }
-            if e < f && reached(e) - z(f) > RETREAT_MM {
+            // How far the track reached: a step into the furthest frame far beyond the speed
+            // before it (one pair misread while held) counts only up to RETREAT_STEP_SPEEDS
+            // times that speed, plus RETREAT_STEP_MM.
+            let mut reached = z(e);
+            if e > 0 && !self.made[e % HISTORY].turn {
+                let speed = self.state_of(e - 1).speed_mm_per_frame;
+                reached = reached.min(z(e - 1) + RETREAT_STEP_SPEEDS * speed + RETREAT_STEP_MM);
+            }
+            if e < f && reached - z(f) > RETREAT_MM {
                 best.1 = Some(e);
             }
         }
