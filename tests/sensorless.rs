@@ -605,13 +605,14 @@ fn a_slice_of_the_robustness_study() {
     assert!(all.median_tilt_error_deg < 1.0, "{all:?}");
 
     // Regression cases, not goals on unseen seeds (each found on a grid named below).
-    let regression = |seed: u64, speed: f64, variation: f64, turns: usize| {
+    let regression = |seed: u64, phantom, speed, variation, length, turns: usize| {
         let mut one = grid.clone();
         one.seeds = 1;
         one.first_seed = seed;
         one.axes.speed_mm_s = vec![speed];
         one.axes.speed_variation = vec![variation];
-        one.axes.phantom = vec![PhantomKind::Speckle];
+        one.axes.length_mm = vec![length];
+        one.axes.phantom = vec![phantom];
         one.axes.direction_changes = vec![turns];
         let sweeps = one.sweeps();
         assert_eq!(sweeps.len(), 1);
@@ -629,7 +630,7 @@ fn a_slice_of_the_robustness_study() {
     // read the floor's tremor as 0.04–0.16 mm steps, so the hold was not seen as one until
     // those frames were gone and no anchor was kept: the return was integrated forward
     // (−200 %). Held now also when the track stays put.
-    let r = regression(600_164, 6.0, 0.5, 1);
+    let r = regression(600_164, PhantomKind::Speckle, 6.0, 0.5, 5.0, 1);
     assert!(
         r.turn_hold_ends[0] > r.true_turns[0] + 20,
         "held at the turn: {r:?}"
@@ -639,7 +640,17 @@ fn a_slice_of_the_robustness_study() {
     // frames after it came back to the held place, and the retreat rule took that for a turn
     // (withdrawn a frame later: two false reversals). The step into the furthest point now
     // counts only up to twice the speed before it, plus 0.02 mm.
-    regression(700_230, 6.0, 0.0, 0);
+    regression(700_230, PhantomKind::Speckle, 6.0, 0.0, 5.0, 0);
+    // From the unseen grid 900000–: 25 mm at 10 mm/s ±50 %, held 1 s mid-sweep, no turn. The
+    // far references (read long at the curves' top) and the near ones placed the held frames
+    // 0.1 mm apart; a turn at the highest fitted better by 24.4 (two false reversals). A
+    // candidate turn's track must now go on moving the other way.
+    regression(900_071, PhantomKind::Tissue, 10.0, 0.5, 25.0, 0);
+    // From the grid 500000–: 5 mm at 1 mm/s ±30 %, held, out 0.27 mm and back. Coming back
+    // through the hold's place, the references chosen were the held frames: read "near", they
+    // stalled the return 0.2 mm short, and the stalled track was taken for going on (−183 %,
+    // −202 %). References now come from the current leg.
+    regression(500_160, PhantomKind::Tissue, 1.0, 0.3, 5.0, 2);
 }
 
 /// The shipped study grids parse, with the sizes their headers state: the whole grid at the

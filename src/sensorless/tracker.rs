@@ -593,7 +593,8 @@ impl SensorlessTracker {
     /// withdrawn) and re-integrates from there. Failing that, a track that has come back from
     /// its furthest point within the last [`RETREAT_FRAMES`] frames by more than [`RETREAT_MM`]
     /// turned there. A hold is not taken for a turn: the pair distances among held frames sit
-    /// below the censoring level, where they say only "near" and weigh nothing either way.
+    /// below the censoring level, where they say only "near" and weigh nothing either way, and
+    /// a candidate whose track placed the other way stops moving is not taken.
     fn search_turn(&mut self, f: usize) {
         let earliest = f.saturating_sub(TURN_SEARCH).max(1);
         let mut best: (f64, Option<usize>) = (-TURN_EVIDENCE, None);
@@ -639,7 +640,16 @@ impl SensorlessTracker {
             if anchored {
                 closest = closest.min(change);
             }
-            if change < best.0 {
+            // The track placed the other way must go on moving that way (over the last
+            // ANCHOR_AFTER_HELD frames, faster than a held track creeps): one that came back a
+            // step and stays is a hold whose place was misread, not a turn (in a 1 s hold the
+            // far references, read long at the curves' top, and the near ones placed the held
+            // frames 0.1 mm apart, and a turn at one of them fitted better by 24.4).
+            let start = t.max(f.saturating_sub(ANCHOR_AFTER_HELD));
+            let at_start = if start > t { z[start - t - 1] } else { zt };
+            let moving = (at_start - z[f - t - 1]) * self.state_of(f).direction
+                >= HELD_TRACK_MM_PER_FRAME * (f - start) as f64;
+            if moving && change < best.0 {
                 best = (change, Some(t));
             }
         }
@@ -990,13 +1000,22 @@ impl SensorlessTracker {
     /// Frame `index`'s references into `lags`: the fixed ones, then [`ADAPTIVE_REFERENCES`]
     /// lags whose believed separation from it (the last frame's place plus the speed it
     /// measured, `measure_speed`) reaches the thirds of the curves' informative window — the
-    /// oldest frames when none does (held, or at the start) — each distinct and at most
-    /// [`MAX_LAG`] back.
+    /// first frame of the current leg when none does (held, at the start, or just turned) —
+    /// each distinct and at most [`MAX_LAG`] back. A leg begins at the furthest point of the
+    /// last turn believed within reach, else [`MAX_LAG`] back.
     fn choose_lags(&mut self, index: usize) {
         self.lags.clear();
         self.lags
             .extend(self.short.iter().copied().filter(|&k| k >= 1 && k <= index));
         let oldest = index.min(MAX_LAG);
+        // Only the current leg's frames: a probe coming back passes again the places it went
+        // through before the turn, so a frame from then believed far may be where the probe is
+        // now (read "near", it stalls the track there; on 1 mm/s sweeps held before the turn
+        // the stalled return was then taken for going on, −200 %). From the furthest point
+        // the distance only grows while the leg lasts.
+        let leg = (1..oldest)
+            .find(|&k| self.made[(index - k) % HISTORY].turn)
+            .map_or(oldest, |k| k + 1);
         let speed = self.speed;
         let (lo, hi) = self.window;
         for j in 0..ADAPTIVE_REFERENCES {
@@ -1005,14 +1024,16 @@ impl SensorlessTracker {
             // one is expected (a step on from the last). Held or creeping, that reaches back to
             // before the hold, so the first frames moving again are read against frames that
             // tell on from back; from the speed alone (target / speed frames back) a hold's
-            // decaying speed sent them to frames beyond the curves' reach, or to held ones.
+            // decaying speed sent them to frames beyond the curves' reach, or to held ones. So
+            // does the leg's first frame when no frame is far enough.
             let wanted = index
                 .checked_sub(1)
-                .and_then(|last| {
+                .map(|last| {
                     let from = self.state_of(last).elevation_mm;
-                    (2..=oldest).find(|&k| {
-                        (from - self.state_of(index - k).elevation_mm).abs() + speed >= target
-                    })
+                    let apart = |k: usize| (from - self.state_of(index - k).elevation_mm).abs();
+                    (2..=leg)
+                        .find(|&k| apart(k) + speed >= target)
+                        .unwrap_or(leg)
                 })
                 .unwrap_or(oldest);
             // The nearest lag not taken yet, older first.
