@@ -119,6 +119,65 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         error("six_dof")
     );
 
+    // The paper's Figures 6 and 7 for the sweep: the plot (SVG) and the reslices of the truth's
+    // and every method's volume side by side (PNG), in the order printed.
+    let (plot, figure) = (dir.path().join("fig6.svg"), dir.path().join("fig7.png"));
+    let run = run_ok(
+        freehand()
+            .args(["evaluate", "drift"])
+            .arg(sweep.root())
+            .arg("--curves")
+            .arg(&curves)
+            .arg("--calibration")
+            .arg(&cal)
+            .arg("--plot")
+            .arg(&plot)
+            .arg("--reslice")
+            .arg(&figure),
+    );
+    let svg = std::fs::read_to_string(&plot).unwrap();
+    assert!(
+        svg.starts_with("<svg") && svg.contains("six_dof"),
+        "{svg:.200}"
+    );
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    let order = stderr
+        .lines()
+        .find_map(|l| l.strip_suffix(" (left to right)"))
+        .and_then(|l| l.rsplit_once(": "))
+        .map(|(_, o)| o.split(" | ").collect::<Vec<_>>())
+        .unwrap_or_else(|| panic!("no panel order: {stderr}"));
+    let methods = part["methods"].as_object().unwrap();
+    assert_eq!(order[0], "truth");
+    assert_eq!(order.len(), 1 + methods.len(), "{order:?}");
+    assert!(
+        order[1..].iter().all(|m| methods.contains_key(*m)),
+        "{order:?}"
+    );
+    let (w, h, pixels) = common::read_grey_png(&figure);
+    assert_eq!(pixels.len(), w * h);
+    // Panels as wide as one another, 4 white columns apart.
+    let panel = (w - 4 * (order.len() - 1)) / order.len();
+    assert_eq!(order.len() * panel + 4 * (order.len() - 1), w);
+    for k in 1..order.len() {
+        let gap = k * (panel + 4) - 4;
+        assert!((0..h).all(|y| pixels[y * w + gap..y * w + gap + 4]
+            .iter()
+            .all(|&p| p == 255)));
+    }
+    // The truth's panel is an image (speckle spreads its grey levels), not a blank.
+    let truth: Vec<u8> = (0..h)
+        .flat_map(|y| pixels[y * w..y * w + panel].iter().copied())
+        .collect();
+    let mean = truth.iter().map(|&p| p as f64).sum::<f64>() / truth.len() as f64;
+    let sd = (truth
+        .iter()
+        .map(|&p| (p as f64 - mean).powi(2))
+        .sum::<f64>()
+        / truth.len() as f64)
+        .sqrt();
+    assert!(sd > 10.0, "truth panel sd {sd}");
+
     // Two of the paper's data sets, simulated by drift-table itself, with the same calibration.
     let paper = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios/paper");
     let v = evaluated(

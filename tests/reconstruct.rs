@@ -260,17 +260,8 @@ fn drift_corrected_volumes_are_closer_to_the_truth_than_the_images_alone() {
         );
         // Figure 7 composed: the truth's reslice and each method's, side by side, 4 white
         // columns apart; its first panel is the truth's.
-        let read = |file: &Path| {
-            let mut reader = png::Decoder::new(std::fs::File::open(file).unwrap())
-                .read_info()
-                .unwrap();
-            let mut buf = vec![0; reader.output_buffer_size()];
-            let frame = reader.next_frame(&mut buf).unwrap();
-            buf.truncate(frame.buffer_size());
-            (frame.width as usize, frame.height as usize, buf)
-        };
-        let (w, h, truth) = read(&file);
-        let (fw, fh, figure) = read(&file.with_file_name("figure7.png"));
+        let (w, h, truth) = common::read_grey_png(&file);
+        let (fw, fh, figure) = common::read_grey_png(&file.with_file_name("figure7.png"));
         let panels = 1 + session["methods"].as_array().unwrap().len();
         assert_eq!((fw, fh), (panels * w + (panels - 1) * 4, h));
         for y in 0..h {

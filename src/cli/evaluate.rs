@@ -98,6 +98,12 @@ pub struct DriftArgs {
     /// against the truth (SVG).
     #[arg(long)]
     plot: Option<PathBuf>,
+    /// Write the paper's Figure 7 for the sweep (PNG): the volume reconstructed by the truth and
+    /// by each method (0.2 mm voxels, each method aligned on the truth by the image's corners),
+    /// resliced through the lateral middle (depth down, elevation across), side by side, the
+    /// truth's first; the order is printed.
+    #[arg(long)]
+    reslice: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -136,17 +142,54 @@ pub struct ReconstructionArgs {
     options: DriftOptions,
 }
 
-fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
-    use freehand::evaluate::reconstruction::evaluate_reconstruction;
+/// The volumes' reslices through the lateral middle, in the order made (the truth's first):
+/// the paper's Figure 7 once side by side.
+#[derive(Default)]
+struct Reslices(Vec<(String, usize, usize, Vec<f32>)>);
+
+impl Reslices {
+    fn add(
+        &mut self,
+        method: &str,
+        v: &freehand::reconstruct::Volume,
+    ) -> &(String, usize, usize, Vec<f32>) {
+        let (w, h, reslice) = v.elevation_reslice(v.grid.dims[0] / 2);
+        self.0.push((method.to_string(), w, h, reslice));
+        self.0.last().expect("just pushed")
+    }
+
+    /// Figure 7 into `file` (4 white columns between panels); says which panel is which.
+    fn write_figure(&self, file: &Path) -> anyhow::Result<()> {
+        let views: Vec<(usize, usize, &[f32])> = self
+            .0
+            .iter()
+            .map(|(_, w, h, v)| (*w, *h, v.as_slice()))
+            .collect();
+        let (w, h, values) = freehand::reconstruct::file::side_by_side(&views, 4);
+        freehand::reconstruct::file::write_png(file, w, h, &values)
+            .with_context(|| format!("writing the figure {}", file.display()))?;
+        let order: Vec<&str> = self.0.iter().map(|p| p.0.as_str()).collect();
+        eprintln!("{}: {} (left to right)", file.display(), order.join(" | "));
+        Ok(())
+    }
+}
+
+/// How the evaluations reconstruct: linear interpolation, mean compounding, no hole filling.
+fn reconstruct_options(spacing_mm: f64) -> freehand::reconstruct::ReconstructOptions {
     use freehand::reconstruct::{Compounding, Interpolation, ReconstructOptions};
-    let (work, _keep) = work_dir(a.work)?;
-    let dirs = sessions(&a.inputs, 1, &work)?;
-    let options = ReconstructOptions {
-        spacing_mm: a.spacing,
+    ReconstructOptions {
+        spacing_mm,
         interpolation: Interpolation::Linear,
         compounding: Compounding::Mean,
         fill_holes: false,
-    };
+    }
+}
+
+fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
+    use freehand::evaluate::reconstruction::evaluate_reconstruction;
+    let (work, _keep) = work_dir(a.work)?;
+    let dirs = sessions(&a.inputs, 1, &work)?;
+    let options = reconstruct_options(a.spacing);
     let bar = super::progress(dirs.len(), "sessions", "reconstructing".into());
     let mut evaluations = Vec::new();
     for dir in &dirs {
@@ -164,38 +207,24 @@ fn reconstruction(a: ReconstructionArgs) -> anyhow::Result<()> {
             None => None,
         };
         let mut written: anyhow::Result<()> = Ok(());
-        let mut panels: Vec<(String, usize, usize, Vec<f32>)> = Vec::new();
+        let mut reslices = Reslices::default();
         let mut write = |method: &str, v: &freehand::reconstruct::Volume| {
             if let (Some(d), Ok(())) = (&keep, &written) {
                 use freehand::reconstruct::file::{write_png, write_volume};
-                let (w, h, reslice) = v.elevation_reslice(v.grid.dims[0] / 2);
+                let (_, w, h, reslice) = reslices.add(method, v);
                 written = write_volume(
                     &d.join(format!("{method}.mha")),
                     v,
                     freehand::capture::sequence::Element::U8,
                 )
-                .and_then(|()| write_png(&d.join(format!("{method}-reslice.png")), w, h, &reslice))
+                .and_then(|()| write_png(&d.join(format!("{method}-reslice.png")), *w, *h, reslice))
                 .map_err(anyhow::Error::from);
-                panels.push((method.to_string(), w, h, reslice));
             }
         };
         let e = evaluate_reconstruction(dir, &truth, &methods.poses, centre, &options, &mut write)?;
         written?;
         if let Some(d) = &keep {
-            // Figure 7: every method's reslice side by side, the truth's first.
-            let figure = d.join("figure7.png");
-            let views: Vec<(usize, usize, &[f32])> = panels
-                .iter()
-                .map(|(_, w, h, v)| (*w, *h, v.as_slice()))
-                .collect();
-            let (w, h, values) = freehand::reconstruct::file::side_by_side(&views, 4);
-            freehand::reconstruct::file::write_png(&figure, w, h, &values)?;
-            let order: Vec<&str> = panels.iter().map(|p| p.0.as_str()).collect();
-            eprintln!(
-                "{}: {} (left to right)",
-                figure.display(),
-                order.join(" | ")
-            );
+            reslices.write_figure(&d.join("figure7.png"))?;
         }
         evaluations.push(e);
         bar.inc(1);
@@ -371,7 +400,24 @@ pub fn drift_methods_of(
 }
 
 fn drift(a: DriftArgs) -> anyhow::Result<()> {
-    let e = drift_of(&SessionDir::new(&a.session), &a.options)?;
+    let dir = SessionDir::new(&a.session);
+    let (frames, methods) = drift_methods_of(&dir, &a.options)?;
+    let e = methods.evaluation(&frames);
+    if let Some(path) = &a.reslice {
+        let mut reslices = Reslices::default();
+        freehand::evaluate::reconstruction::evaluate_reconstruction(
+            &dir,
+            &frames.truth,
+            &methods.poses,
+            frames.scenario.centre(),
+            &reconstruct_options(0.2),
+            &mut |method, v| {
+                reslices.add(method, v);
+            },
+        )
+        .with_context(|| dir.root().display().to_string())?;
+        reslices.write_figure(path)?;
+    }
     if let Some(path) = &a.plot {
         std::fs::write(path, e.figure_svg())
             .with_context(|| format!("writing the figure {}", path.display()))?;
