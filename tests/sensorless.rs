@@ -641,7 +641,7 @@ fn a_slice_of_the_robustness_study() {
     // (withdrawn a frame later: two false reversals). The step into the furthest point now
     // counts only up to twice the speed before it, plus 0.02 mm.
     regression(700_230, PhantomKind::Speckle, 6.0, 0.0, 5.0, 0);
-    // From the unseen grid 900000–: 25 mm at 10 mm/s ±50 %, held 1 s mid-sweep, no turn. The
+    // From the grid 900000– (rendered after the sixth change): 25 mm at 10 mm/s ±50 %, held 1 s mid-sweep, no turn. The
     // far references (read long at the curves' top) and the near ones placed the held frames
     // 0.1 mm apart; a turn at the highest fitted better by 24.4 (two false reversals). A
     // candidate turn's track must now go on moving the other way.

@@ -130,7 +130,7 @@ pub struct ReconstructionArgs {
     #[arg(long)]
     work: Option<PathBuf>,
     /// The voxels' edge, mm.
-    #[arg(long, default_value_t = 0.2)]
+    #[arg(long, default_value_t = FIGURE_SPACING_MM)]
     spacing: f64,
     /// Also write every volume compared, on the truth's grid: DIR/<session>/<method>.mha
     /// (truth.mha, sensorless.mha, …), and its reslice through the lateral middle (depth down,
@@ -173,6 +173,10 @@ impl Reslices {
         Ok(())
     }
 }
+
+/// The voxels' edge (mm) of the volumes compared: `evaluate reconstruction`'s default and
+/// `evaluate drift --reslice`'s.
+const FIGURE_SPACING_MM: f64 = 0.2;
 
 /// How the evaluations reconstruct: linear interpolation, mean compounding, no hole filling.
 fn reconstruct_options(spacing_mm: f64) -> freehand::reconstruct::ReconstructOptions {
@@ -410,7 +414,7 @@ fn drift(a: DriftArgs) -> anyhow::Result<()> {
             &frames.truth,
             &methods.poses,
             frames.scenario.centre(),
-            &reconstruct_options(0.2),
+            &reconstruct_options(FIGURE_SPACING_MM),
             &mut |method, v| {
                 reslices.add(method, v);
             },
