@@ -10,7 +10,8 @@
 //!   (volume reconstruction, its files and its inputs from sessions and sequence files);
 //! - formats: [`capture`] (append-only capture files, sequence files), [`session_dir`] (the
 //!   session-directory format and its export to sequence files), [`toml_file`] (the TOML files'
-//!   reader), [`config`] (the typed configuration), [`igtl`] (OpenIGTLink messages);
+//!   reader), [`config`] (the typed configuration), [`igtl`] (OpenIGTLink messages), [`glyphs`]
+//!   (the bitmap font of burnt-in annotations and figures);
 //! - [`daemon`]: the composition of the drivers and the stages; [`shutdown`]: the one
 //!   cancellation token of every long-running command; [`logging`]: tracing set-up;
 //! - [`sim`]: the acquisition simulator, standing in for the hardware; [`evaluate`]: algorithms
@@ -27,6 +28,7 @@ pub mod config;
 pub mod daemon;
 pub mod drift;
 pub mod evaluate;
+pub mod glyphs;
 pub mod hybrid;
 pub mod igtl;
 pub mod logging;

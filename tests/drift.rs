@@ -119,9 +119,13 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         error("six_dof")
     );
 
-    // The paper's Figures 6 and 7 for the sweep: the plot (SVG) and the reslices of the truth's
+    // The paper's Figures 6 and 7 for the sweep: the plot (SVG and PNG) and the reslices of the truth's
     // and every method's volume side by side (PNG), in the order printed.
-    let (plot, figure) = (dir.path().join("fig6.svg"), dir.path().join("fig7.png"));
+    let (plot, raster, figure) = (
+        dir.path().join("fig6.svg"),
+        dir.path().join("fig6.png"),
+        dir.path().join("fig7.png"),
+    );
     let run = run_ok(
         freehand()
             .args(["evaluate", "drift"])
@@ -132,6 +136,8 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
             .arg(&cal)
             .arg("--plot")
             .arg(&plot)
+            .arg("--plot")
+            .arg(&raster)
             .arg("--reslice")
             .arg(&figure),
     );
@@ -140,6 +146,20 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         svg.starts_with("<svg") && svg.contains("six_dof"),
         "{svg:.200}"
     );
+    // The same figure as PNG: the truth and every method each drawn in a colour of its own
+    // (grey is the axes, black the truth and the text).
+    let (w, h, rgb) = common::read_rgb_png(&raster);
+    assert!(w > 1000 && h > 500, "{w} x {h}");
+    let mut colours: Vec<[u8; 3]> = rgb
+        .chunks(3)
+        .map(|p| [p[0], p[1], p[2]])
+        .filter(|p| *p != [255; 3] && *p != [128; 3])
+        .collect();
+    colours.sort();
+    colours.dedup();
+    let methods_drawn = part["methods"].as_object().unwrap().len();
+    assert_eq!(colours.len(), 1 + methods_drawn, "{colours:?}");
+
     let stderr = String::from_utf8_lossy(&run.stderr);
     let order = stderr
         .lines()

@@ -95,9 +95,9 @@ pub struct DriftArgs {
     #[command(flatten)]
     options: DriftOptions,
     /// Write the paper's Figure 6 for the sweep: accumulated elevation and tilt of every method
-    /// against the truth (SVG).
+    /// against the truth, as SVG (F.svg) or PNG (F.png); may be given twice, once for each.
     #[arg(long)]
-    plot: Option<PathBuf>,
+    plot: Vec<PathBuf>,
     /// Write the paper's Figure 7 for the sweep (PNG): the volume reconstructed by the truth and
     /// by each method (0.2 mm voxels, each method aligned on the truth by the image's corners),
     /// resliced through the lateral middle (depth down, elevation across), side by side, the
@@ -404,6 +404,19 @@ pub fn drift_methods_of(
 }
 
 fn drift(a: DriftArgs) -> anyhow::Result<()> {
+    // Each figure file and whether it is a PNG (else SVG), checked before the work.
+    let plots = a
+        .plot
+        .iter()
+        .map(|path| match path.extension().and_then(|x| x.to_str()) {
+            Some("svg") => Ok((path, false)),
+            Some("png") => Ok((path, true)),
+            _ => Err(anyhow::anyhow!(
+                "--plot {}: expected a file name ending in .svg or .png",
+                path.display()
+            )),
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let dir = SessionDir::new(&a.session);
     let (frames, methods) = drift_methods_of(&dir, &a.options)?;
     let e = methods.evaluation(&frames);
@@ -422,9 +435,14 @@ fn drift(a: DriftArgs) -> anyhow::Result<()> {
         .with_context(|| dir.root().display().to_string())?;
         reslices.write_figure(path)?;
     }
-    if let Some(path) = &a.plot {
-        std::fs::write(path, e.figure_svg())
-            .with_context(|| format!("writing the figure {}", path.display()))?;
+    for (path, png) in plots {
+        if png {
+            let (w, h, rgb) = e.figure_rgb();
+            freehand::reconstruct::file::write_rgb_png(path, w, h, &rgb)?
+        } else {
+            std::fs::write(path, e.figure_svg())
+                .with_context(|| format!("writing the figure {}", path.display()))?
+        }
     }
     if a.options.json {
         println!("{}", serde_json::to_string(&e)?);

@@ -421,16 +421,23 @@ impl DriftEvaluation {
     /// The paper's Figure 6 for this sweep (SVG): accumulated elevation and tilt, every method
     /// against the truth.
     pub fn figure_svg(&self) -> String {
-        let traces: Vec<super::figure::Trace<'_>> = self
-            .series
+        super::figure::elevation_tilt_svg(&self.session, &self.traces())
+    }
+
+    /// The same figure as an RGB raster (for PNG): width, height, 3 bytes a pixel.
+    pub fn figure_rgb(&self) -> (usize, usize, Vec<u8>) {
+        super::figure::elevation_tilt_rgb(&self.session, &self.traces())
+    }
+
+    fn traces(&self) -> Vec<super::figure::Trace<'_>> {
+        self.series
             .iter()
             .map(|s| super::figure::Trace {
                 name: s.name,
                 elevation_mm: &s.elevation_mm,
                 tilt_deg: &s.tilt_deg,
             })
-            .collect();
-        super::figure::elevation_tilt_svg(&self.session, &traces)
+            .collect()
     }
 
     /// The paper's table form: one row per part and method.

@@ -32,6 +32,30 @@ pub fn write_png(
     height: usize,
     values: &[f32],
 ) -> Result<(), VolumeFileError> {
+    let bytes: Vec<u8> = values
+        .iter()
+        .map(|v| v.round().clamp(0.0, 255.0) as u8)
+        .collect();
+    encode_png(file, width, height, png::ColorType::Grayscale, &bytes)
+}
+
+/// Writes a `width` × `height` RGB image (row after row, 3 bytes a pixel) as a PNG.
+pub fn write_rgb_png(
+    file: &Path,
+    width: usize,
+    height: usize,
+    rgb: &[u8],
+) -> Result<(), VolumeFileError> {
+    encode_png(file, width, height, png::ColorType::Rgb, rgb)
+}
+
+fn encode_png(
+    file: &Path,
+    width: usize,
+    height: usize,
+    colour: png::ColorType,
+    bytes: &[u8],
+) -> Result<(), VolumeFileError> {
     let failed = |source| VolumeFileError::Png {
         file: file.into(),
         source,
@@ -41,14 +65,10 @@ pub fn write_png(
         source,
     })?;
     let mut encoder = png::Encoder::new(std::io::BufWriter::new(out), width as u32, height as u32);
-    encoder.set_color(png::ColorType::Grayscale);
+    encoder.set_color(colour);
     encoder.set_depth(png::BitDepth::Eight);
     let mut writer = encoder.write_header().map_err(failed)?;
-    let bytes: Vec<u8> = values
-        .iter()
-        .map(|v| v.round().clamp(0.0, 255.0) as u8)
-        .collect();
-    writer.write_image_data(&bytes).map_err(failed)?;
+    writer.write_image_data(bytes).map_err(failed)?;
     writer.finish().map_err(failed)
 }
 

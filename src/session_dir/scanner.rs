@@ -165,18 +165,9 @@ impl ScanConversion {
 /// Text in the 8 × 8 font, top-left corner at (x, y), into a column-major canvas.
 fn draw_text(out: &mut [f32], canvas: [usize; 2], x: usize, y: usize, text: &str, value: f32) {
     let [cw, ch] = canvas;
-    for (i, c) in text.chars().enumerate() {
-        let glyph = font8x8::legacy::BASIC_LEGACY
-            .get(c as usize)
-            .copied()
-            .unwrap_or([0; 8]);
-        for (row, bits) in glyph.iter().enumerate() {
-            for col in 0..8 {
-                let (px, py) = (x + 8 * i + col, y + row);
-                if bits >> col & 1 == 1 && px < cw && py < ch {
-                    out[px * ch + py] = value;
-                }
-            }
+    for (px, py) in crate::glyphs::text_pixels(text).map(|(dx, dy)| (x + dx, y + dy)) {
+        if px < cw && py < ch {
+            out[px * ch + py] = value;
         }
     }
 }

@@ -203,16 +203,20 @@ pub fn calibrate_curves(steps: &std::path::Path, curves: &std::path::Path) {
 
 /// An 8-bit grey PNG: width, height and its pixels, row by row.
 pub fn read_grey_png(file: &std::path::Path) -> (usize, usize, Vec<u8>) {
+    read_png(file, png::ColorType::Grayscale)
+}
+
+/// An 8-bit RGB PNG: width, height, 3 bytes a pixel.
+pub fn read_rgb_png(file: &std::path::Path) -> (usize, usize, Vec<u8>) {
+    read_png(file, png::ColorType::Rgb)
+}
+
+fn read_png(file: &std::path::Path, colour: png::ColorType) -> (usize, usize, Vec<u8>) {
     let open = std::fs::File::open(file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
     let mut reader = png::Decoder::new(open).read_info().unwrap();
     let mut buf = vec![0; reader.output_buffer_size()];
     let frame = reader.next_frame(&mut buf).unwrap();
-    assert_eq!(
-        frame.color_type,
-        png::ColorType::Grayscale,
-        "{}",
-        file.display()
-    );
+    assert_eq!(frame.color_type, colour, "{}", file.display());
     buf.truncate(frame.buffer_size());
     (frame.width as usize, frame.height as usize, buf)
 }
