@@ -486,10 +486,10 @@ impl HybridTracker {
                 (self.last_sensorless, None, 0.0)
             }
         };
-        // The tracker found (or withdrew) a turn among its last frames and re-integrated them:
-        // the frames not yet final take their revised poses (a sweep already closing keeps
-        // its own: a turn is looked for only a few frames back).
-        if let Some(from) = self.tracker.as_mut().and_then(|t| t.take_turn_revision()) {
+        // The tracker found (or withdrew) a turn among its last frames and re-integrated them,
+        // or placed a frame placed unseen again: the frames not yet final take their revised
+        // poses (a sweep already closing keeps its own: both look only a few frames back).
+        if let Some(from) = self.tracker.as_mut().and_then(|t| t.take_revision()) {
             self.revise(from, &mut []);
         }
         let mut heading_error_rad = None;

@@ -669,3 +669,54 @@ fn shipped_study_grids_parse() {
         assert_eq!(grid.sweeps().len(), sweeps, "{file}");
     }
 }
+
+/// A probe held, then moving off slower than the references can tell at first: its first
+/// moving frames read "near" against every reference and are placed as if still held; once
+/// later frames are far enough from them to see them, they are placed anew in hindsight (a
+/// revision), and the hold stays where it was.
+#[test]
+fn frames_placed_unseen_at_a_start_are_placed_again_once_later_frames_see_them() {
+    let mut scanner = Scanner::new(33);
+    let curves = scanner.calibrated_curves();
+    // Held for 6 frames, then speeding up to 0.1 mm a frame.
+    let mut zs = vec![20.0; 6];
+    let mut z = 20.0;
+    for k in 1..=14 {
+        z += 0.1 * (k as f64 / 4.0).min(1.0);
+        zs.push(z);
+    }
+    let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2]);
+    let (mut pushed, mut last) = (Vec::new(), Vec::new());
+    let mut revised = false;
+    for (k, &z) in zs.iter().enumerate() {
+        let state = tracker.push(&scanner.frame(z, 3000 + k as u64));
+        pushed.push(state.elevation_mm);
+        last.push(state);
+        revised |= tracker.take_revision().is_some_and(|from| {
+            for (i, s) in last.iter_mut().enumerate().skip(from) {
+                *s = tracker.state(i).unwrap();
+            }
+            true
+        });
+    }
+    assert!(revised, "no frame was placed anew");
+    let error = |placed: &[f64], i: usize| (placed[i] - placed[0]) - (zs[i] - zs[0]);
+    let last: Vec<f64> = last.iter().map(|s| s.elevation_mm).collect();
+    for i in 1..6 {
+        assert!(
+            error(&last, i).abs() < 0.03,
+            "held frame {i}: {}",
+            error(&last, i)
+        );
+    }
+    // The first moving frames (0.025, 0.075 and 0.15 mm from the hold).
+    let worst = |placed: &[f64]| (6..9).map(|i| error(placed, i).abs()).fold(0.0, f64::max);
+    eprintln!(
+        "moving off: worst error of the first three moving frames {:.3} mm as pushed, {:.3} mm \
+         as revised",
+        worst(&pushed),
+        worst(&last)
+    );
+    // As pushed 0.13 mm (placed at the hold); revised 0.050–0.059 mm on scanner seeds 33–36.
+    assert!(worst(&last) < 0.08, "{}", worst(&last));
+}

@@ -26,7 +26,7 @@ use crate::drift::{
     IncrementalSixDof,
 };
 use crate::orientation::tilt_yaw_roll;
-use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker};
+use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker, TrackedFrame};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -262,29 +262,39 @@ pub fn drift_methods(
     reduction: BiasReduction,
 ) -> Result<DriftMethods, DriftEvaluationError> {
     let centre = session.scenario.centre();
-    let mut tracker = tracker_for(session, curves, grid, reduction);
-    let sensorless: Vec<Isometry3<f64>> = session
-        .envelopes
-        .iter()
-        .map(|e| SensorlessTracker::pose(&tracker.push(e), centre))
-        .collect();
+    let poses = |states: &[TrackedFrame]| -> Vec<Isometry3<f64>> {
+        states
+            .iter()
+            .map(|t| SensorlessTracker::pose(t, centre))
+            .collect()
+    };
+    // Each frame's state as pushed (what went out live) and as it finally stands (a turn found
+    // later revises the frames since): the incremental methods take the first, the batch ones
+    // the second.
+    let track = |push: &mut dyn FnMut(&mut SensorlessTracker, usize) -> TrackedFrame| {
+        let mut tracker = tracker_for(session, curves, grid, reduction);
+        let (mut pushed, mut last) = (Vec::new(), Vec::new());
+        for f in 0..session.envelopes.len() {
+            let state = push(&mut tracker, f);
+            pushed.push(state);
+            last.push(state);
+            tracker.apply_revision(&mut last);
+        }
+        (pushed, last)
+    };
+    let (pushed, last) = track(&mut |t, f| t.push(&session.envelopes[f]));
+    let (sensorless_live, sensorless) = (poses(&pushed), poses(&last));
     let measured =
         measured_orientations(session, inputs.sensor, inputs.r_sb, inputs.sensor_offset_s)?;
     // The same sweep tracked with the measured orientation: tilt and yaw from the sensor, the
     // distance estimates through the RANSAC filter; the images' own yaw beside, to check the
     // sensor's heading with. Where it is disturbed the measurement is repaired (the heading
     // from the images) and the sweep tracked again with it.
-    let track = |measured: &[UnitQuaternion<f64>]| {
-        let mut oriented = tracker_for(session, curves, grid, reduction);
-        session
-            .envelopes
-            .iter()
-            .zip(measured)
-            .map(|(e, m)| oriented.push_oriented(e, *m))
-            .collect::<Vec<_>>()
+    let oriented = |measured: &[UnitQuaternion<f64>]| {
+        track(&mut |t, f| t.push_oriented(&session.envelopes[f], measured[f]))
     };
-    let mut tracked = track(&measured);
-    let image_yaw: Vec<f64> = tracked.iter().map(|t| t.image_yaw).collect();
+    let (mut pushed, mut last) = oriented(&measured);
+    let image_yaw: Vec<f64> = last.iter().map(|t| t.image_yaw).collect();
     let errors = heading_errors(&image_yaw, &measured, HeadingConfig::default());
     let fixed: Vec<UnitQuaternion<f64>> = measured
         .iter()
@@ -292,21 +302,24 @@ pub fn drift_methods(
         .map(|(m, e)| e.map_or(*m, |e| magnetic::repaired(*m, e)))
         .collect();
     if errors.iter().any(Option::is_some) {
-        tracked = track(&fixed);
+        (pushed, last) = oriented(&fixed);
     }
-    let filtered: Vec<Isometry3<f64>> = tracked
-        .iter()
-        .map(|t| SensorlessTracker::pose(t, centre))
-        .collect();
+    let (filtered_live, filtered) = (poses(&pushed), poses(&last));
+    let image_yaw_live: Vec<f64> = pushed.iter().map(|t| t.image_yaw).collect();
     // The filtered sweep corrected incrementally, each frame's pose as first published (what
     // a subscriber saw live): the heading checked frame by frame, the frames of a disturbance
     // repaired once it is seen (late measurements, as the daemon gives them).
     let mut incremental = IncrementalOrientation::new(centre);
     let mut monitor = HeadingMonitor::new(HeadingConfig::default());
-    let mut published = Vec::with_capacity(tracked.len());
+    let mut published = Vec::with_capacity(filtered_live.len());
     // A disturbance's frames before this one are repaired once, when it is first seen.
     let mut repaired: Option<(usize, usize)> = None;
-    for (f, ((s, m), yaw)) in filtered.iter().zip(&measured).zip(&image_yaw).enumerate() {
+    for (f, ((s, m), yaw)) in filtered_live
+        .iter()
+        .zip(&measured)
+        .zip(&image_yaw_live)
+        .enumerate()
+    {
         let check = monitor.push(*yaw, Some(*m));
         let now = match check.since {
             Some(since) => {
@@ -336,7 +349,7 @@ pub fn drift_methods(
             let p = tracker_poses(session, samples, offset)?;
             let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
             let mut incremental = IncrementalSixDof::new(width, depth);
-            let published: Vec<Isometry3<f64>> = sensorless
+            let published: Vec<Isometry3<f64>> = sensorless_live
                 .iter()
                 .zip(&p)
                 .map(|(s, p)| incremental.push(*s, *p))

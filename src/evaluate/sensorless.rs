@@ -279,13 +279,16 @@ pub fn evaluate(
     grid: &PatchGrid,
     reduction: BiasReduction,
 ) -> Evaluation {
+    // Each frame's state as it finally stands (revised when a turn is found later, or when
+    // later frames saw where a frame placed unseen was).
     let mut tracker = tracker(session, curves, grid, reduction);
-    let (mut elevation, mut tilt) = (Vec::new(), Vec::new());
+    let mut states = Vec::with_capacity(session.envelopes.len());
     for e in &session.envelopes {
-        let t = tracker.push(e);
-        elevation.push(t.elevation_mm);
-        tilt.push(t.tilt.to_degrees());
+        states.push(tracker.push(e));
+        tracker.apply_revision(&mut states);
     }
+    let elevation: Vec<f64> = states.iter().map(|t| t.elevation_mm).collect();
+    let tilt: Vec<f64> = states.iter().map(|t| t.tilt.to_degrees()).collect();
     let (true_elevation, true_tilt) = elevation_and_tilt(&session.truth, session.scenario.centre());
     let parts = sweep_parts(&true_elevation)
         .into_iter()

@@ -35,7 +35,7 @@
 //! since a candidate turn placed anew the other way must explain their pair distances clearly
 //! better, or the track must have come back from its furthest point by more than tremor does;
 //! either way the frames since are re-integrated the other way (a revision the hybrid tracker
-//! takes through [`SensorlessTracker::take_turn_revision`]). Pair distances near the floor are
+//! takes through [`SensorlessTracker::take_revision`]). Pair distances near the floor are
 //! censored ("near"), so a trembling, held probe neither creeps nor turns. A hold that would
 //! outlast the ring keeps one frame from before it (the anchor, beyond the ring): once the probe
 //! moves again, its pair with each new frame tells a turn from going on, which the held frames,
@@ -240,7 +240,12 @@ struct Made {
     pairs: Vec<PairDistance>,
     /// Whether the direction of motion turns at this frame (against the frame before).
     turn: bool,
+    /// The state as placed when the frame came (what later frames are placed against).
     state: TrackedFrame,
+    /// A frame placed unseen, placed anew once later frames saw it (`replace_unseen`): its
+    /// elevation as reported. The track is not re-placed from it, so that every revision is a
+    /// function of the frames' own placements, the same however they were reached.
+    hindsight_mm: Option<f64>,
 }
 
 /// A frame pair's distance read from all its patches: the median of their curve distances
@@ -290,9 +295,9 @@ pub struct SensorlessTracker {
     made: Vec<Made>,
     /// The earliest frame whose orientation was refined since the last re-integration.
     refined_from: Option<usize>,
-    /// The earliest frame re-integrated because a turn was found or withdrawn, since the last
-    /// [`SensorlessTracker::take_turn_revision`].
-    turned_from: Option<usize>,
+    /// The earliest frame re-integrated because a turn was found or withdrawn, or placed anew
+    /// in hindsight (`replace_unseen`), since the last [`SensorlessTracker::take_revision`].
+    revised_from: Option<usize>,
     /// The distance where pair distances stop growing.
     pair_reach_mm: f64,
     frames: usize,
@@ -366,6 +371,13 @@ const PAIR_RELATIVE_SIGMA: f64 = 0.05;
 /// near (tremor between two frames of a held probe reads as up to twice the floor), and weigh
 /// only against a track that has them further apart than that.
 const PAIR_CENSOR: f64 = 2.5;
+
+/// Frames placed with every pair censored ([`SensorlessTracker::placed_unseen`]) are placed
+/// anew while they are among this many before the newest: a probe moving off at 1 mm/s is
+/// 0.2 mm from them by then, beyond the censoring level.
+const UNSEEN_LOOKBACK: usize = 6;
+/// A hindsight re-placement smaller than this is not a revision.
+const UNSEEN_MOVE_MM: f64 = 1e-6;
 
 /// A frame may be placed behind the one before it (against the believed direction) by about
 /// this much at no great cost: tremor while the probe is held.
@@ -484,7 +496,7 @@ impl SensorlessTracker {
             hold_mm: 0.0,
             made: Vec::new(),
             refined_from: None,
-            turned_from: None,
+            revised_from: None,
             pair_reach_mm: reach,
             frames: 0,
             speed: 0.0,
@@ -519,7 +531,7 @@ impl SensorlessTracker {
         self.frames = 0;
         self.speed = 0.0;
         self.refined_from = None;
-        self.turned_from = None;
+        self.revised_from = None;
         for s in &mut self.slots {
             s.index = usize::MAX;
         }
@@ -539,7 +551,13 @@ impl SensorlessTracker {
     /// the last [`HISTORY`] frames.
     pub fn state(&self, index: usize) -> Option<TrackedFrame> {
         let m = self.made.get(index % HISTORY)?;
-        (m.index == index && index < self.frames).then_some(m.state)
+        (m.index == index && index < self.frames).then(|| {
+            let mut state = m.state;
+            if let Some(z) = m.hindsight_mm {
+                state.elevation_mm = z;
+            }
+            state
+        })
     }
 
     /// Frame `index`'s measured orientation as it will stay (its first was extrapolated past
@@ -576,13 +594,32 @@ impl SensorlessTracker {
             (state.direction_evidence, state.moving) = (was.direction_evidence, was.moving);
             self.made[index % HISTORY].state = state;
         }
+        // The hindsight of every frame that saw a re-integrated one, as its pushes gave it.
+        let newest = self.frames - 1;
+        for j in from.saturating_sub(UNSEEN_LOOKBACK).max(1)..newest {
+            self.place_unseen_again(j, (j + UNSEEN_LOOKBACK).min(newest));
+        }
     }
 
-    /// The earliest frame whose state a push since the last call revised because a turn was
-    /// found (or an earlier one withdrawn): the states from it on, as [`SensorlessTracker::state`]
-    /// gives them, replace what was reported. `None` when no push revised anything.
-    pub fn take_turn_revision(&mut self) -> Option<usize> {
-        self.turned_from.take()
+    /// The earliest frame whose state a push since the last call revised — a turn found (or an
+    /// earlier one withdrawn), or a frame placed unseen placed anew once later frames saw it:
+    /// the states from it on, as [`SensorlessTracker::state`] gives them, replace what was
+    /// reported. `None` when no push revised anything.
+    pub fn take_revision(&mut self) -> Option<usize> {
+        self.revised_from.take()
+    }
+
+    /// Every frame's state as it stands now, `states` being what was reported so far (frame 0
+    /// first, one per push): the states revised since the last call
+    /// ([`SensorlessTracker::take_revision`]) replaced. A finished sweep's batch uses its frames' final states this way.
+    pub fn apply_revision(&mut self, states: &mut [TrackedFrame]) {
+        if let Some(from) = self.take_revision() {
+            for (i, state) in states.iter_mut().enumerate().skip(from) {
+                if let Some(now) = self.state(i) {
+                    *state = now;
+                }
+            }
+        }
     }
 
     /// Looks for a turn among the last [`TURN_SEARCH`] frames before `f` (the newest): for
@@ -685,7 +722,7 @@ impl SensorlessTracker {
             let m = &mut self.made[(t + 1) % HISTORY];
             m.turn = !m.turn;
             self.reintegrate_from(t + 1);
-            self.turned_from = Some(self.turned_from.map_or(t + 1, |r| r.min(t + 1)));
+            self.revised_from = Some(self.revised_from.map_or(t + 1, |r| r.min(t + 1)));
             closest = -closest;
         }
         // The direction's confidence: how much worse the nearest other history explains the
@@ -718,11 +755,17 @@ impl SensorlessTracker {
         if made.pairs.iter().all(|p| !p.sigma_mm.is_finite()) {
             return None;
         }
-        let cost =
-            |step: f64| self.placement_cost(index, direction, from, from + direction * step, at);
-        // A coarse scan of the steps the curves can tell, then a parabola through the best.
-        // Steps back as far as the floor are allowed: a held probe trembles both ways, and a
-        // track made to step only forward would creep.
+        let (step, var, c) = self.best_step(&|step: f64| {
+            self.placement_cost(index, direction, from, from + direction * step, at)
+        });
+        Some((from + direction * step, var, c))
+    }
+
+    /// The step (mm, on the believed side) that minimises `cost`, its variance (from the
+    /// cost's curvature) and the cost there: a coarse scan of the steps the curves can tell,
+    /// then a parabola through the best. Steps back as far as the floor are allowed: a held
+    /// probe trembles both ways, and a track made to step only forward would creep.
+    fn best_step(&self, cost: &dyn Fn(f64) -> f64) -> (f64, f64, f64) {
         const STEP: f64 = 0.005;
         let back = (PAIR_FLOOR_MM / STEP).round() as i64;
         let steps = (self.pair_reach_mm / STEP).ceil() as i64;
@@ -744,7 +787,70 @@ impl SensorlessTracker {
         } else {
             STEP * STEP
         };
-        Some((from + direction * step, var.max(STEP * STEP / 12.0), c))
+        (step, var.max(STEP * STEP / 12.0), c)
+    }
+
+    /// Whether frame `index` was placed with no pair distance beyond the censoring level: every
+    /// reference it had said only "near" (or none read), so its place is the step the censored
+    /// readings allow that is smallest — a held probe's, right for a hold, short for a probe
+    /// starting to move below what the references can tell.
+    fn placed_unseen(&self, index: usize) -> bool {
+        let censor = PAIR_CENSOR * PAIR_FLOOR_MM;
+        self.made[index % HISTORY]
+            .pairs
+            .iter()
+            .filter(|p| p.sigma_mm.is_finite())
+            .all(|p| p.distance_mm < censor)
+    }
+
+    /// Hindsight for the frames placed unseen among the last [`UNSEEN_LOOKBACK`] before `f`
+    /// (the newest): see [`Self::place_unseen_again`].
+    fn replace_unseen(&mut self, f: usize) {
+        for j in f.saturating_sub(UNSEEN_LOOKBACK).max(1)..f {
+            self.place_unseen_again(j, f);
+        }
+    }
+
+    /// Frame `j`, if placed unseen, placed anew by its pairs with the frames before it and
+    /// with the later frames up to `f` that took it as a reference — a probe moving off from
+    /// rest is seen by those a few frames on — on the side of motion its state has, the steps
+    /// into it and out of it back costing as tremor does. A hold's frames stay where they are
+    /// (every pair among them is censored: the smallest step is still none). A place that
+    /// changes is a revision (see [`SensorlessTracker::take_revision`]).
+    fn place_unseen_again(&mut self, j: usize, f: usize) {
+        let valid = |i: usize| self.made[i % HISTORY].index == i;
+        if !(valid(j) && valid(j - 1) && valid(j + 1)) {
+            return;
+        }
+        let was = self.made[j % HISTORY].hindsight_mm;
+        let now = self.placed_unseen(j).then(|| {
+            let direction = self.state_of(j).direction;
+            let from = self.state_of(j - 1).elevation_mm;
+            let at = |i: usize| self.state_of(i).elevation_mm;
+            let next = self.state_of(j + 1);
+            let cost = |step: f64| {
+                let z = from + direction * step;
+                let later: f64 = (j + 1..=f)
+                    .flat_map(|k| {
+                        self.made[k % HISTORY]
+                            .pairs
+                            .iter()
+                            .filter(move |p| p.back == k - j && p.sigma_mm.is_finite())
+                            .map(move |p| (k, p))
+                    })
+                    .map(|(k, p)| self.pair_misfit(p, (at(k) - z).abs()))
+                    .sum();
+                let out = ((next.elevation_mm - z) * next.direction).min(0.0) / BACK_STEP_SIGMA_MM;
+                self.placement_cost(j, direction, from, z, &at) + later + out * out
+            };
+            from + direction * self.best_step(&cost).0
+        });
+        // Within a micrometre of where it was placed: no revision.
+        let now = now.filter(|z| (z - self.state_of(j).elevation_mm).abs() > UNSEEN_MOVE_MM);
+        if now != was {
+            self.made[j % HISTORY].hindsight_mm = now;
+            self.revised_from = Some(self.revised_from.map_or(j, |r| r.min(j)));
+        }
     }
 
     /// The χ² of frame `index` at `z` (the frame before at `from`, the others at `at(j)`): its
@@ -860,6 +966,7 @@ impl SensorlessTracker {
                     pairs: Vec::with_capacity(references + 1),
                     turn: false,
                     state: TrackedFrame::default(),
+                    hindsight_mm: None,
                 })
                 .collect();
             self.refined_from = None;
@@ -889,6 +996,7 @@ impl SensorlessTracker {
         self.made[h].used = 0;
         self.made[h].pairs.clear();
         self.made[h].turn = false;
+        self.made[h].hindsight_mm = None;
         self.choose_lags(index);
         // The adaptive references left out of the plane still say which way they missed the
         // curves' range (held still, every patch reads above it and none is read).
@@ -935,6 +1043,7 @@ impl SensorlessTracker {
         };
         self.made[h].state = tracked;
         self.search_turn(index);
+        self.replace_unseen(index);
         self.pin_anchor(index);
         self.made[h].state
     }
