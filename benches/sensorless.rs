@@ -1,6 +1,7 @@
 //! Sensorless tracking of one new frame at full geometry (127 × 3818 RF → 127 × 478 envelope),
 //! after envelope detection, on one core; references f−1 … f−4. Goal: at most 5 ms.
-//! Baseline in the same run: one reference only.
+//! Baseline in the same run: one reference only. A held probe (every frame placed unseen and
+//! placed again in hindsight) beside.
 //!
 //! Run: `taskset -c 1 cargo bench --bench sensorless`. Results: BENCHMARKS.md.
 
@@ -65,6 +66,20 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    // A held probe: every frame placed unseen, so each push also places the last 6 again
+    // (hindsight, docs/sensorless.md Method 4).
+    let held = frames(12, 0.0);
+    let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), vec![1, 2]);
+    for (_, e) in &held[..5] {
+        tracker.push(e);
+    }
+    let mut k = 5;
+    g.bench_function("references-2+2-held", |b| {
+        b.iter(|| {
+            k = if k + 1 < held.len() { k + 1 } else { 5 };
+            black_box(tracker.push(&held[k].1));
+        })
+    });
     g.finish();
 }
 
