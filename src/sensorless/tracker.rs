@@ -40,6 +40,10 @@
 //! outlast the ring keeps one frame from before it (the anchor, beyond the ring): once the probe
 //! moves again, its pair with each new frame tells a turn from going on, which the held frames,
 //! all at one place, cannot.
+//! A frame whose every pair was censored is placed at the smallest step they allow (none); while
+//! it is among the last few, it is placed again in hindsight by the later frames' pairs with it
+//! too (a probe moving off from rest is seen a few frames on), a revision of its reported state
+//! only: later frames stay placed against its first place.
 //! In-plane motion (lateral, axial, roll) comes from the displacements against f − 1.
 //!
 //! Real-time: after the first frame (which sizes the buffers), [`SensorlessTracker::push`] and
@@ -611,7 +615,8 @@ impl SensorlessTracker {
 
     /// Every frame's state as it stands now, `states` being what was reported so far (frame 0
     /// first, one per push): the states revised since the last call
-    /// ([`SensorlessTracker::take_revision`]) replaced. A finished sweep's batch uses its frames' final states this way.
+    /// ([`SensorlessTracker::take_revision`]) replaced. A finished sweep's batch uses its
+    /// frames' final states this way.
     pub fn apply_revision(&mut self, states: &mut [TrackedFrame]) {
         if let Some(from) = self.take_revision() {
             for (i, state) in states.iter_mut().enumerate().skip(from) {
