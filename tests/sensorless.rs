@@ -687,21 +687,15 @@ fn frames_placed_unseen_at_a_start_are_placed_again_once_later_frames_see_them()
     }
     let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2]);
     let (mut pushed, mut last) = (Vec::new(), Vec::new());
-    let mut revised = false;
     for (k, &z) in zs.iter().enumerate() {
         let state = tracker.push(&scanner.frame(z, 3000 + k as u64));
         pushed.push(state.elevation_mm);
         last.push(state);
-        revised |= tracker.take_revision().is_some_and(|from| {
-            for (i, s) in last.iter_mut().enumerate().skip(from) {
-                *s = tracker.state(i).unwrap();
-            }
-            true
-        });
+        tracker.apply_revision(&mut last);
     }
-    assert!(revised, "no frame was placed anew");
-    let error = |placed: &[f64], i: usize| (placed[i] - placed[0]) - (zs[i] - zs[0]);
     let last: Vec<f64> = last.iter().map(|s| s.elevation_mm).collect();
+    assert!(last != pushed, "no frame was placed anew");
+    let error = |placed: &[f64], i: usize| (placed[i] - placed[0]) - (zs[i] - zs[0]);
     for i in 1..6 {
         assert!(
             error(&last, i).abs() < 0.03,

@@ -15,8 +15,8 @@
 //! that comes and goes within a part leaves its end unchanged.
 
 use super::sensorless::{
-    elevation_and_tilt, part_error, sweep_parts, tracker as tracker_for, BiasReduction, PartError,
-    SessionFrames,
+    elevation_and_tilt, part_error, sweep_parts, track_frames, tracker as tracker_for,
+    BiasReduction, PartError, SessionFrames,
 };
 use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
@@ -273,14 +273,7 @@ pub fn drift_methods(
     // the second.
     let track = |push: &mut dyn FnMut(&mut SensorlessTracker, usize) -> TrackedFrame| {
         let mut tracker = tracker_for(session, curves, grid, reduction);
-        let (mut pushed, mut last) = (Vec::new(), Vec::new());
-        for f in 0..session.envelopes.len() {
-            let state = push(&mut tracker, f);
-            pushed.push(state);
-            last.push(state);
-            tracker.apply_revision(&mut last);
-        }
-        (pushed, last)
+        track_frames(&mut tracker, session.envelopes.len(), push)
     };
     let (pushed, last) = track(&mut |t, f| t.push(&session.envelopes[f]));
     let (sensorless_live, sensorless) = (poses(&pushed), poses(&last));

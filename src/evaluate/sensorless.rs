@@ -6,7 +6,9 @@ use crate::capture::rf::{RfReader, RfRecord};
 use crate::capture::CaptureError;
 use crate::sensorless::calibrate::calibrate;
 use crate::sensorless::curves::{CurveError, DecorrelationCurves};
-use crate::sensorless::tracker::{PatchGrid, SensorlessTracker, MAX_SPECKLE_CONTRAST};
+use crate::sensorless::tracker::{
+    PatchGrid, SensorlessTracker, TrackedFrame, MAX_SPECKLE_CONTRAST,
+};
 use crate::session_dir::{SessionDir, SessionDirError};
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError, EnvelopeFrame};
 use crate::sim::Scenario;
@@ -272,6 +274,24 @@ pub fn part_error(
     }
 }
 
+/// Every one of `frames` frames pushed into `tracker` by `push` (given the frame's index): each
+/// frame's state as pushed (what went out live) and as it finally stands (revised by a turn
+/// found later, or by later frames seeing a frame placed unseen).
+pub fn track_frames(
+    tracker: &mut SensorlessTracker,
+    frames: usize,
+    push: &mut dyn FnMut(&mut SensorlessTracker, usize) -> TrackedFrame,
+) -> (Vec<TrackedFrame>, Vec<TrackedFrame>) {
+    let (mut pushed, mut last) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
+    for f in 0..frames {
+        let state = push(tracker, f);
+        pushed.push(state);
+        last.push(state);
+        tracker.apply_revision(&mut last);
+    }
+    (pushed, last)
+}
+
 /// Tracks the session's frames and compares with the truth.
 pub fn evaluate(
     session: &SessionFrames,
@@ -279,14 +299,10 @@ pub fn evaluate(
     grid: &PatchGrid,
     reduction: BiasReduction,
 ) -> Evaluation {
-    // Each frame's state as it finally stands (revised when a turn is found later, or when
-    // later frames saw where a frame placed unseen was).
     let mut tracker = tracker(session, curves, grid, reduction);
-    let mut states = Vec::with_capacity(session.envelopes.len());
-    for e in &session.envelopes {
-        states.push(tracker.push(e));
-        tracker.apply_revision(&mut states);
-    }
+    let (_, states) = track_frames(&mut tracker, session.envelopes.len(), &mut |t, f| {
+        t.push(&session.envelopes[f])
+    });
     let elevation: Vec<f64> = states.iter().map(|t| t.elevation_mm).collect();
     let tilt: Vec<f64> = states.iter().map(|t| t.tilt.to_degrees()).collect();
     let (true_elevation, true_tilt) = elevation_and_tilt(&session.truth, session.scenario.centre());

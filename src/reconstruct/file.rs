@@ -2,7 +2,8 @@
 //! header and voxels in one file) and NRRD (`.nrrd`, raw encoding), 8- or 16-bit, x fastest;
 //! the origin is voxel (0, 0, 0)'s centre, the direction the identity, in the reference
 //! frame's millimetres — as ITK reads both (NRRD's `space` is left-posterior-superior, ITK's
-//! physical space, so the two files place the volume alike).
+//! physical space, so the two files place the volume alike). Slices and figures as 8-bit PNG
+//! (grey reslices, RGB plots).
 
 use super::Volume;
 use crate::capture::sequence::Element;
