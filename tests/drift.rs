@@ -118,6 +118,28 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         "six_dof tilt error {}°",
         error("six_dof")
     );
+    // Tracked with the tracker's own orientations (the RANSAC filter, its tilt and yaw per
+    // pair) before the fit, the images' frame-to-frame tilt and yaw noise is gone as well: the
+    // same length, tilt and yaw several times closer than the fit of the images alone.
+    let yaw = |method: &str| {
+        part["methods"][method]["worst_yaw_error_deg"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        (percent_of("six_dof_filtered") - percent_of("six_dof")).abs() < 1.0,
+        "six_dof_filtered {}%, six_dof {}%",
+        percent_of("six_dof_filtered"),
+        percent_of("six_dof")
+    );
+    assert!(
+        error("six_dof_filtered").abs() < 0.05 && 2.0 * yaw("six_dof_filtered") < yaw("six_dof"),
+        "six_dof_filtered tilt error {}°, worst yaw {}° (six_dof {}°, {}°)",
+        error("six_dof_filtered"),
+        yaw("six_dof_filtered"),
+        error("six_dof"),
+        yaw("six_dof")
+    );
 
     // The paper's Figures 6 and 7 for the sweep: the plot (SVG and PNG) and the reslices of the truth's
     // and every method's volume side by side (PNG), in the order printed.
@@ -217,6 +239,7 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         "orientation",
         "orientation_filtered",
         "six_dof",
+        "six_dof_filtered",
         "six_dof_incremental",
     ] {
         // One linear part, a forward and a reverse part.

@@ -460,6 +460,54 @@ fn refined_orientations_re_integrate_the_recent_frames_exactly() {
     assert!(!refined.refine(n + 5, truth(0)));
 }
 
+/// With a measured orientation at every frame, every frame's tilt and yaw are the measured
+/// rotation's from the first frame, exactly — on a sweep that starts from rest (frames no
+/// reference reads) and turns about all three axes by degrees, where adding each pair's small
+/// angles errs by their products (0.05° here), and whatever roll the images see.
+#[test]
+fn measured_orientations_give_the_frames_tilt_and_yaw_exactly() {
+    use freehand::orientation::tilt_yaw_roll;
+    let mut scanner = Scanner::new(41);
+    let curves = scanner.calibrated_curves();
+    // Held for 4 frames, then 3 mm out and 1.2 mm back.
+    let mut zs: Vec<f64> = vec![40.0; 4];
+    zs.extend((1..=20).map(|k| 40.0 + k as f64 * 0.15));
+    zs.extend((1..=8).map(|k| 43.0 - k as f64 * 0.15));
+    let measured = |k: usize| {
+        let t = k as f64 / 10.0;
+        UnitQuaternion::from_euler_angles(
+            (1.5 * t).to_radians(),
+            (-2.0 * t + 0.5 * t * t).to_radians(),
+            (3.0 * (0.7 * t).sin()).to_radians(),
+        )
+    };
+    let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2]);
+    let mut added = [0.0f64; 2];
+    let mut worst_added = 0.0f64;
+    for (k, &z) in zs.iter().enumerate() {
+        let state = tracker.push_oriented(&scanner.frame(z, 5000 + k as u64), measured(k));
+        let [tilt, yaw, _] = tilt_yaw_roll(&(measured(0).inverse() * measured(k)));
+        assert!(
+            (state.tilt - tilt).abs() < 1e-9 && (state.yaw - yaw).abs() < 1e-9,
+            "frame {k}: tilt {} yaw {} against the measured {tilt} {yaw} (rad)",
+            state.tilt,
+            state.yaw
+        );
+        // What adding the frame-to-frame angles would give.
+        if k > 0 {
+            let [dt, dy, _] = tilt_yaw_roll(&(measured(k - 1).inverse() * measured(k)));
+            added = [added[0] + dt, added[1] + dy];
+            worst_added = worst_added.max((added[0] - tilt).abs().max((added[1] - yaw).abs()));
+        }
+    }
+    // Not vacuous: the small angles added would be off by hundredths of a degree.
+    assert!(
+        worst_added.to_degrees() > 0.02,
+        "added angles off by {}°",
+        worst_added.to_degrees()
+    );
+}
+
 /// The direction's diagnostics: each frame says whether the probe moved (a step beyond twice its
 /// uncertainty) and how strongly the distances to the older references favour the direction
 /// believed. A pause mid-sweep is stillness — not a reversal.

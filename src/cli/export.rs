@@ -20,8 +20,9 @@ pub struct ExportArgs {
     pub compress: bool,
     /// Also write each frame's ImageToReferenceTransform from these poses: truth, or a
     /// drift-correction method's (sensorless, orientation, orientation_filtered,
-    /// orientation_incremental, six_dof, six_dof_incremental), computed as `freehand evaluate
-    /// drift` computes them: a method needs --curves and --calibration (or --true-calibration).
+    /// orientation_incremental, six_dof, six_dof_filtered, six_dof_incremental), computed as
+    /// `freehand evaluate drift` computes them: a method needs --curves and --calibration (or
+    /// --true-calibration).
     #[arg(long)]
     pub poses: Option<String>,
     #[command(flatten)]

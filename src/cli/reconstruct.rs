@@ -18,8 +18,8 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// A session's poses: truth, or a drift-correction method (sensorless, orientation,
-    /// orientation_filtered, orientation_incremental, six_dof, six_dof_incremental), computed
-    /// as `freehand evaluate drift` computes it.
+    /// orientation_filtered, orientation_incremental, six_dof, six_dof_filtered,
+    /// six_dof_incremental), computed as `freehand evaluate drift` computes it.
     #[arg(long)]
     pub method: Option<String>,
     /// A sequence's transform from image pixels to the volume's frame, composed over the

@@ -228,12 +228,13 @@ impl DriftMethods {
 }
 
 /// The methods of [`drift_methods`], by name.
-pub const METHODS: [&str; 6] = [
+pub const METHODS: [&str; 7] = [
     "sensorless",
     "orientation",
     "orientation_filtered",
     "orientation_incremental",
     "six_dof",
+    "six_dof_filtered",
     "six_dof_incremental",
 ];
 
@@ -251,9 +252,10 @@ pub fn evaluate_drift(
 
 /// Every method's pose of every frame (`recon_from_bscan`, the reconstruction's frame each):
 /// the images alone, corrected with the MT9-B (batch, filtered, incremental as first
-/// published) and, with a tracker, 6-DOF (batch, and incremental as first published) — in the
-/// order of [`METHODS`] (the six_dof methods only with a tracker); and the frames whose
-/// measured heading was found disturbed over the whole sweep.
+/// published) and, with a tracker, 6-DOF (batch, and on the sweep filtered with the tracker's
+/// orientations batch and incremental as first published) — in the order of [`METHODS`] (the
+/// six_dof methods only with a tracker); and the frames whose measured heading was found
+/// disturbed over the whole sweep.
 pub fn drift_methods(
     session: &SessionFrames,
     inputs: &DriftInputs<'_>,
@@ -275,8 +277,8 @@ pub fn drift_methods(
         let mut tracker = tracker_for(session, curves, grid, reduction);
         track_frames(&mut tracker, session.envelopes.len(), push)
     };
-    let (pushed, last) = track(&mut |t, f| t.push(&session.envelopes[f]));
-    let (sensorless_live, sensorless) = (poses(&pushed), poses(&last));
+    let (_, last) = track(&mut |t, f| t.push(&session.envelopes[f]));
+    let sensorless = poses(&last);
     let measured =
         measured_orientations(session, inputs.sensor, inputs.r_sb, inputs.sensor_offset_s)?;
     // The same sweep tracked with the measured orientation: tilt and yaw from the sensor, the
@@ -341,13 +343,30 @@ pub fn drift_methods(
         Some((samples, offset)) => {
             let p = tracker_poses(session, samples, offset)?;
             let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
+            // The tracker measures orientation too (optically: no magnetic disturbance), so
+            // the sweep tracked with its relative orientations as the measured ones — its
+            // tilt and yaw per pair, the distances through the RANSAC filter — is what the
+            // filtered 6-DOF fit corrects, and (as pushed) the incremental one, as the
+            // orientation methods do with the MT9-B.
+            let rotations: Vec<UnitQuaternion<f64>> = p.iter().map(|p| p.rotation).collect();
+            let (pushed, by_tracker) = oriented(&rotations);
             let mut incremental = IncrementalSixDof::new(width, depth);
-            let published: Vec<Isometry3<f64>> = sensorless_live
+            let published: Vec<Isometry3<f64>> = poses(&pushed)
                 .iter()
                 .zip(&p)
                 .map(|(s, p)| incremental.push(*s, *p))
                 .collect();
-            Some((correct_six_dof(&sensorless, &p, width, depth)?, published))
+            Some([
+                (
+                    "six_dof",
+                    correct_six_dof(&sensorless, &p, width, depth)?.poses,
+                ),
+                (
+                    "six_dof_filtered",
+                    correct_six_dof(&poses(&by_tracker), &p, width, depth)?.poses,
+                ),
+                ("six_dof_incremental", published),
+            ])
         }
         None => None,
     };
@@ -357,10 +376,7 @@ pub fn drift_methods(
         ("orientation_filtered", filtered.poses),
         ("orientation_incremental", published),
     ];
-    if let Some((batch, published)) = six_dof {
-        methods.push(("six_dof", batch.poses));
-        methods.push(("six_dof_incremental", published));
-    }
+    methods.extend(six_dof.into_iter().flatten());
     Ok(DriftMethods {
         poses: methods,
         heading_disturbed: disturbed,

@@ -11,7 +11,9 @@
 //!
 //! With an orientation sensor ([`SensorlessTracker::push_oriented`]) the measured relative tilt
 //! and yaw replace the plane's slopes and the distance estimates go through the RANSAC filter of
-//! `crate::drift::ransac` before the offset is fitted. A measured orientation may come late and
+//! `crate::drift::ransac` before the offset is fitted; the frame's orientation against such a
+//! pair is the reference's composed with the measured rotation (so with exact measurements the
+//! track's tilt and yaw are the sensor's). A measured orientation may come late and
 //! better (extrapolated first, interpolated once the sensor's samples after the frame came):
 //! the tracker keeps what its last [`HISTORY`] frames were made of (each pair's patches and the
 //! images' own plane), and [`SensorlessTracker::refine`] + [`SensorlessTracker::reintegrate`]
@@ -116,6 +118,13 @@ pub struct ReferenceFit {
     /// Standard deviations of the plane's slopes (≈ of yaw and tilt, rad).
     pub yaw_sigma: f64,
     pub tilt_sigma: f64,
+    /// The measured rotation from the reference's B-scan to this frame's, where both frames
+    /// have a measured orientation and the filter resolved the pair: the frame's tilt and yaw
+    /// against this reference are then the reference's orientation composed with it, not the
+    /// small angles added (they differ by the product of the angles: ~0.05° over a sweep that
+    /// tilts, yaws and rolls by a degree or two).
+    #[serde(skip)]
+    pub measured_relative: Option<UnitQuaternion<f64>>,
     /// Distance estimates the RANSAC filter left out (with a measured orientation only).
     pub outliers: usize,
     /// Patches whose correlation was above [`RHO_CEIL`] (the separation below the curves'
@@ -900,14 +909,19 @@ impl SensorlessTracker {
 
     /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
     pub fn pose(t: &TrackedFrame, centre: Vector3<f64>) -> Isometry3<f64> {
-        let r = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), t.roll)
-            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), t.yaw)
-            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), t.tilt);
+        let r = Self::rotation(t);
         Isometry3::from_parts(
             Translation3::new(t.lateral_mm, t.axial_mm, t.elevation_mm),
             UnitQuaternion::identity(),
         ) * Isometry3::from_parts(Translation3::from(centre), r)
             * Isometry3::translation(-centre.x, -centre.y, -centre.z)
+    }
+
+    /// The rotation of [`SensorlessTracker::pose`] for a state.
+    fn rotation(t: &TrackedFrame) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), t.roll)
+            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), t.yaw)
+            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), t.tilt)
     }
 
     /// Pushes a frame; returns its tracked state.
@@ -962,6 +976,7 @@ impl SensorlessTracker {
                             tilt: 0.0,
                             yaw_sigma: 0.0,
                             tilt_sigma: 0.0,
+                            measured_relative: None,
                             outliers: 0,
                             below_range: 0,
                             beyond_range: 0,
@@ -1302,6 +1317,7 @@ impl SensorlessTracker {
                 filter(&self.estimates, slopes, &mut self.inliers)
                     .map(|plane| (plane, s * tilt, s * yaw))
             });
+            fit.measured_relative = plane.and(relative);
             match plane {
                 Some((plane, tilt, yaw)) => {
                     fit.offset_mm = plane.a;
@@ -1385,8 +1401,20 @@ impl SensorlessTracker {
                 )
             }),
         };
-        let tilt = fuse(&|b, f, _, s| (b.tilt + s * f.tilt, b.tilt_var + f.tilt_sigma.powi(2)));
-        let yaw = fuse(&|b, f, _, s| (b.yaw + s * f.yaw, b.yaw_var + f.yaw_sigma.powi(2)));
+        let tilt = fuse(&|b, f, _, s| {
+            let tilt = match f.measured_relative {
+                Some(relative) => composed(b, relative)[0],
+                None => b.tilt + s * f.tilt,
+            };
+            (tilt, b.tilt_var + f.tilt_sigma.powi(2))
+        });
+        let yaw = fuse(&|b, f, _, s| {
+            let yaw = match f.measured_relative {
+                Some(relative) => composed(b, relative)[1],
+                None => b.yaw + s * f.yaw,
+            };
+            (yaw, b.yaw_var + f.yaw_sigma.powi(2))
+        });
         // The images' own yaw, weighted as the pairs' own planes are (the variance is only the
         // weight: `yaw_var` is the one reported).
         let image_yaw =
@@ -1402,7 +1430,18 @@ impl SensorlessTracker {
             // longer than the references reach back): on at the recent speed, the orientation
             // held, the elevation as uncertain as a step.
             _ => {
-                (t.elevation_mm, t.tilt, t.yaw) = (predicted, prev.tilt, prev.yaw);
+                // With both orientations measured the orientation is not held but turned as
+                // the sensor saw it (a sweep starting from rest has frames no reference reads;
+                // the hand's tilt over them would be lost to every frame after).
+                let previous = &self.made[(index - 1) % HISTORY];
+                let (tilt, yaw) = match (made.measured, previous.measured) {
+                    (Some(m), Some(p)) if previous.index == index - 1 => {
+                        let [tilt, yaw, _] = composed(&prev, p.inverse() * m);
+                        (tilt, yaw)
+                    }
+                    _ => (prev.tilt, prev.yaw),
+                };
+                (t.elevation_mm, t.tilt, t.yaw) = (predicted, tilt, yaw);
                 t.image_yaw = prev.image_yaw;
                 let step = predicted - prev.elevation_mm;
                 (t.elevation_var, t.tilt_var, t.yaw_var) = (
@@ -1707,6 +1746,13 @@ pub(super) fn median_in_place(v: &mut [f64]) -> f64 {
     let n = v.len();
     let (_, m, _) = v.select_nth_unstable_by(n / 2, f64::total_cmp);
     *m
+}
+
+/// The tilt, yaw and roll (rad) of a frame whose reference has state `base` and whose rotation
+/// from the reference's B-scan was measured as `relative`: the two rotations composed, in the
+/// angles [`SensorlessTracker::pose`] takes.
+fn composed(base: &TrackedFrame, relative: UnitQuaternion<f64>) -> [f64; 3] {
+    tilt_yaw_roll(&(SensorlessTracker::rotation(base) * relative))
 }
 
 /// The side (±1) of a reference at `base`, `distance` away, that a frame predicted at
