@@ -15,8 +15,11 @@ use super::correction::{
 use crate::optimize::{levenberg_marquardt_in, Workspace};
 use nalgebra::{Isometry3, Point3};
 
-/// Levenberg–Marquardt steps per pushed frame (warm start).
-const STEPS_PER_FRAME: usize = 3;
+/// Levenberg–Marquardt steps per pushed frame (warm start). Three left the fit short of
+/// converged at the newest frame, the one published: on the paper's data sets the first
+/// published tilt was 0.055° / 0.208° off (median / worst) against 0.028° / 0.105° with ten,
+/// and 25 gave the same as ten (docs/drift-correction.md).
+const STEPS_PER_FRAME: usize = 10;
 
 /// The incremental 6-DOF corrector of one sweep. See the module documentation.
 pub struct IncrementalSixDof {
@@ -168,6 +171,36 @@ mod tests {
             live < (1.5 * batch_error).max(0.3),
             "first published {live} mm, batch {batch_error} mm"
         );
+    }
+
+    #[test]
+    fn each_first_published_pose_is_the_converged_fit_of_the_sweep_so_far() {
+        // The warm start with a few steps a frame must reach the fit a batch over the frames
+        // so far converges to: the pose published is that fit's newest frame.
+        let truth = truth();
+        let sensorless = drifted(&truth);
+        let (tracker, _) = tracked(&truth);
+        let (width, depth) = (2.0 * CENTRE.x, 2.0 * CENTRE.y);
+        let mut inc = IncrementalSixDof::new(width, depth);
+        let published: Vec<Isometry3<f64>> = sensorless
+            .iter()
+            .zip(&tracker)
+            .map(|(s, p)| inc.push(*s, *p))
+            .collect();
+        let corners = corners(width, depth);
+        for f in [20, 45, 80, 119] {
+            let so_far = correct_six_dof(&sensorless[..=f], &tracker[..=f], width, depth)
+                .unwrap()
+                .poses;
+            let off = corners
+                .iter()
+                .map(|w| (published[f] * w - so_far[f] * w).norm())
+                .fold(0.0, f64::max);
+            assert!(
+                off < 0.01,
+                "frame {f}: first published {off} mm from the fit so far"
+            );
+        }
     }
 
     #[test]
