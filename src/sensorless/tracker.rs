@@ -54,7 +54,7 @@
 
 use super::curves::DecorrelationCurves;
 use crate::drift::ransac::{filter, DistanceEstimate, MeasuredSlopes};
-use crate::orientation::tilt_yaw_roll;
+use crate::orientation::{rotation, tilt_yaw_roll};
 use crate::signal::EnvelopeFrame;
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -909,19 +909,12 @@ impl SensorlessTracker {
 
     /// The pose S_f of a tracked frame: translation and rotation about the frame centre `c`.
     pub fn pose(t: &TrackedFrame, centre: Vector3<f64>) -> Isometry3<f64> {
-        let r = Self::rotation(t);
+        let r = rotation(t.tilt, t.yaw, t.roll);
         Isometry3::from_parts(
             Translation3::new(t.lateral_mm, t.axial_mm, t.elevation_mm),
             UnitQuaternion::identity(),
         ) * Isometry3::from_parts(Translation3::from(centre), r)
             * Isometry3::translation(-centre.x, -centre.y, -centre.z)
-    }
-
-    /// The rotation of [`SensorlessTracker::pose`] for a state.
-    fn rotation(t: &TrackedFrame) -> UnitQuaternion<f64> {
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), t.roll)
-            * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), t.yaw)
-            * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), t.tilt)
     }
 
     /// Pushes a frame; returns its tracked state.
@@ -1752,7 +1745,7 @@ pub(super) fn median_in_place(v: &mut [f64]) -> f64 {
 /// from the reference's B-scan was measured as `relative`: the two rotations composed, in the
 /// angles [`SensorlessTracker::pose`] takes.
 fn composed(base: &TrackedFrame, relative: UnitQuaternion<f64>) -> [f64; 3] {
-    tilt_yaw_roll(&(SensorlessTracker::rotation(base) * relative))
+    tilt_yaw_roll(&(rotation(base.tilt, base.yaw, base.roll) * relative))
 }
 
 /// The side (±1) of a reference at `base`, `distance` away, that a frame predicted at
