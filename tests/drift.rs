@@ -140,6 +140,16 @@ fn the_mt9b_removes_the_tilt_drift_of_a_sensorless_sweep() {
         error("six_dof"),
         yaw("six_dof")
     );
+    // The incremental 6-DOF fit runs on that sweep as pushed: its first-published poses keep
+    // the tracker's tilt and yaw too.
+    assert!(
+        error("six_dof_incremental").abs() < 0.05
+            && 2.0 * yaw("six_dof_incremental") < yaw("six_dof"),
+        "six_dof_incremental tilt error {}°, worst yaw {}° (six_dof {}°)",
+        error("six_dof_incremental"),
+        yaw("six_dof_incremental"),
+        yaw("six_dof")
+    );
 
     // The paper's Figures 6 and 7 for the sweep: the plot (SVG and PNG) and the reslices of the truth's
     // and every method's volume side by side (PNG), in the order printed.

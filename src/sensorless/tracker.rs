@@ -1394,20 +1394,8 @@ impl SensorlessTracker {
                 )
             }),
         };
-        let tilt = fuse(&|b, f, _, s| {
-            let tilt = match f.measured_relative {
-                Some(relative) => composed(b, relative)[0],
-                None => b.tilt + s * f.tilt,
-            };
-            (tilt, b.tilt_var + f.tilt_sigma.powi(2))
-        });
-        let yaw = fuse(&|b, f, _, s| {
-            let yaw = match f.measured_relative {
-                Some(relative) => composed(b, relative)[1],
-                None => b.yaw + s * f.yaw,
-            };
-            (yaw, b.yaw_var + f.yaw_sigma.powi(2))
-        });
+        let tilt = fuse(&|b, f, _, s| (proposed(b, f, s).0, b.tilt_var + f.tilt_sigma.powi(2)));
+        let yaw = fuse(&|b, f, _, s| (proposed(b, f, s).1, b.yaw_var + f.yaw_sigma.powi(2)));
         // The images' own yaw, weighted as the pairs' own planes are (the variance is only the
         // weight: `yaw_var` is the one reported).
         let image_yaw =
@@ -1746,6 +1734,19 @@ pub(super) fn median_in_place(v: &mut [f64]) -> f64 {
 /// angles [`SensorlessTracker::pose`] takes.
 fn composed(base: &TrackedFrame, relative: UnitQuaternion<f64>) -> [f64; 3] {
     tilt_yaw_roll(&(rotation(base.tilt, base.yaw, base.roll) * relative))
+}
+
+/// The tilt and yaw (rad) a reference with state `base` proposes for the frame its fit `fit` is
+/// against, on side `s` of it: the reference's orientation composed with the measured rotation
+/// between them, or without one the reference's angles plus the pair's plane's.
+fn proposed(base: &TrackedFrame, fit: &ReferenceFit, s: f64) -> (f64, f64) {
+    match fit.measured_relative {
+        Some(relative) => {
+            let [tilt, yaw, _] = composed(base, relative);
+            (tilt, yaw)
+        }
+        None => (base.tilt + s * fit.tilt, base.yaw + s * fit.yaw),
+    }
 }
 
 /// The side (±1) of a reference at `base`, `distance` away, that a frame predicted at
