@@ -1,14 +1,15 @@
 //! Drift-correction cost on one core: the RANSAC filter of one frame pair's distance estimates
 //! (the full geometry's ~100 patches), and the batch corrections of a 300-frame sweep
-//! (orientation-only, 15 parameters; 6-DOF, 30 parameters), and the incremental orientation
-//! correction of the same sweep (every frame pushed, then the final revision) against the batch
-//! as baseline. The per-frame budget: RANSAC filter plus incremental correction ≤ 0.5 ms.
+//! (orientation-only, 15 parameters; 6-DOF, 30 parameters), and the incremental corrections of
+//! the same sweep (every frame pushed, then the final revision) against the batch as baseline. The per-frame budget: RANSAC filter plus incremental correction ≤ 0.5 ms.
 //!
 //! Run: `taskset -c 1 cargo bench --bench drift`. Results: BENCHMARKS.md.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use freehand::drift::ransac::{filter, slopes, DistanceEstimate, MeasuredSlopes};
-use freehand::drift::{correct_orientation, correct_six_dof, IncrementalOrientation};
+use freehand::drift::{
+    correct_orientation, correct_six_dof, IncrementalOrientation, IncrementalSixDof,
+};
 use freehand::orientation::rotation;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use std::hint::black_box;
@@ -86,6 +87,16 @@ fn bench(c: &mut Criterion) {
             let mut inc = IncrementalOrientation::new(CENTRE);
             for (s, m) in sensorless.iter().zip(&measured) {
                 black_box(inc.push(*s, *m));
+            }
+            black_box(inc.finish().unwrap().len())
+        })
+    });
+    // The 6-DOF one (the evaluation's `six_dof_incremental`; the daemon has no tracker stream).
+    g.bench_function("six-dof-incremental", |bench| {
+        bench.iter(|| {
+            let mut inc = IncrementalSixDof::new(37.8, 44.0);
+            for (s, p) in sensorless.iter().zip(&tracker) {
+                black_box(inc.push(*s, *p));
             }
             black_box(inc.finish().unwrap().len())
         })

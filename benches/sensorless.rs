@@ -1,7 +1,8 @@
 //! Sensorless tracking of one new frame at full geometry (127 × 3818 RF → 127 × 478 envelope),
 //! after envelope detection, on one core; references f−1 … f−4. Goal: at most 5 ms.
-//! Baseline in the same run: one reference only. A held probe (every frame placed unseen and
-//! placed again in hindsight) beside.
+//! Baseline in the same run: one reference only. Beside: the daemon's path, every frame with a
+//! measured orientation (`push_oriented`: the RANSAC filter per reference), and a held probe
+//! (every frame placed unseen and placed again in hindsight).
 //!
 //! Run: `taskset -c 1 cargo bench --bench sensorless`. Results: BENCHMARKS.md.
 
@@ -66,6 +67,26 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    // The daemon's path: every frame with the MT9-B's orientation (here the truth's, a slow
+    // tilt), so each reference's distances go through the RANSAC filter and its orientation is
+    // the measured one composed (`push_oriented`); the reductions on, as the bold row.
+    let oriented: Vec<UnitQuaternion<f64>> = (0..sweep.len())
+        .map(|k| freehand::orientation::rotation(2e-4 * k as f64, -1e-4 * k as f64, 0.0))
+        .collect();
+    let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), vec![1, 2])
+        .with_rotation_compensation(0.2053)
+        .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST)
+        .with_noise_compensation();
+    for ((_, e), m) in sweep[..5].iter().zip(&oriented) {
+        tracker.push_oriented(e, *m);
+    }
+    let mut k = 5;
+    g.bench_function("references-2+2-all-reductions-oriented", |b| {
+        b.iter(|| {
+            k = if k + 1 < sweep.len() { k + 1 } else { 5 };
+            black_box(tracker.push_oriented(&sweep[k].1, oriented[k]));
+        })
+    });
     // A held probe: every frame placed unseen, so each push also places the last 6 again
     // (hindsight, docs/sensorless.md Method 4).
     let held = frames(12, 0.0);

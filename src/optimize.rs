@@ -54,51 +54,23 @@ pub fn central_differences<P: LeastSquares + ?Sized>(
     scratch: &mut Scratch,
     j: &mut Vec<f64>,
 ) {
-    differences(problem, x, scratch, j, true);
-}
-
-/// ∂r/∂step at `x` by forward differences, into `j` (column-major): n + 1 evaluations of the
-/// residuals instead of 2n, for problems whose residuals are smooth (no wrapped angles) and
-/// costly (the drift correction's, a pass over the sweep each).
-pub fn forward_differences<P: LeastSquares + ?Sized>(
-    problem: &P,
-    x: &P::Point,
-    scratch: &mut Scratch,
-    j: &mut Vec<f64>,
-) {
-    differences(problem, x, scratch, j, false);
-}
-
-fn differences<P: LeastSquares + ?Sized>(
-    problem: &P,
-    x: &P::Point,
-    scratch: &mut Scratch,
-    j: &mut Vec<f64>,
-    central: bool,
-) {
-    let h = if central { 1e-6 } else { 1e-7 };
+    let h = 1e-6;
     let n = problem.dimension();
     scratch.step.clear();
     scratch.step.resize(n, 0.0);
-    if !central {
-        problem.residuals_into(x, &mut scratch.minus);
-    }
     j.clear();
     for k in 0..n {
         scratch.step[k] = h;
         problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.plus);
-        if central {
-            scratch.step[k] = -h;
-            problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.minus);
-        }
+        scratch.step[k] = -h;
+        problem.residuals_into(&problem.moved(x, &scratch.step), &mut scratch.minus);
         scratch.step[k] = 0.0;
-        let span = if central { 2.0 * h } else { h };
         j.extend(
             scratch
                 .plus
                 .iter()
                 .zip(&scratch.minus)
-                .map(|(p, m)| (p - m) / span),
+                .map(|(p, m)| (p - m) / (2.0 * h)),
         );
     }
 }
@@ -214,8 +186,25 @@ pub fn levenberg_marquardt_in<P: LeastSquares>(
     (x, cost)
 }
 
+/// In four running sums: the compiler keeps them in vector lanes (one sum in order would be a
+/// chain of dependent adds), and JᵀJ's dot products are most of a fit's time.
 fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut sums = [0.0; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for ((s, x), y) in sums.iter_mut().zip(x).zip(y) {
+            *s += x * y;
+        }
+    }
+    (sums[0] + sums[1]) + (sums[2] + sums[3]) + tail
 }
 
 fn norm_squared(r: &[f64]) -> f64 {

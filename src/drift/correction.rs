@@ -63,17 +63,6 @@ fn t_of(f: usize, frames: usize) -> f64 {
     f as f64 / (frames - 1).max(1) as f64
 }
 
-/// Q_f for every frame from the offset and the corrections.
-fn compose(
-    offset: Isometry3<f64>,
-    relative: &[Isometry3<f64>],
-    correction: impl Fn(usize) -> Isometry3<f64>,
-) -> Vec<Isometry3<f64>> {
-    let mut out = Vec::with_capacity(relative.len());
-    compose_each(offset, relative, correction, |_, q| out.push(*q));
-    out
-}
-
 /// Q_f of every frame in turn, to `visit` (nothing stored).
 fn compose_each(
     offset: Isometry3<f64>,
@@ -180,15 +169,56 @@ impl LeastSquares for OrientationProblem<'_> {
         std::array::from_fn(|k| p[k] + step[k])
     }
 
-    /// Forward differences: each evaluation is a pass over the sweep (16 instead of 30; the
-    /// daemon fits three steps per frame).
+    /// Analytic, in one pass over the sweep (by forward differences it took 16, most of the
+    /// daemon's fit). As the 6-DOF one ([`SixDofProblem`]): a change of C_k turns every frame
+    /// from k on by a world angle ω, so frame f's residual rotation M_f⁻¹ · rot(Q_f) turns by
+    /// M_f⁻¹ ω, whose (tilt, yaw, roll) rates [`angle_rates`] gives; ω summed over frames
+    /// 1..=f per parameter, weighted by the cubic's power of t_k. Checked against central
+    /// differences (tests).
     fn jacobian_into(
         &self,
         p: &OrientationParameters,
-        scratch: &mut crate::optimize::Scratch,
+        _: &mut crate::optimize::Scratch,
         j: &mut Vec<f64>,
     ) {
-        crate::optimize::forward_differences(self, p, scratch, j);
+        let n = self.relative.len();
+        let m = 3 * n;
+        j.clear();
+        j.resize(15 * m, 0.0);
+        let rotation_vector = Vector3::new(p[12], p[13], p[14]);
+        let o_jacobian = left_jacobian(&rotation_vector);
+        let mut sum_omega = [Vector3::zeros(); 12];
+        let mut q = UnitQuaternion::from_scaled_axis(rotation_vector);
+        for f in 0..n {
+            if f > 0 {
+                let a = q * self.relative[f].rotation;
+                let t = t_of(f, n);
+                let angles = [cubic(&p[0..4], t), cubic(&p[4..8], t), cubic(&p[8..12], t)];
+                let (turn, omegas) = turned(&a, angles);
+                q = a * turn;
+                let powers = [t * t * t, t * t, t, 1.0];
+                for (curve, omega) in omegas.iter().enumerate() {
+                    for (k, power) in powers.iter().enumerate() {
+                        sum_omega[4 * curve + k] += *power * omega;
+                    }
+                }
+            }
+            let Some(measured) = self.measured[f] else {
+                continue;
+            };
+            let residual = measured.inverse() * q;
+            let rates = angle_rates(tilt_yaw_roll(&residual));
+            let mut put = |k: usize, omega: Vector3<f64>| {
+                let d = rates * (measured.inverse() * omega);
+                j[k * m + 3 * f..k * m + 3 * f + 3].copy_from_slice(d.as_slice());
+            };
+            for (k, omega) in sum_omega.iter().enumerate() {
+                put(k, *omega);
+            }
+            for axis in 0..3 {
+                put(12 + axis, o_jacobian.column(axis).into_owned());
+            }
+        }
     }
 }
 
@@ -260,9 +290,9 @@ pub(super) fn six_dof_start(s0: &Isometry3<f64>, p0: &Isometry3<f64>) -> Vec<f64
 }
 
 impl SixDofProblem<'_> {
-    /// Parameters: 24 cubic coefficients (x, y, z, tilt, yaw, roll), then O as translation and
-    /// rotation vector.
-    pub(super) fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
+    /// Q_f of every frame in turn, to `visit`. Parameters: 24 cubic coefficients (x, y, z,
+    /// tilt, yaw, roll), then O as translation and rotation vector.
+    fn each_pose(&self, p: &[f64], visit: impl FnMut(usize, &Isometry3<f64>)) {
         let n = self.relative.len();
         let correction = |f: usize| {
             let t = t_of(f, n);
@@ -276,7 +306,13 @@ impl SixDofProblem<'_> {
             Translation3::new(p[24], p[25], p[26]),
             UnitQuaternion::from_scaled_axis(Vector3::new(p[27], p[28], p[29])),
         );
-        compose(offset, self.relative, correction)
+        compose_each(offset, self.relative, correction, visit);
+    }
+
+    pub(super) fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
+        let mut out = Vec::with_capacity(self.relative.len());
+        self.each_pose(p, |_, q| out.push(*q));
+        out
     }
 }
 
@@ -288,22 +324,142 @@ impl LeastSquares for SixDofProblem<'_> {
     }
 
     fn residuals(&self, p: &Vec<f64>) -> DVector<f64> {
-        let poses = self.poses(p);
-        let mut r = DVector::zeros(12 * poses.len());
-        for (f, (q, t)) in poses.iter().zip(self.tracker).enumerate() {
+        let mut r = Vec::new();
+        self.residuals_into(p, &mut r);
+        DVector::from_vec(r)
+    }
+
+    /// In place: a pass over the sweep, nothing allocated.
+    fn residuals_into(&self, p: &Vec<f64>, out: &mut Vec<f64>) {
+        out.clear();
+        out.resize(12 * self.relative.len(), 0.0);
+        self.each_pose(p, |f, q| {
+            let t = &self.tracker[f];
             for (c, w) in self.corners.iter().enumerate() {
                 let d = q * w - t * w;
-                for a in 0..3 {
-                    r[12 * f + 3 * c + a] = d[a];
-                }
+                out[12 * f + 3 * c..12 * f + 3 * c + 3].copy_from_slice(d.as_slice());
             }
-        }
-        r
+        });
     }
 
     fn moved(&self, p: &Vec<f64>, step: &[f64]) -> Vec<f64> {
         added(p, step)
     }
+
+    /// Analytic, in one pass over the sweep (by differences it took 60 passes: most of an
+    /// incremental fit's time). A change of C_k moves every frame from k on rigidly, by a world
+    /// twist (ω, v): a point x of frame f ≥ k moves by ω × x + v. So ∂(Q_f w)/∂p_j = S_ω × x + S_v
+    /// with (S_ω, S_v) the twists of parameter j summed over frames 1..=f, weighted by the
+    /// cubic's power of t_k. Checked against central differences (tests).
+    fn jacobian_into(&self, p: &Vec<f64>, _: &mut crate::optimize::Scratch, j: &mut Vec<f64>) {
+        let n = self.relative.len();
+        let m = 12 * n;
+        j.clear();
+        j.resize(30 * m, 0.0);
+        let rotation_vector = Vector3::new(p[27], p[28], p[29]);
+        let offset = Isometry3::from_parts(
+            Translation3::new(p[24], p[25], p[26]),
+            UnitQuaternion::from_scaled_axis(rotation_vector),
+        );
+        let o_jacobian = left_jacobian(&rotation_vector);
+        let mut sum_omega = [Vector3::zeros(); 24];
+        let mut sum_v = [Vector3::zeros(); 24];
+        let mut q = offset;
+        for f in 0..n {
+            if f > 0 {
+                // Q_f = A · Trans(c) · Rz(roll) Ry(yaw) Rx(tilt), A = Q_{f−1} R_f.
+                let a = q * self.relative[f];
+                let t = t_of(f, n);
+                let c = |k: usize| cubic(&p[4 * k..4 * k + 4], t);
+                let ra = a.rotation;
+                let (turn, omegas) = turned(&ra, [c(3), c(4), c(5)]);
+                q = a * Isometry3::from_parts(Translation3::new(c(0), c(1), c(2)), turn);
+                let origin = q.translation.vector;
+                // The world twist of a unit change of each curve: the translations move the
+                // frame along A's axes; the angles turn it about its origin.
+                let powers = [t * t * t, t * t, t, 1.0];
+                for curve in 0..6 {
+                    let (omega, v) = if curve < 3 {
+                        let mut e = Vector3::zeros();
+                        e[curve] = 1.0;
+                        (Vector3::zeros(), ra * e)
+                    } else {
+                        let omega = omegas[curve - 3];
+                        (omega, -omega.cross(&origin))
+                    };
+                    for (k, power) in powers.iter().enumerate() {
+                        sum_omega[4 * curve + k] += *power * omega;
+                        sum_v[4 * curve + k] += *power * v;
+                    }
+                }
+            }
+            for (c, w) in self.corners.iter().enumerate() {
+                let x = (q * w).coords;
+                let row = 12 * f + 3 * c;
+                let mut put = |k: usize, d: Vector3<f64>| {
+                    j[k * m + row..k * m + row + 3].copy_from_slice(d.as_slice());
+                };
+                for k in 0..24 {
+                    put(k, sum_omega[k].cross(&x) + sum_v[k]);
+                }
+                for axis in 0..3 {
+                    let mut e = Vector3::zeros();
+                    e[axis] = 1.0;
+                    put(24 + axis, e);
+                    let omega = o_jacobian.column(axis).into_owned();
+                    put(27 + axis, omega.cross(&(x - offset.translation.vector)));
+                }
+            }
+        }
+    }
+}
+
+/// The left Jacobian of SO(3) at rotation vector `r`: exp(r + δ) = exp(J δ) · exp(r) to first
+/// order, so J δ is the world angular change a step δ of the rotation vector makes.
+fn left_jacobian(r: &Vector3<f64>) -> nalgebra::Matrix3<f64> {
+    let theta = r.norm();
+    let k = r.cross_matrix();
+    let (a, b) = if theta < 1e-4 {
+        (
+            0.5 - theta * theta / 24.0,
+            1.0 / 6.0 - theta * theta / 120.0,
+        )
+    } else {
+        let t2 = theta * theta;
+        (
+            (1.0 - theta.cos()) / t2,
+            (theta - theta.sin()) / (t2 * theta),
+        )
+    };
+    nalgebra::Matrix3::identity() + a * k + b * k * k
+}
+
+/// rotation(tilt, yaw, roll) = Rz(roll) Ry(yaw) Rx(tilt) following `before` (world), and the
+/// world axes a unit change of each angle turns it about: tilt's x as yaw and roll leave it,
+/// yaw's y as roll leaves it, roll's z.
+fn turned(
+    before: &UnitQuaternion<f64>,
+    [tilt, yaw, roll]: [f64; 3],
+) -> (UnitQuaternion<f64>, [Vector3<f64>; 3]) {
+    let rz = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
+    let ry = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), yaw);
+    let rx = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), tilt);
+    let axes = [
+        before * (rz * ry * Vector3::x()),
+        before * (rz * Vector3::y()),
+        before * Vector3::z(),
+    ];
+    (rz * ry * rx, axes)
+}
+
+/// The rates of (tilt, yaw, roll) of a rotation with those angles per unit of a (world)
+/// angular change ω: the inverse of ω = ṫilt·Rz Ry x + ẏaw·Rz y + ṙoll·z. Singular only at
+/// a yaw of ±90°; the residuals it serves are small angles.
+fn angle_rates([_, yaw, roll]: [f64; 3]) -> nalgebra::Matrix3<f64> {
+    let (sy, cy) = yaw.sin_cos();
+    let (sr, cr) = roll.sin_cos();
+    let b = nalgebra::Matrix3::new(cr * cy, -sr, 0.0, sr * cy, cr, 0.0, -sy, 0.0, 1.0);
+    b.try_inverse().unwrap_or_else(nalgebra::Matrix3::zeros)
 }
 
 /// 6-DOF correction: `sensorless` poses (`recon_from_bscan`) and the tracker's poses P_f
@@ -356,6 +512,74 @@ fn check(poses: usize, measurements: usize, needed: usize) -> Result<(), Correct
 #[cfg(test)]
 pub(super) mod tests {
     use super::*;
+
+    /// The orientation fit's analytic Jacobian is the one central differences give, at
+    /// parameters far from zero, every third frame unmeasured, the sensor's frame turned from
+    /// the reconstruction's by over a radian.
+    #[test]
+    fn the_orientation_jacobian_is_the_derivative_of_the_residuals() {
+        let truth = truth();
+        let sensorless = drifted(&truth);
+        let relative = relative_motions(&sensorless);
+        let o = rotation(0.9, -0.4, 0.3);
+        let measured: Vec<Option<UnitQuaternion<f64>>> = truth
+            .iter()
+            .enumerate()
+            .map(|(f, t)| (f % 3 != 1).then(|| o * t.rotation * rotation(0.01, -0.02, 0.015)))
+            .collect();
+        let problem = OrientationProblem {
+            relative: &relative,
+            measured: &measured,
+            centre: CENTRE,
+        };
+        let mut p: OrientationParameters = std::array::from_fn(|k| 0.02 * ((k as f64) * 1.7).cos());
+        p[12..15].copy_from_slice(o.scaled_axis().as_slice());
+        assert_jacobian_is_the_derivative(&problem, &p);
+    }
+
+    /// Column by column, within 1e-6 of the largest entry (at least 1) of central differences'.
+    fn assert_jacobian_is_the_derivative<P: LeastSquares>(problem: &P, p: &P::Point) {
+        let (mut analytic, mut numeric) = (Vec::new(), Vec::new());
+        let mut scratch = crate::optimize::Scratch::default();
+        problem.jacobian_into(p, &mut scratch, &mut analytic);
+        crate::optimize::central_differences(problem, p, &mut scratch, &mut numeric);
+        assert_eq!(analytic.len(), numeric.len());
+        let m = analytic.len() / problem.dimension();
+        for (k, (a, b)) in analytic.chunks(m).zip(numeric.chunks(m)).enumerate() {
+            let worst = a
+                .iter()
+                .zip(b)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            let scale = b.iter().map(|b| b.abs()).fold(1.0, f64::max);
+            assert!(
+                worst < 1e-6 * scale,
+                "parameter {k}: {worst} off (scale {scale})"
+            );
+        }
+    }
+
+    /// The 6-DOF fit's analytic Jacobian is the one central differences give, at parameters
+    /// far from zero (curves, offset turned by over a radian) on a drifted sweep.
+    #[test]
+    fn the_six_dof_jacobian_is_the_derivative_of_the_residuals() {
+        let truth = truth();
+        let sensorless = drifted(&truth);
+        let (tracker, _) = tracked(&truth);
+        let relative = relative_motions(&sensorless);
+        let problem = SixDofProblem {
+            relative: &relative,
+            tracker: &tracker,
+            corners: corners(38.0, 44.0),
+        };
+        let p: Vec<f64> = (0..30)
+            .map(|k| match k {
+                27..=29 => 0.7 - 0.3 * (k - 27) as f64,
+                _ => 0.05 * ((k as f64) * 1.3).sin(),
+            })
+            .collect();
+        assert_jacobian_is_the_derivative(&problem, &p);
+    }
 
     pub(in crate::drift) const CENTRE: Vector3<f64> = Vector3::new(19.0, 22.0, 0.0);
 
