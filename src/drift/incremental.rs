@@ -24,7 +24,13 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 
 /// Fewer frames than this: no fit yet (the poses are the sensorless ones in G).
 pub const MIN_FRAMES: usize = 4;
-/// Levenberg–Marquardt steps per pushed frame (warm start).
+/// Levenberg–Marquardt steps per pushed frame (warm start). Three leave the newest frame within
+/// 0.05° of the converged fit of the sweep so far (20 frames in; ≤ 0.01° later), and that
+/// damping helps: converged (6–10 steps), the newest frame follows the sensor's noise more —
+/// the constructed sweep of the tests is 0.101° off live in its second half, past the 0.1°
+/// that three steps keep — and the paper's data sets give the same table to the digit (the
+/// 6-DOF fit, whose newest frame three steps left 0.04 mm short, takes ten:
+/// [`super::incremental_six_dof`]).
 const STEPS_PER_FRAME: usize = 3;
 /// Frames the live fit spans once the sweep is longer (5 s at 30 frames/s): the cost of a push
 /// stays bounded however long the sweep.
