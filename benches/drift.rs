@@ -1,7 +1,8 @@
 //! Drift-correction cost on one core: the RANSAC filter of one frame pair's distance estimates
 //! (the full geometry's ~100 patches), and the batch corrections of a 300-frame sweep
 //! (orientation-only, 15 parameters; 6-DOF, 30 parameters), and the incremental corrections of
-//! the same sweep (every frame pushed, then the final revision) against the batch as baseline. The per-frame budget: RANSAC filter plus incremental correction ≤ 0.5 ms.
+//! the same sweep (every frame pushed, then the final revision) against the batch as baseline.
+//! The per-frame budget: RANSAC filter plus incremental correction ≤ 0.5 ms.
 //!
 //! Run: `taskset -c 1 cargo bench --bench drift`. Results: BENCHMARKS.md.
 

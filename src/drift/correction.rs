@@ -187,6 +187,7 @@ impl LeastSquares for OrientationProblem<'_> {
         j.resize(15 * m, 0.0);
         let rotation_vector = Vector3::new(p[12], p[13], p[14]);
         let o_jacobian = left_jacobian(&rotation_vector);
+        let o_axes: [Vector3<f64>; 3] = std::array::from_fn(|k| o_jacobian.column(k).into_owned());
         let mut sum_omega = [Vector3::zeros(); 12];
         let mut q = UnitQuaternion::from_scaled_axis(rotation_vector);
         for f in 0..n {
@@ -215,8 +216,8 @@ impl LeastSquares for OrientationProblem<'_> {
             for (k, omega) in sum_omega.iter().enumerate() {
                 put(k, *omega);
             }
-            for axis in 0..3 {
-                put(12 + axis, o_jacobian.column(axis).into_owned());
+            for (axis, omega) in o_axes.iter().enumerate() {
+                put(12 + axis, *omega);
             }
         }
     }
@@ -361,7 +362,9 @@ impl LeastSquares for SixDofProblem<'_> {
             Translation3::new(p[24], p[25], p[26]),
             UnitQuaternion::from_scaled_axis(rotation_vector),
         );
+        // The world angular change of a unit step of each component of O's rotation vector.
         let o_jacobian = left_jacobian(&rotation_vector);
+        let o_axes: [Vector3<f64>; 3] = std::array::from_fn(|k| o_jacobian.column(k).into_owned());
         let mut sum_omega = [Vector3::zeros(); 24];
         let mut sum_v = [Vector3::zeros(); 24];
         let mut q = offset;
@@ -380,9 +383,7 @@ impl LeastSquares for SixDofProblem<'_> {
                 let powers = [t * t * t, t * t, t, 1.0];
                 for curve in 0..6 {
                     let (omega, v) = if curve < 3 {
-                        let mut e = Vector3::zeros();
-                        e[curve] = 1.0;
-                        (Vector3::zeros(), ra * e)
+                        (Vector3::zeros(), ra * Vector3::ith(curve, 1.0))
                     } else {
                         let omega = omegas[curve - 3];
                         (omega, -omega.cross(&origin))
@@ -402,11 +403,8 @@ impl LeastSquares for SixDofProblem<'_> {
                 for k in 0..24 {
                     put(k, sum_omega[k].cross(&x) + sum_v[k]);
                 }
-                for axis in 0..3 {
-                    let mut e = Vector3::zeros();
-                    e[axis] = 1.0;
-                    put(24 + axis, e);
-                    let omega = o_jacobian.column(axis).into_owned();
+                for (axis, omega) in o_axes.iter().enumerate() {
+                    put(24 + axis, Vector3::ith(axis, 1.0));
                     put(27 + axis, omega.cross(&(x - offset.translation.vector)));
                 }
             }
