@@ -37,7 +37,11 @@ fn frames(n: usize, step: f64) -> Vec<(f64, EnvelopeFrame)> {
 
 fn bench(c: &mut Criterion) {
     let steps = frames(16, 0.1);
-    let curves = calibrate(&steps, &PatchGrid::default(), 4.0, 0.1, 1.5).unwrap();
+    let mut curves = calibrate(&steps, &PatchGrid::default(), 4.0, 0.1, 1.5).unwrap();
+    // A tilt shift as the calibration measures one (its values do not change the cost).
+    for b in &mut curves.bands {
+        b.tilt_shift_mm = Some(0.7 * (b.depth_mm - 15.0));
+    }
     let sweep = frames(12, 0.15);
     let mut g = c.benchmark_group("sensorless-frame");
     g.sample_size(20);
@@ -52,7 +56,6 @@ fn bench(c: &mut Criterion) {
         let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), refs);
         if reductions {
             tracker = tracker
-                .with_rotation_compensation(0.2053)
                 .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST)
                 .with_noise_compensation();
         }
@@ -74,7 +77,6 @@ fn bench(c: &mut Criterion) {
         .map(|k| freehand::orientation::rotation(2e-4 * k as f64, -1e-4 * k as f64, 0.0))
         .collect();
     let mut tracker = SensorlessTracker::new(curves.clone(), PatchGrid::default(), vec![1, 2])
-        .with_rotation_compensation(0.2053)
         .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST)
         .with_noise_compensation();
     for ((_, e), m) in sweep[..5].iter().zip(&oriented) {

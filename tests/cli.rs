@@ -395,6 +395,23 @@ fn smoke_sensorless_calibrate_and_evaluate_a_simulated_sweep() {
     );
     let curves = dir.path().join("curves.json");
     common::calibrate_curves(&steps, &curves);
+    // A session that does not turn cannot give the tilt shift: the command says which and why.
+    let refused = freehand()
+        .args(["sensorless", "calibrate"])
+        .arg(&steps)
+        .arg("--tilt-steps")
+        .arg(&steps)
+        .arg("--out")
+        .arg(dir.path().join("shifted.json"))
+        .output()
+        .unwrap();
+    let message = String::from_utf8_lossy(&refused.stderr);
+    assert!(
+        !refused.status.success()
+            && message.contains(&steps.display().to_string())
+            && message.contains("turning as it moves"),
+        "{message}"
+    );
     let plot = dir.path().join("plot.svg");
     let eval = run_ok(
         freehand()
@@ -419,11 +436,7 @@ fn smoke_sensorless_calibrate_and_evaluate_a_simulated_sweep() {
     let with_flags = run_ok(
         freehand()
             .args(["evaluate", "sensorless", "--json"])
-            .args([
-                "--rotation-compensation",
-                "--speckle-selection",
-                "--noise-compensation",
-            ])
+            .args(["--speckle-selection", "--noise-compensation"])
             .arg(&sweep)
             .arg("--curves")
             .arg(&curves),

@@ -234,10 +234,13 @@ fn tracking_a_frame_allocates_nothing_after_the_first() {
     let steps: Vec<(f64, EnvelopeFrame)> = (0..=10)
         .map(|k| (k as f64 * 0.1, scanner.frame(k as f64 * 0.1, k)))
         .collect();
-    let curves = calibrate(&steps, &grid(), 4.0, 0.1, 1.0).unwrap();
-    // With every bias reduction on: they too must not allocate.
+    let mut curves = calibrate(&steps, &grid(), 4.0, 0.1, 1.0).unwrap();
+    // With every bias reduction on, and a tilt shift (its values do not matter here): they too
+    // must not allocate.
+    for b in &mut curves.bands {
+        b.tilt_shift_mm = Some(0.7 * (b.depth_mm - 15.0));
+    }
     let mut tracker = SensorlessTracker::new(curves, grid(), vec![1, 2])
-        .with_rotation_compensation(0.2053)
         .with_speckle_selection(freehand::sensorless::tracker::MAX_SPECKLE_CONTRAST)
         .with_noise_compensation();
     let frames: Vec<EnvelopeFrame> = (0..8)
@@ -270,39 +273,67 @@ fn tracking_a_frame_allocates_nothing_after_the_first() {
     assert!(tracker.references().len() >= 2);
 }
 
+/// Off the elevational focus the beam's wavefront is curved, and a relative tilt shifts what the
+/// speckle reads beyond the plane's geometry (docs/sensorless.md, "Tilt shift"): the images alone
+/// read a deliberate 3° of tilt about twice too large (5.70°, 2026-12-18). Calibrated on speckle
+/// that turns as it moves (elsewhere in the phantom), the shift has the curved wavefront's sign —
+/// short above the elevational waist, long below it — and the same sweep tracked with it comes
+/// within 0.6°; without the shift in the curves the test fails.
 #[test]
-#[ignore = "rotation compensation was derived for the Gaussian amplitude beam; with the curved \
-            wavefront (docs/simulator.md) tilt is overestimated and the compensation no longer \
-            recovers it (plain 5.70°, compensated 5.36° for 3°, 2026-12-18): to be re-derived or dropped"]
-fn rotation_compensation_recovers_a_deliberate_tilt() {
+fn the_calibrated_tilt_shift_recovers_a_deliberate_tilt() {
+    use freehand::sensorless::calibrate::calibrate_tilt_shift;
     use freehand::sim::trajectory::rotation;
     use nalgebra::Vector3;
     let mut scanner = Scanner::new(31);
     let curves = scanner.calibrated_curves();
-    // 30 frames, 0.15 mm and 0.1° of tilt apart, rotating about the frame centre.
     let g = scanner.renderer.geometry();
     let c = Vector3::new(
         (g.vectors - 1) as f64 * 0.3 / 2.0,
         (g.samples - 1) as f64 * g.axial_spacing_mm / 2.0,
         0.0,
     );
-    let frames: Vec<EnvelopeFrame> = (0..=30)
+    // A frame at elevation z, tilted about the frame centre.
+    let mut turned = |z: f64, tilt_deg: f64, k: u64| {
+        let pose = Isometry3::translation(0.0, 0.0, z)
+            * Isometry3::from_parts(
+                Translation3::from(c),
+                rotation(tilt_deg.to_radians(), 0.0, 0.0),
+            )
+            * Isometry3::translation(-c.x, -c.y, 0.0);
+        scanner.renderer.render(&pose, k, &mut scanner.rf);
+        let mut e = scanner.detector.new_frame();
+        scanner.detector.process(&scanner.rf, &mut e);
+        (pose, e)
+    };
+    // The calibration (as config/scenarios/decorrelation-tilt-steps.toml): 0.05 mm and 0.025° a
+    // frame, 3 mm out and 3 mm back.
+    let turning: Vec<(Isometry3<f64>, EnvelopeFrame)> = (0..=120u64)
         .map(|k| {
-            let tilt = (k as f64 * 0.1).to_radians();
-            let pose = Isometry3::translation(0.0, 0.0, 60.0 + k as f64 * 0.15)
-                * Isometry3::from_parts(Translation3::from(c), rotation(tilt, 0.0, 0.0))
-                * Isometry3::translation(-c.x, -c.y, 0.0);
-            scanner.renderer.render(&pose, 700 + k, &mut scanner.rf);
-            let mut e = scanner.detector.new_frame();
-            scanner.detector.process(&scanner.rf, &mut e);
-            e
+            turned(
+                140.0 + 0.05 * k.min(120 - k) as f64,
+                0.025 * k as f64,
+                300 + k,
+            )
         })
         .collect();
-    let track = |compensate: bool| {
+    let shifted = calibrate_tilt_shift(&curves, &turning, &grid(), 1.5);
+    assert!(shifted.has_tilt_shift());
+    let shift: Vec<(f64, f64)> = shifted
+        .bands
+        .iter()
+        .map(|b| (b.depth_mm, b.tilt_shift_mm.unwrap()))
+        .collect();
+    eprintln!("tilt shift (depth mm, mm per rad): {shift:.2?}");
+    assert!(
+        shift[0].1 < 0.0 && shift[shift.len() - 1].1 > 0.0,
+        "{shift:?}"
+    );
+    // 30 frames, 0.15 mm and 0.1° of tilt apart.
+    let frames: Vec<EnvelopeFrame> = (0..=30u64)
+        .map(|k| turned(60.0 + k as f64 * 0.15, k as f64 * 0.1, 700 + k).1)
+        .collect();
+    let track = |curves: &freehand::sensorless::DecorrelationCurves| {
         let mut t = SensorlessTracker::new(curves.clone(), grid(), vec![1, 2]);
-        if compensate {
-            t = t.with_rotation_compensation(0.2053);
-        }
         frames
             .iter()
             .map(|f| t.push(f))
@@ -311,11 +342,9 @@ fn rotation_compensation_recovers_a_deliberate_tilt() {
             .tilt
             .to_degrees()
     };
-    let (plain, compensated) = (track(false), track(true));
-    eprintln!("3° of tilt: plain {plain:.2}°, compensated {compensated:.2}°");
-    // Without compensation the tilt is underestimated (rotational decorrelation reads as distance
-    // on the shallow side); with it, it comes within 0.6°.
-    assert!(plain < 2.4, "{plain}");
+    let (plain, compensated) = (track(&curves), track(&shifted));
+    eprintln!("3° of tilt: plain {plain:.2}°, with the tilt shift {compensated:.2}°");
+    assert!(plain > 4.5, "{plain}");
     assert!((compensated - 3.0).abs() < 0.6, "{compensated}");
 }
 
@@ -347,13 +376,12 @@ fn smoke_bias_reductions_on_the_shipped_sessions() {
     }
     let g = PatchGrid::default();
     let curves = evaluate::calibrate_session(&sessions[0], &g).unwrap();
-    let run_on = |session: usize, rotation, speckle_selection, noise| {
+    let run_on = |session: usize, speckle_selection, noise| {
         let e = evaluate::evaluate(
             &sessions[session],
             &curves,
             &g,
             BiasReduction {
-                rotation,
                 speckle_selection,
                 noise,
             },
@@ -361,12 +389,12 @@ fn smoke_bias_reductions_on_the_shipped_sessions() {
         let p = &e.parts[0];
         (p.length_error_percent, p.tilt_error_deg)
     };
-    let run = |rotation, speckle_selection| run_on(1, rotation, speckle_selection, false);
+    let run = |speckle_selection| run_on(1, speckle_selection, false);
     // Speckle scanned 15 dB noisier than the curves were calibrated at (docs/sensorless.md):
     // the noise tilts the plane (uneven in depth: the deep patches are the noisiest) and the
     // compensation takes that out; it over-corrects the length (not asserted: not solved).
-    let (noisy_len, noisy_tilt) = run_on(2, false, false, false);
-    let (compensated_len, compensated_tilt) = run_on(2, false, false, true);
+    let (noisy_len, noisy_tilt) = run_on(2, false, false);
+    let (compensated_len, compensated_tilt) = run_on(2, false, true);
     eprintln!("speckle 15 dB noisier: {noisy_len:+.1}%, {noisy_tilt:+.2}° plain; {compensated_len:+.1}%, {compensated_tilt:+.2}° noise-compensated");
     assert!(
         noisy_tilt.abs() > 3.0,
@@ -376,8 +404,8 @@ fn smoke_bias_reductions_on_the_shipped_sessions() {
         compensated_tilt.abs() < noisy_tilt.abs() / 1.5,
         "compensated {compensated_tilt}° (plain {noisy_tilt}°)"
     );
-    let (plain_len, plain_tilt) = run(false, false);
-    let (len, tilt) = run(false, true);
+    let (plain_len, plain_tilt) = run(false);
+    let (len, tilt) = run(true);
     eprintln!("tissue: {plain_len:+.1}%, {plain_tilt:+.2}° plain; {len:+.1}%, {tilt:+.2}° speckle selection");
     assert!(
         tilt.abs() <= plain_tilt.abs(),

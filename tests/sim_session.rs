@@ -43,7 +43,7 @@ fn shipped_scenarios_parse() {
                 n += 1;
             }
         }
-        assert_eq!(n, 8, "{dir}");
+        assert_eq!(n, 9, "{dir}");
     }
     let e = Scenario::parse(
         "name = \"x\"\nseed = 1\n[phantom]\n[trajectory]\nkind = \"spin\"\n",

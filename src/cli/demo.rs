@@ -14,7 +14,9 @@ use freehand::calibrate::file::{CalibrationFile, TemporalSection};
 use freehand::calibrate::{self as cal, inputs, ImageSignal};
 use freehand::config::Config;
 use freehand::evaluate::drift::compare;
-use freehand::evaluate::sensorless::{calibrate_session, elevation_and_tilt, load_session};
+use freehand::evaluate::sensorless::{
+    calibrate_session, calibrate_tilt_session, elevation_and_tilt, load_session,
+};
 use freehand::publish::{self, control, flags, FixedSubscriber, PoseSample, ServiceNames};
 use freehand::sensorless::PatchGrid;
 use freehand::session_dir::SessionDir;
@@ -38,6 +40,7 @@ pub struct DemoArgs {
 
 /// The built-in scenarios: the calibration sessions and the default sweep.
 const CURVES_SESSION: &str = include_str!("../../config/scenarios/decorrelation-steps.toml");
+const TILT_SESSION: &str = include_str!("../../config/scenarios/decorrelation-tilt-steps.toml");
 const TEMPORAL_SESSION: &str = include_str!("../../config/scenarios/temporal-calibration.toml");
 const PLANE_SESSION: &str = include_str!("../../config/scenarios/plane-calibration.toml");
 const SWEEP: &str = include_str!("../../config/scenarios/paper/direction-change-3.toml");
@@ -71,7 +74,14 @@ pub(super) fn calibrate(work: &Path) -> anyhow::Result<(PathBuf, PathBuf)> {
             "decorrelation-steps",
             &built_in("decorrelation-steps", CURVES_SESSION)?,
         )?;
-        calibrate_session(&load_session(&dir)?, &PatchGrid::default())?.save(&curves)?;
+        let turning = session_of(
+            work,
+            "decorrelation-tilt-steps",
+            &built_in("decorrelation-tilt-steps", TILT_SESSION)?,
+        )?;
+        let steps = calibrate_session(&load_session(&dir)?, &PatchGrid::default())?;
+        calibrate_tilt_session(&steps, &load_session(&turning)?, &PatchGrid::default())
+            .save(&curves)?;
         println!("  decorrelation curves: {}", curves.display());
     }
     let calibration = work.join("calibration.toml");

@@ -412,7 +412,6 @@ pub fn drift_methods_of(
         );
     }
     let reduction = BiasReduction {
-        rotation: false,
         speckle_selection: o.speckle_selection,
         noise: o.noise_compensation,
     };
@@ -548,9 +547,6 @@ pub struct SensorlessArgs {
     /// Write the plot of elevational offset and tilt against frame number (SVG).
     #[arg(long)]
     plot: Option<PathBuf>,
-    /// Compensate the decorrelation caused by rotation (tilt) between frames.
-    #[arg(long)]
-    rotation_compensation: bool,
     /// Leave out patches that are not fully developed speckle (intensity contrast > 1.5).
     #[arg(long)]
     speckle_selection: bool,
@@ -564,7 +560,6 @@ fn sensorless(a: SensorlessArgs) -> anyhow::Result<()> {
     let curves = DecorrelationCurves::load(&a.curves)?;
     let frames = sensorless::load_session(&SessionDir::new(&a.session))?;
     let reduction = BiasReduction {
-        rotation: a.rotation_compensation,
         speckle_selection: a.speckle_selection,
         noise: a.noise_compensation,
     };

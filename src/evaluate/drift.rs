@@ -274,7 +274,7 @@ pub fn drift_methods(
     // later revises the frames since): the incremental methods take the first, the batch ones
     // the second.
     let track = |push: &mut dyn FnMut(&mut SensorlessTracker, usize) -> TrackedFrame| {
-        let mut tracker = tracker_for(session, curves, grid, reduction);
+        let mut tracker = tracker_for(curves, grid, reduction);
         track_frames(&mut tracker, session.envelopes.len(), push)
     };
     let (_, last) = track(&mut |t, f| t.push(&session.envelopes[f]));

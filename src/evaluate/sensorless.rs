@@ -4,7 +4,7 @@
 
 use crate::capture::rf::{RfReader, RfRecord};
 use crate::capture::CaptureError;
-use crate::sensorless::calibrate::calibrate;
+use crate::sensorless::calibrate::{calibrate, calibrate_tilt_shift};
 use crate::sensorless::curves::{CurveError, DecorrelationCurves};
 use crate::sensorless::tracker::{
     PatchGrid, SensorlessTracker, TrackedFrame, MAX_SPECKLE_CONTRAST,
@@ -89,6 +89,22 @@ pub fn calibrate_session(
     Ok(calibrate(&frames, grid, 4.0, 0.05, 1.5)?)
 }
 
+/// `curves` with each band's tilt shift measured on a session of speckle that turns as it moves
+/// (config/scenarios/decorrelation-tilt-steps.toml), pairs up to 1.5 mm apart as the curves'.
+pub fn calibrate_tilt_session(
+    curves: &DecorrelationCurves,
+    session: &SessionFrames,
+    grid: &PatchGrid,
+) -> DecorrelationCurves {
+    let frames: Vec<(Isometry3<f64>, EnvelopeFrame)> = session
+        .truth
+        .iter()
+        .copied()
+        .zip(session.envelopes.iter().cloned())
+        .collect();
+    calibrate_tilt_shift(curves, &frames, grid, 1.5)
+}
+
 /// One part of a sweep (forward or reverse).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct PartError {
@@ -119,8 +135,6 @@ pub struct Evaluation {
 /// The bias reductions beyond the plain method that an evaluation turns on.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct BiasReduction {
-    /// Divide out the rotational decorrelation (wavelength of the session's probe).
-    pub rotation: bool,
     /// Leave out patches that are not fully developed speckle (intensity contrast above
     /// [`MAX_SPECKLE_CONTRAST`]).
     pub speckle_selection: bool,
@@ -131,15 +145,11 @@ pub struct BiasReduction {
 
 /// The tracker with the bias reductions `reduction` turns on.
 pub fn tracker(
-    session: &SessionFrames,
     curves: &DecorrelationCurves,
     grid: &PatchGrid,
     reduction: BiasReduction,
 ) -> SensorlessTracker {
     let mut tracker = default_tracker(curves, grid);
-    if reduction.rotation {
-        tracker = tracker.with_rotation_compensation(session.scenario.probe.wavelength_mm());
-    }
     if reduction.speckle_selection {
         tracker = tracker.with_speckle_selection(MAX_SPECKLE_CONTRAST);
     }
@@ -299,7 +309,7 @@ pub fn evaluate(
     grid: &PatchGrid,
     reduction: BiasReduction,
 ) -> Evaluation {
-    let mut tracker = tracker(session, curves, grid, reduction);
+    let mut tracker = tracker(curves, grid, reduction);
     let (_, states) = track_frames(&mut tracker, session.envelopes.len(), &mut |t, f| {
         t.push(&session.envelopes[f])
     });

@@ -1,8 +1,10 @@
-//! Calibrating decorrelation curves from envelope frames at known elevational positions.
+//! Calibrating decorrelation curves from envelope frames at known elevational positions, and
+//! their tilt shift from frames at known poses that also turn.
 
 use super::curves::{BandCurve, CurveError, DecorrelationCurves};
 use super::tracker::{match_patches, median_in_place, PatchGrid, RHO_CEIL, RHO_FLOOR};
 use crate::signal::EnvelopeFrame;
+use nalgebra::{Isometry3, Point3, Vector3};
 
 /// Curves from `frames` (elevational position in mm, frame) of speckle moved only in elevation:
 /// every pair up to `max_distance_mm` apart, patch correlations averaged per depth band of
@@ -155,3 +157,151 @@ fn contrast_slope(
     }
     (n_sum > 0.0).then(|| k_sum / n_sum)
 }
+
+/// Each band's tilt shift ([`super::curves::BandCurve::tilt_shift_mm`]) from `frames` (the
+/// B-scan's pose in the phantom, frame) of speckle that turns about the lateral axis as it moves
+/// in elevation, out and back (config/scenarios/decorrelation-tilt-steps.toml; the way back turns
+/// the tilt's sign against the motion's). Every pair whose centres lie up to `max_distance_mm`
+/// apart: a patch reads its distance as the tracker does (the curve, the contrast factor); its
+/// true distance and the plane's depth slope come from the poses, both signed by the motion.
+/// Pairs turned by more than 0.2° are left out (there the tilt decorrelates the speckle outright
+/// and the shift is no longer linear in it). Per band and pair the median of (read − true) over
+/// the patches whose true distance the curves read well; per band the slope of the line through
+/// them against the pair's slope (least squares, with an intercept); then one line in depth
+/// through the bands' slopes, weighted by their standard errors, gives every band its shift.
+/// Returns `curves` with the shifts; when a band has too few pairs no band gets one (and the
+/// tracker corrects nothing, see [`DecorrelationCurves::tilt_shift_mm`]).
+pub fn calibrate_tilt_shift(
+    curves: &DecorrelationCurves,
+    frames: &[(Isometry3<f64>, EnvelopeFrame)],
+    grid: &PatchGrid,
+    max_distance_mm: f64,
+) -> DecorrelationCurves {
+    use std::collections::BTreeMap;
+    let band_of = |depth: f64| {
+        curves
+            .bands
+            .iter()
+            .enumerate()
+            .min_by(|a, b| {
+                (a.1.depth_mm - depth)
+                    .abs()
+                    .total_cmp(&(b.1.depth_mm - depth).abs())
+            })
+            .map(|(i, _)| i)
+            .unwrap_or(0)
+    };
+    let intensity: Vec<Vec<f32>> = frames
+        .iter()
+        .map(|(_, f)| f.data.iter().map(|e| e * e).collect())
+        .collect();
+    // Per band: (the pair's slope, the median of its patches' residuals), over the pairs.
+    let mut pairs: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
+    for i in 0..frames.len() {
+        for j in i + 1..frames.len() {
+            let g = frames[j].1.geometry;
+            let (nv, ns) = (g.vectors as usize, g.samples as usize);
+            let pitch = g.vector_pitch_mm;
+            let centre = Point3::new(
+                (nv - 1) as f64 * pitch / 2.0,
+                (ns - 1) as f64 * g.axial_spacing_mm / 2.0,
+                0.0,
+            );
+            // Frame j's B-scan in frame i's.
+            let relative = frames[i].0.inverse() * frames[j].0;
+            let motion = (relative * centre).z;
+            if motion.abs() > max_distance_mm || motion.abs() < 1e-6 {
+                continue;
+            }
+            let s = motion.signum();
+            let slope = s * (relative.rotation * Vector3::y()).z;
+            // The shift is linear in the tilt over a pair as the hand turns the probe (a few
+            // hundredths of a degree a frame); beyond, the tilt decorrelates the speckle outright.
+            if slope.abs() > MAX_CALIBRATED_TILT {
+                continue;
+            }
+            let mut residuals: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+            for m in match_patches(
+                grid,
+                &intensity[j],
+                &intensity[i],
+                nv,
+                ns,
+                g.axial_spacing_mm,
+            ) {
+                let x = (m.vector as f64 + (grid.patch_vectors - 1) as f64 / 2.0) * pitch;
+                let truth = s * (relative * Point3::new(x, m.depth_mm, 0.0)).z;
+                if !(RHO_FLOOR..=RHO_CEIL).contains(&curves.correlation(truth, m.depth_mm).0) {
+                    continue;
+                }
+                let read = curves.distance(m.correlation, m.depth_mm).0
+                    / curves.contrast_factor(m.contrast);
+                residuals
+                    .entry(band_of(m.depth_mm))
+                    .or_default()
+                    .push(read - truth);
+            }
+            for (band, mut r) in residuals {
+                if r.len() >= 3 {
+                    pairs
+                        .entry(band)
+                        .or_default()
+                        .push((slope, median_in_place(&mut r)));
+                }
+            }
+        }
+    }
+    // Each band's shift and its standard error, then one line in depth through them, weighted
+    // by their errors: the wavefront's curvature changes smoothly through the elevational waist
+    // (the simulated beam's shift is within 1 mm per rad of a line from 6 to 26 mm deep), and a
+    // band the curves read over only a few frames (the shallow ones, which decorrelate fastest)
+    // measures its own shift poorly.
+    let shifts: Vec<(f64, f64, f64)> = pairs
+        .iter()
+        .filter_map(|(&i, p)| {
+            let (slope, se) = line_slope(p)?;
+            Some((curves.bands[i].depth_mm, slope, 1.0 / (se * se).max(1e-12)))
+        })
+        .collect();
+    let mut out = curves.clone();
+    if shifts.len() >= 2 && shifts.len() == curves.bands.len() {
+        let w: f64 = shifts.iter().map(|s| s.2).sum();
+        let my = shifts.iter().map(|s| s.2 * s.0).sum::<f64>() / w;
+        let mr = shifts.iter().map(|s| s.2 * s.1).sum::<f64>() / w;
+        let syy: f64 = shifts.iter().map(|s| s.2 * (s.0 - my).powi(2)).sum();
+        let syr: f64 = shifts.iter().map(|s| s.2 * (s.0 - my) * (s.1 - mr)).sum();
+        let per_mm = syr / syy;
+        for band in &mut out.bands {
+            band.tilt_shift_mm = Some(mr + per_mm * (band.depth_mm - my));
+        }
+    }
+    out
+}
+
+/// The slope of the least-squares line through `points` (x, y), with its intercept (the curve's
+/// own bias at the pairs' distances, which the tilt does not cause), and the slope's standard
+/// error; `None` with fewer than [`MIN_TILT_PAIRS`] points or no spread in x.
+fn line_slope(points: &[(f64, f64)]) -> Option<(f64, f64)> {
+    let n = points.len() as f64;
+    if points.len() < MIN_TILT_PAIRS {
+        return None;
+    }
+    let mx = points.iter().map(|p| p.0).sum::<f64>() / n;
+    let my = points.iter().map(|p| p.1).sum::<f64>() / n;
+    let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
+    let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+    if sxx <= 0.0 {
+        return None;
+    }
+    let slope = sxy / sxx;
+    let rss: f64 = points
+        .iter()
+        .map(|p| (p.1 - my - slope * (p.0 - mx)).powi(2))
+        .sum();
+    Some((slope, (rss / (n - 2.0) / sxx).sqrt()))
+}
+
+/// Pairs a band needs for its tilt shift.
+const MIN_TILT_PAIRS: usize = 20;
+/// The largest relative tilt of a pair the tilt shift is measured on (rad): 0.2°.
+const MAX_CALIBRATED_TILT: f64 = 0.0035;

@@ -27,6 +27,14 @@ pub struct BandCurve {
     /// noise cost is its square. Absent in curves calibrated without a noise estimate.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub signal_fraction: Option<f64>,
+    /// How far (mm) a patch in this band reads beyond its true distance per unit of the pair's
+    /// relative tilt (the plane's depth slope c, rad): off the elevational focus the beam's
+    /// wavefront is curved, so a tilt adds a phase across the elevational beam that the speckle
+    /// reads as an elevational shift, negative above the waist and positive below it. Measured
+    /// on speckle that turns as it moves ([`crate::sensorless::calibrate::calibrate_tilt_shift`]). Absent
+    /// in curves calibrated without such a session: no correction.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tilt_shift_mm: Option<f64>,
 }
 
 /// The set of curves.
@@ -69,6 +77,7 @@ impl BandCurve {
             depth_mm,
             points,
             signal_fraction: None,
+            tilt_shift_mm: None,
         }
     }
 
@@ -147,6 +156,21 @@ impl DecorrelationCurves {
         b[b.len() - 1].signal_fraction
     }
 
+    /// The tilt shift at `depth_mm` (mm per unit of the pair's depth slope; see
+    /// [`BandCurve::tilt_shift_mm`]), interpolated between bands; 0 unless every band has one.
+    pub fn tilt_shift_mm(&self, depth_mm: f64) -> f64 {
+        if !self.has_tilt_shift() {
+            return 0.0;
+        }
+        self.between_bands(depth_mm, |b| (b.tilt_shift_mm.unwrap_or(0.0), 0.0))
+            .0
+    }
+
+    /// Whether the curves carry a measured tilt shift for every band.
+    pub fn has_tilt_shift(&self) -> bool {
+        self.bands.iter().all(|b| b.tilt_shift_mm.is_some())
+    }
+
     /// Correlation at distance `d` and `depth_mm`, and the curve's slope dρ/dd there
     /// (interpolating between bands).
     pub fn correlation(&self, d: f64, depth_mm: f64) -> (f64, f64) {
@@ -202,6 +226,7 @@ impl DecorrelationCurves {
                 .into_iter()
                 .map(|b| BandCurve {
                     signal_fraction: b.signal_fraction,
+                    tilt_shift_mm: b.tilt_shift_mm,
                     ..BandCurve::new(b.depth_mm, b.points)
                 })
                 .collect(),

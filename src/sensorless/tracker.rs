@@ -20,9 +20,15 @@
 //! redo the filter of every pair the frame is in and re-integrate the states from it on, the
 //! direction decided anew: the track is the one the refined orientations would have given.
 //!
-//! Bias reductions, each off by default: rotational-decorrelation compensation, speckle selection
-//! (patches that are not fully developed speckle left out) and noise compensation (per-patch
-//! S / (S + N) from the envelope's noise estimate); see their `with_…` constructors.
+//! A relative tilt shifts what the speckle reads beyond the plane's geometry (off the
+//! elevational focus the wavefront is curved): with curves that carry the calibrated shift
+//! ([`DecorrelationCurves::tilt_shift_mm`]) every patch enters the plane at its lever
+//! ([`PatchEstimate::tilt_lever_mm`]), so the images' own tilt is not read about twice too
+//! large, and a measured tilt's shift is taken out of the distances before the RANSAC filter.
+//!
+//! Bias reductions, each off by default: speckle selection (patches that are not fully
+//! developed speckle left out) and noise compensation (per-patch S / (S + N) from the
+//! envelope's noise estimate); see their `with_…` constructors.
 //!
 //! Where a frame is along the elevation comes from its pair distances: for every reference
 //! tried (used for the plane or not) the median of all its patches' curve distances, which reads
@@ -95,6 +101,11 @@ pub struct PatchEstimate {
     /// Patch centre relative to the frame centre, mm.
     pub x_mm: f64,
     pub y_mm: f64,
+    /// What the plane's depth slope c moves the patch's reading by, per unit: its depth from
+    /// the centre plus its band's tilt shift ([`DecorrelationCurves::tilt_shift`]: off the
+    /// elevational focus a tilt shifts the speckle beyond the geometry), so a patch reads
+    /// d = a + b x + c · lever. `y_mm` with curves that carry no shift.
+    pub tilt_lever_mm: f64,
     pub correlation: f64,
     pub distance_mm: f64,
     pub sigma_mm: f64,
@@ -274,10 +285,6 @@ struct PairDistance {
 
 /// Largest alignment search (the correlation grid is a fixed array).
 const MAX_SEARCH_VECTORS: usize = 3;
-/// Rotational-decorrelation compensation: largest relative tilt compensated (rad) and the
-/// smallest correlation factor divided out.
-const MAX_COMPENSATED_TILT: f64 = 0.75 * std::f64::consts::PI / 180.0;
-const MIN_ROTATION_LOSS: f64 = 0.5;
 /// The standard deviation given to a relative tilt or yaw an orientation sensor measured (rad):
 /// 0.42°, well above the MT9-B's white noise over a pair (0.07°): a live orientation extrapolated
 /// past its newest sample errs by the hand's motion since, and with this much room the images
@@ -331,8 +338,6 @@ pub struct SensorlessTracker {
     /// The RANSAC filter's inputs and inlier flags (reused: no allocation per frame).
     estimates: Vec<DistanceEstimate>,
     inliers: Vec<bool>,
-    /// Wavelength for the rotational-decorrelation compensation (off when `None`).
-    rotation_wavelength_mm: Option<f64>,
     /// Speckle selection: patches of a higher intensity contrast are left out (off: `None`).
     max_contrast: Option<f64>,
     /// Compensate the correlation lost to electronic noise (see `with_noise_compensation`).
@@ -448,13 +453,6 @@ const CORRELATION_FIT_ITERATIONS: usize = 5;
 pub const MAX_SPECKLE_CONTRAST: f64 = 1.5;
 
 impl SensorlessTracker {
-    /// Turns on the compensation of rotational decorrelation (see `fit`) for a probe of
-    /// wavelength `lambda_mm` (0.205 mm at 7.5 MHz).
-    pub fn with_rotation_compensation(mut self, lambda_mm: f64) -> SensorlessTracker {
-        self.rotation_wavelength_mm = Some(lambda_mm);
-        self
-    }
-
     /// Turns on speckle selection for patches that are not fully developed speckle: a patch
     /// whose intensity contrast (sd / mean, 1 for fully developed speckle) exceeds `max_contrast`
     /// is dominated by a few strong scatterers or by structure. Its correlation stays high while
@@ -525,7 +523,6 @@ impl SensorlessTracker {
             rows: Vec::new(),
             estimates: Vec::new(),
             inliers: Vec::new(),
-            rotation_wavelength_mm: None,
             max_contrast: None,
             noise_compensation: false,
         }
@@ -1290,6 +1287,8 @@ impl SensorlessTracker {
                 let [tilt, yaw, _] = tilt_yaw_roll(&relative);
                 let (b, c) = crate::drift::ransac::slopes(s * tilt, s * yaw);
                 self.estimates.clear();
+                // With the tilt measured, the shift it adds to each depth's reading (the curved
+                // wavefront's, `PatchEstimate::tilt_lever_mm`) is known and taken out.
                 self.estimates.extend(
                     fit.patches
                         .iter()
@@ -1297,7 +1296,7 @@ impl SensorlessTracker {
                         .map(|p| DistanceEstimate {
                             x_mm: p.x_mm,
                             y_mm: p.y_mm,
-                            distance_mm: p.distance_mm,
+                            distance_mm: p.distance_mm - c * (p.tilt_lever_mm - p.y_mm),
                             sd_mm: p.sigma_mm,
                         }),
                 );
@@ -1504,140 +1503,110 @@ impl SensorlessTracker {
         let g = &self.grid;
         let fit = &mut self.made[h].fits[r];
         fit.back = back;
-        // Rotational decorrelation: a relative tilt Δθ turns the beam, so scatterers across the
-        // elevational beam (σ_el) shift axially by z·sinΔθ and the intensity correlation falls by
-        // exp(−(4π sinΔθ / λ)² σ_el² / 2) beyond what the separation explains. With compensation
-        // on, the measured correlations are divided by it, from the tilt of the previous pass.
-        let passes = if self.rotation_wavelength_mm.is_some() {
-            3
-        } else {
-            1
-        };
-        let mut tilt = 0.0f64;
-        let mut solution = None;
-        for _ in 0..passes {
-            fit.patches.clear();
-            (fit.below_range, fit.beyond_range) = (0, 0);
-            for m in &self.matches {
-                let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
-                let mut rho = m.correlation;
-                if let Some(lambda) = self.rotation_wavelength_mm {
-                    // σ_el at this depth: where the calibrated curve falls to e^(−1/2).
-                    let (sigma_el, _) = self.curves.distance((-0.5f64).exp(), m.depth_mm);
-                    // Bounded: a spurious tilt from structure must not wipe out the distances.
-                    let q = 4.0
-                        * std::f64::consts::PI
-                        * tilt
-                            .clamp(-MAX_COMPENSATED_TILT, MAX_COMPENSATED_TILT)
-                            .sin()
-                        / lambda;
-                    let loss = (-(q * sigma_el).powi(2) / 2.0).exp().max(MIN_ROTATION_LOSS);
-                    rho = (rho / loss).min(0.999);
+        fit.patches.clear();
+        (fit.below_range, fit.beyond_range) = (0, 0);
+        for m in &self.matches {
+            let x = (m.vector as f64 + (g.patch_vectors - 1) as f64 / 2.0) * self.pitch_mm;
+            let mut rho = m.correlation;
+            let mut noisy = false;
+            if self.noise_compensation {
+                if let Some(cal) = self.curves.signal_fraction(m.depth_mm) {
+                    let (pv, ps) = (g.patch_vectors, g.patch_samples);
+                    let eta = |slot: &Slot| {
+                        let i = slot.sums.stats(m.vector, m.sample, pv, ps).0;
+                        let n = slot.noise.stats(m.vector, m.sample, pv, ps).0;
+                        if i > 0.0 && n.is_finite() {
+                            (1.0 - n / i).clamp(0.0, 1.0)
+                        } else {
+                            cal
+                        }
+                    };
+                    let (c, rf) = (&self.slots[cur], &self.slots[reference]);
+                    let loss = eta(c) * eta(rf);
+                    noisy = loss < MIN_NOISE_FACTOR;
+                    rho = (rho * cal * cal / loss.max(MIN_NOISE_FACTOR)).min(0.999);
                 }
-                let mut noisy = false;
-                if self.noise_compensation {
-                    if let Some(cal) = self.curves.signal_fraction(m.depth_mm) {
-                        let (pv, ps) = (g.patch_vectors, g.patch_samples);
-                        let eta = |slot: &Slot| {
-                            let i = slot.sums.stats(m.vector, m.sample, pv, ps).0;
-                            let n = slot.noise.stats(m.vector, m.sample, pv, ps).0;
-                            if i > 0.0 && n.is_finite() {
-                                (1.0 - n / i).clamp(0.0, 1.0)
-                            } else {
-                                cal
-                            }
-                        };
-                        let (c, rf) = (&self.slots[cur], &self.slots[reference]);
-                        let loss = eta(c) * eta(rf);
-                        noisy = loss < MIN_NOISE_FACTOR;
-                        rho = (rho * cal * cal / loss.max(MIN_NOISE_FACTOR)).min(0.999);
-                    }
-                }
-                // The correlation a patch of contrast 1 would have read (the curves' own).
-                let factor = self.curves.contrast_factor(m.contrast);
-                if factor != 1.0 {
-                    let (read, _) = self.curves.distance(rho, m.depth_mm);
-                    rho = self
-                        .curves
-                        .correlation(read / factor, m.depth_mm)
-                        .0
-                        .min(0.999);
-                }
-                let (d, slope) = self.curves.distance(rho, m.depth_mm);
+            }
+            // The correlation a patch of contrast 1 would have read (the curves' own).
+            let factor = self.curves.contrast_factor(m.contrast);
+            if factor != 1.0 {
+                let (read, _) = self.curves.distance(rho, m.depth_mm);
+                rho = self
+                    .curves
+                    .correlation(read / factor, m.depth_mm)
+                    .0
+                    .min(0.999);
+            }
+            let (d, slope) = self.curves.distance(rho, m.depth_mm);
 
-                let sigma_rho = (1.0 - rho * rho).max(0.01) / PATCH_SPECKLE_CELLS.sqrt();
-                let mut sigma = if slope < -1e-6 {
-                    sigma_rho / -slope
-                } else {
-                    EXCLUDED_SIGMA_MM
-                };
-                // Not fully developed speckle, or mostly noise: left out of the plane (see
-                // `with_speckle_selection`, `with_noise_compensation`).
-                fit.below_range += usize::from(rho > RHO_CEIL);
-                fit.beyond_range += usize::from(rho < RHO_FLOOR);
-                // The tilt's correlation fit (`correlation_tilt`) leaves out the patches that are
-                // not speckle — once their contrast is divided out: without that, a patch's
-                // contrast and its correlation go together, and leaving patches out on their
-                // contrast tilted the plane (+1.8° on linear-sweep-tissue, every seed of six).
-                let speckle =
-                    self.curves.contrast_slope.is_none() || m.contrast <= MAX_SPECKLE_CONTRAST;
-                let usable = !noisy && speckle;
-                if !usable
-                    || !(RHO_FLOOR..=RHO_CEIL).contains(&rho)
-                    || self.max_contrast.is_some_and(|limit| m.contrast > limit)
-                {
-                    sigma = EXCLUDED_SIGMA_MM;
-                }
-                fit.patches.push(PatchEstimate {
-                    x_mm: x - cx,
-                    y_mm: m.depth_mm - cy,
-                    correlation: rho,
-                    distance_mm: d,
-                    sigma_mm: sigma.min(EXCLUDED_SIGMA_MM),
-                    dx_mm: m.dv * self.pitch_mm,
-                    dy_mm: m.ds * self.spacing_mm,
-                    usable,
-                });
-            }
-            // A depth row with more than a third of its patches out of the curves' range is left
-            // out whole: keeping the rest of it would keep only the patches that happened inside
-            // (near the floor the better correlated ones, read too short; near the top the
-            // worse, too long) and bias the row's distance.
-            let first_s = depth_range(g, ns, self.spacing_mm).0;
-            for r in self.rows.iter_mut() {
-                *r = (0, 0);
-            }
-            let row_of = |m: &PatchMatch| (m.sample - first_s) / g.step_samples;
-            for (m, p) in self.matches.iter().zip(&fit.patches) {
-                let r = &mut self.rows[row_of(m)];
-                r.0 += 1;
-                r.1 += usize::from(!(RHO_FLOOR..=RHO_CEIL).contains(&p.correlation));
-            }
-            for (m, p) in self.matches.iter().zip(fit.patches.iter_mut()) {
-                let (total, out) = self.rows[row_of(m)];
-                if out * 3 > total {
-                    p.sigma_mm = EXCLUDED_SIGMA_MM;
-                }
-            }
-            // Weighted least squares d = a + b x + c y.
-            let mut ata = Matrix3::zeros();
-            let mut atb = Vector3::zeros();
-            for p in &fit.patches {
-                let w = 1.0 / (p.sigma_mm * p.sigma_mm);
-                let row = Vector3::new(1.0, p.x_mm, p.y_mm);
-                ata += row * row.transpose() * w;
-                atb += row * (p.distance_mm * w);
-            }
-            let Some(inv) = ata.try_inverse() else {
-                return false;
+            let sigma_rho = (1.0 - rho * rho).max(0.01) / PATCH_SPECKLE_CELLS.sqrt();
+            let mut sigma = if slope < -1e-6 {
+                sigma_rho / -slope
+            } else {
+                EXCLUDED_SIGMA_MM
             };
-            let sol = inv * atb;
-            tilt = sol[2].atan();
-            solution = Some((inv, sol));
+            // Not fully developed speckle, or mostly noise: left out of the plane (see
+            // `with_speckle_selection`, `with_noise_compensation`).
+            fit.below_range += usize::from(rho > RHO_CEIL);
+            fit.beyond_range += usize::from(rho < RHO_FLOOR);
+            // The tilt's correlation fit (`correlation_tilt`) leaves out the patches that are
+            // not speckle — once their contrast is divided out: without that, a patch's
+            // contrast and its correlation go together, and leaving patches out on their
+            // contrast tilted the plane (+1.8° on linear-sweep-tissue, every seed of six).
+            let speckle =
+                self.curves.contrast_slope.is_none() || m.contrast <= MAX_SPECKLE_CONTRAST;
+            let usable = !noisy && speckle;
+            if !usable
+                || !(RHO_FLOOR..=RHO_CEIL).contains(&rho)
+                || self.max_contrast.is_some_and(|limit| m.contrast > limit)
+            {
+                sigma = EXCLUDED_SIGMA_MM;
+            }
+            fit.patches.push(PatchEstimate {
+                x_mm: x - cx,
+                y_mm: m.depth_mm - cy,
+                tilt_lever_mm: m.depth_mm - cy + self.curves.tilt_shift_mm(m.depth_mm),
+                correlation: rho,
+                distance_mm: d,
+                sigma_mm: sigma.min(EXCLUDED_SIGMA_MM),
+                dx_mm: m.dv * self.pitch_mm,
+                dy_mm: m.ds * self.spacing_mm,
+                usable,
+            });
         }
-        let Some((inv, mut sol)) = solution else {
+        // A depth row with more than a third of its patches out of the curves' range is left
+        // out whole: keeping the rest of it would keep only the patches that happened inside
+        // (near the floor the better correlated ones, read too short; near the top the
+        // worse, too long) and bias the row's distance.
+        let first_s = depth_range(g, ns, self.spacing_mm).0;
+        for r in self.rows.iter_mut() {
+            *r = (0, 0);
+        }
+        let row_of = |m: &PatchMatch| (m.sample - first_s) / g.step_samples;
+        for (m, p) in self.matches.iter().zip(&fit.patches) {
+            let r = &mut self.rows[row_of(m)];
+            r.0 += 1;
+            r.1 += usize::from(!(RHO_FLOOR..=RHO_CEIL).contains(&p.correlation));
+        }
+        for (m, p) in self.matches.iter().zip(fit.patches.iter_mut()) {
+            let (total, out) = self.rows[row_of(m)];
+            if out * 3 > total {
+                p.sigma_mm = EXCLUDED_SIGMA_MM;
+            }
+        }
+        // Weighted least squares d = a + b x + c y.
+        let mut ata = Matrix3::zeros();
+        let mut atb = Vector3::zeros();
+        for p in &fit.patches {
+            let w = 1.0 / (p.sigma_mm * p.sigma_mm);
+            let row = Vector3::new(1.0, p.x_mm, p.tilt_lever_mm);
+            ata += row * row.transpose() * w;
+            atb += row * (p.distance_mm * w);
+        }
+        let Some(inv) = ata.try_inverse() else {
             return false;
         };
+        let mut sol = inv * atb;
         // The tilt from the correlations themselves; the offset, the yaw and the uncertainties
         // stay the distance fit's (see `correlation_tilt`).
         if let Some(c) = self.correlation_tilt(&self.made[h].fits[r].patches, sol) {
@@ -1695,7 +1664,7 @@ impl SensorlessTracker {
         let misfit = |p: &Vector3<f64>| {
             let (mut chi2, mut ata, mut atb) = (0.0, Matrix3::zeros(), Vector3::zeros());
             for q in patches.iter().filter(|q| q.usable) {
-                let row = Vector3::new(1.0, q.x_mm, q.y_mm);
+                let row = Vector3::new(1.0, q.x_mm, q.tilt_lever_mm);
                 let d = row.dot(p);
                 let (model, slope) = self.curves.correlation(d.abs(), q.y_mm + cy);
                 let sigma =
