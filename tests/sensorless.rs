@@ -307,7 +307,7 @@ fn the_calibrated_tilt_shift_recovers_a_deliberate_tilt() {
     };
     // The calibration (as config/scenarios/decorrelation-tilt-steps.toml): 0.05 mm and 0.025° a
     // frame, 3 mm out and 3 mm back.
-    let turning: Vec<(Isometry3<f64>, EnvelopeFrame)> = (0..=120u64)
+    let (poses, turning): (Vec<Isometry3<f64>>, Vec<EnvelopeFrame>) = (0..=120u64)
         .map(|k| {
             turned(
                 140.0 + 0.05 * k.min(120 - k) as f64,
@@ -315,8 +315,8 @@ fn the_calibrated_tilt_shift_recovers_a_deliberate_tilt() {
                 300 + k,
             )
         })
-        .collect();
-    let shifted = calibrate_tilt_shift(&curves, &turning, &grid(), 1.5);
+        .unzip();
+    let shifted = calibrate_tilt_shift(&curves, &poses, &turning, &grid(), 1.5);
     assert!(shifted.has_tilt_shift());
     let shift: Vec<(f64, f64)> = shifted
         .bands

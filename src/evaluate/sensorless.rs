@@ -96,13 +96,7 @@ pub fn calibrate_tilt_session(
     session: &SessionFrames,
     grid: &PatchGrid,
 ) -> DecorrelationCurves {
-    let frames: Vec<(Isometry3<f64>, EnvelopeFrame)> = session
-        .truth
-        .iter()
-        .copied()
-        .zip(session.envelopes.iter().cloned())
-        .collect();
-    calibrate_tilt_shift(curves, &frames, grid, 1.5)
+    calibrate_tilt_shift(curves, &session.truth, &session.envelopes, grid, 1.5)
 }
 
 /// One part of a sweep (forward or reverse).

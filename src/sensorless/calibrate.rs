@@ -158,8 +158,8 @@ fn contrast_slope(
     (n_sum > 0.0).then(|| k_sum / n_sum)
 }
 
-/// Each band's tilt shift ([`super::curves::BandCurve::tilt_shift_mm`]) from `frames` (the
-/// B-scan's pose in the phantom, frame) of speckle that turns about the lateral axis as it moves
+/// Each band's tilt shift ([`super::curves::BandCurve::tilt_shift_mm`]) from `frames` (with
+/// `poses`, each B-scan's pose in the phantom) of speckle that turns about the lateral axis as it moves
 /// in elevation, out and back (config/scenarios/decorrelation-tilt-steps.toml; the way back turns
 /// the tilt's sign against the motion's). Every pair whose centres lie up to `max_distance_mm`
 /// apart: a patch reads its distance as the tracker does (the curve, the contrast factor); its
@@ -173,7 +173,8 @@ fn contrast_slope(
 /// tracker corrects nothing, see [`DecorrelationCurves::tilt_shift_mm`]).
 pub fn calibrate_tilt_shift(
     curves: &DecorrelationCurves,
-    frames: &[(Isometry3<f64>, EnvelopeFrame)],
+    poses: &[Isometry3<f64>],
+    frames: &[EnvelopeFrame],
     grid: &PatchGrid,
     max_distance_mm: f64,
 ) -> DecorrelationCurves {
@@ -193,13 +194,14 @@ pub fn calibrate_tilt_shift(
     };
     let intensity: Vec<Vec<f32>> = frames
         .iter()
-        .map(|(_, f)| f.data.iter().map(|e| e * e).collect())
+        .map(|f| f.data.iter().map(|e| e * e).collect())
         .collect();
-    // Per band: (the pair's slope, the median of its patches' residuals), over the pairs.
-    let mut pairs: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
+    // Per band: (the pair's slope, the median of its patches' residuals, weight 1), over the
+    // pairs.
+    let mut pairs: BTreeMap<usize, Vec<(f64, f64, f64)>> = BTreeMap::new();
     for i in 0..frames.len() {
         for j in i + 1..frames.len() {
-            let g = frames[j].1.geometry;
+            let g = frames[j].geometry;
             let (nv, ns) = (g.vectors as usize, g.samples as usize);
             let pitch = g.vector_pitch_mm;
             let centre = Point3::new(
@@ -208,7 +210,7 @@ pub fn calibrate_tilt_shift(
                 0.0,
             );
             // Frame j's B-scan in frame i's.
-            let relative = frames[i].0.inverse() * frames[j].0;
+            let relative = poses[i].inverse() * poses[j];
             let motion = (relative * centre).z;
             if motion.abs() > max_distance_mm || motion.abs() < 1e-6 {
                 continue;
@@ -246,7 +248,7 @@ pub fn calibrate_tilt_shift(
                     pairs
                         .entry(band)
                         .or_default()
-                        .push((slope, median_in_place(&mut r)));
+                        .push((slope, median_in_place(&mut r), 1.0));
                 }
             }
         }
@@ -258,47 +260,72 @@ pub fn calibrate_tilt_shift(
     // measures its own shift poorly.
     let shifts: Vec<(f64, f64, f64)> = pairs
         .iter()
+        .filter(|(_, p)| p.len() >= MIN_TILT_PAIRS)
         .filter_map(|(&i, p)| {
-            let (slope, se) = line_slope(p)?;
-            Some((curves.bands[i].depth_mm, slope, 1.0 / (se * se).max(1e-12)))
+            let line = Line::fit(p)?;
+            let weight = 1.0 / (line.slope_se * line.slope_se).max(1e-12);
+            Some((curves.bands[i].depth_mm, line.slope, weight))
         })
         .collect();
     let mut out = curves.clone();
     if shifts.len() >= 2 && shifts.len() == curves.bands.len() {
-        let w: f64 = shifts.iter().map(|s| s.2).sum();
-        let my = shifts.iter().map(|s| s.2 * s.0).sum::<f64>() / w;
-        let mr = shifts.iter().map(|s| s.2 * s.1).sum::<f64>() / w;
-        let syy: f64 = shifts.iter().map(|s| s.2 * (s.0 - my).powi(2)).sum();
-        let syr: f64 = shifts.iter().map(|s| s.2 * (s.0 - my) * (s.1 - mr)).sum();
-        let per_mm = syr / syy;
-        for band in &mut out.bands {
-            band.tilt_shift_mm = Some(mr + per_mm * (band.depth_mm - my));
+        if let Some(line) = Line::fit(&shifts) {
+            for band in &mut out.bands {
+                band.tilt_shift_mm = Some(line.at(band.depth_mm));
+            }
         }
     }
     out
 }
 
-/// The slope of the least-squares line through `points` (x, y), with its intercept (the curve's
-/// own bias at the pairs' distances, which the tilt does not cause), and the slope's standard
-/// error; `None` with fewer than [`MIN_TILT_PAIRS`] points or no spread in x.
-fn line_slope(points: &[(f64, f64)]) -> Option<(f64, f64)> {
-    let n = points.len() as f64;
-    if points.len() < MIN_TILT_PAIRS {
-        return None;
+/// A weighted least-squares line y = ȳ + slope (x − x̄) (with its intercept: per band, the
+/// curve's own bias at the pairs' distances, which the tilt does not cause).
+struct Line {
+    mean_x: f64,
+    mean_y: f64,
+    slope: f64,
+    /// The slope's standard error, from the weighted residuals.
+    slope_se: f64,
+}
+
+impl Line {
+    /// Through `points` (x, y, weight); `None` with fewer than two or no spread in x (through
+    /// two the slope's error is unknown: infinite).
+    fn fit(points: &[(f64, f64, f64)]) -> Option<Line> {
+        let w: f64 = points.iter().map(|p| p.2).sum();
+        if points.len() < 2 || w <= 0.0 {
+            return None;
+        }
+        let mean_x = points.iter().map(|p| p.2 * p.0).sum::<f64>() / w;
+        let mean_y = points.iter().map(|p| p.2 * p.1).sum::<f64>() / w;
+        let sxx: f64 = points.iter().map(|p| p.2 * (p.0 - mean_x).powi(2)).sum();
+        let sxy: f64 = points
+            .iter()
+            .map(|p| p.2 * (p.0 - mean_x) * (p.1 - mean_y))
+            .sum();
+        if sxx <= 0.0 {
+            return None;
+        }
+        let slope = sxy / sxx;
+        let rss: f64 = points
+            .iter()
+            .map(|p| p.2 * (p.1 - mean_y - slope * (p.0 - mean_x)).powi(2))
+            .sum();
+        Some(Line {
+            mean_x,
+            mean_y,
+            slope,
+            slope_se: if points.len() > 2 {
+                (rss / (points.len() as f64 - 2.0) / sxx).sqrt()
+            } else {
+                f64::INFINITY
+            },
+        })
     }
-    let mx = points.iter().map(|p| p.0).sum::<f64>() / n;
-    let my = points.iter().map(|p| p.1).sum::<f64>() / n;
-    let sxx: f64 = points.iter().map(|p| (p.0 - mx).powi(2)).sum();
-    let sxy: f64 = points.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-    if sxx <= 0.0 {
-        return None;
+
+    fn at(&self, x: f64) -> f64 {
+        self.mean_y + self.slope * (x - self.mean_x)
     }
-    let slope = sxy / sxx;
-    let rss: f64 = points
-        .iter()
-        .map(|p| (p.1 - my - slope * (p.0 - mx)).powi(2))
-        .sum();
-    Some((slope, (rss / (n - 2.0) / sxx).sqrt()))
 }
 
 /// Pairs a band needs for its tilt shift.
