@@ -136,8 +136,8 @@ pub struct AlignSection {
     pub max_wait_ms: f64,
     /// A sensor silent for longer than this is missing (sensorless-only poses), ms.
     pub missing_after_ms: f64,
-    /// Half-width of the window of samples fitted around a frame's time, ms (0: interpolate
-    /// between the two samples around it).
+    /// Half-width of the window of samples fitted around a frame's time (a local quadratic fit),
+    /// ms (0: interpolate between the two samples around it).
     pub smoothing_ms: f64,
 }
 
@@ -146,7 +146,7 @@ impl Default for AlignSection {
         AlignSection {
             max_wait_ms: 0.0,
             missing_after_ms: 250.0,
-            smoothing_ms: 33.0,
+            smoothing_ms: 50.0,
         }
     }
 }

@@ -91,7 +91,7 @@ fn the_running_pipeline_allocates_nothing_after_warm_up() {
     };
     let mut align =
         freehand::align::AlignConfig::new(0.0, Duration::ZERO, Duration::from_millis(250));
-    align.smoothing = Duration::from_millis(33);
+    align.smoothing = Duration::from_millis(50);
     let names = ServiceNames::new(&format!("freehand-noalloc-{}", std::process::id()));
     let config = PipelineConfig {
         ring: ring.clone(),

@@ -23,9 +23,19 @@ use std::time::Duration;
 pub trait Interpolate: Copy {
     fn interpolate(&self, to: &Self, u: f64) -> Self;
 
-    /// A fit through `(time s, value)` samples around a time, evaluated at `t`, that averages
-    /// their noise; `None` where the type has none (the aligner interpolates instead).
+    /// A fit through `(time s, value)` samples around a time, evaluated at `t` among them, that
+    /// averages their noise and keeps the motion's curvature; `None` where the type has none
+    /// (the aligner interpolates instead).
     fn local_fit<I>(_samples: I, _t: f64) -> Option<Self>
+    where
+        I: Iterator<Item = (f64, Self)> + Clone,
+    {
+        None
+    }
+
+    /// A straight line through `(time s, value)` samples, evaluated at `t` past them: a curve
+    /// would carry its noise further when extrapolated. `None` where the type has none.
+    fn line_fit<I>(_samples: I, _t: f64) -> Option<Self>
     where
         I: Iterator<Item = (f64, Self)> + Clone,
     {
@@ -35,6 +45,13 @@ pub trait Interpolate: Copy {
 
 impl Interpolate for UnitQuaternion<f64> {
     fn local_fit<I>(samples: I, t: f64) -> Option<Self>
+    where
+        I: Iterator<Item = (f64, Self)> + Clone,
+    {
+        crate::orientation::local_quadratic_fit(samples, t)
+    }
+
+    fn line_fit<I>(samples: I, t: f64) -> Option<Self>
     where
         I: Iterator<Item = (f64, Self)> + Clone,
     {
@@ -251,7 +268,7 @@ impl<T: Interpolate> Aligner<T> {
         })
     }
 
-    /// Past the newest sample `last` (index `after − 1`): the local linear fit over the newest
+    /// Past the newest sample `last` (index `after − 1`): a local linear fit over the newest
     /// [`EXTRAPOLATION_SPAN`] of samples, evaluated at the frame's time, or along the last two
     /// samples' motion. The span is long because the line is extrapolated by its own length's
     /// order (the frame's time is ~40 ms past the newest sample in the daemon: the sensor's lag,
@@ -271,10 +288,7 @@ impl<T: Interpolate> Aligner<T> {
             .rev()
             .take_while(|(t, _)| newest.signed_nanos_since(*t) <= span)
             .map(|&(t, v)| (t.signed_nanos_since(frame) as f64 * 1e-9, v));
-        let fitted = window
-            .clone()
-            .nth(2)
-            .and_then(|_| T::local_fit(window, 0.0));
+        let fitted = window.clone().nth(2).and_then(|_| T::line_fit(window, 0.0));
         fitted.unwrap_or_else(|| match after.checked_sub(2).map(|i| self.samples[i]) {
             Some((tp, p)) if newest > tp => {
                 let u = frame.signed_nanos_since(tp) as f64 / newest.signed_nanos_since(tp) as f64;

@@ -362,8 +362,8 @@ fn weakest(svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>) -> String {
 
 /// Pairs every frame's line with the sensor's orientation at the frame's time. `sensor_offset_s`
 /// is added to the sensor's timestamps to put them on the frames' timeline (the negative of the
-/// sensor's lag, from temporal calibration); the orientation is smoothed over ± one frame
-/// interval. Returns the observations and the number of frames without a line or without a
+/// sensor's lag, from temporal calibration); the orientation is fitted over
+/// ± [`SMOOTHING_FRAMES`](crate::orientation::SMOOTHING_FRAMES) frame intervals. Returns the observations and the number of frames without a line or without a
 /// sensor reading.
 pub fn observations(
     lines: &[super::streams::FrameLine],
@@ -374,7 +374,10 @@ pub fn observations(
     let mut rejected = 0;
     let mut out = Vec::with_capacity(lines.len());
     for f in lines {
-        let q = sensor.at(f.time_s - sensor_offset_s, frame_interval_s);
+        let q = sensor.at(
+            f.time_s - sensor_offset_s,
+            crate::orientation::SMOOTHING_FRAMES * frame_interval_s,
+        );
         match (f.line.line(), q) {
             (Some(l), Some(q_gs)) => out.push(LineObservation {
                 angle: l.angle,

@@ -5,7 +5,7 @@
 use super::line::{ImageView, LineDetector, LineResult};
 use crate::capture::rf::{RfReader, RfRecord};
 use crate::capture::{serial, tracker, CaptureError};
-use crate::orientation::local_linear_fit;
+use crate::orientation::local_quadratic_fit;
 use crate::signal::{EnvelopeConfig, EnvelopeDetector, EnvelopeError};
 use freehand_digitiser::RfFrame;
 use freehand_xbus::Event;
@@ -128,17 +128,18 @@ impl OrientationTrack {
         self.times_s.is_empty()
     }
 
-    /// The orientation at `t`: a local linear fit of the rotation (as rotation vectors about the
-    /// samples' mean) over the samples within ± `half_window_s`, which averages the sensor's
-    /// white noise; `None` outside the track or where it has fewer than two samples in the
-    /// window (a gap).
+    /// The orientation at `t`: a local quadratic fit of the rotation (as rotation vectors about
+    /// the samples' mean) over the samples within ± `half_window_s`, which averages the sensor's
+    /// white noise and keeps the hand's tremor (`orientation::local_quadratic_fit`; the window
+    /// for a frame: `orientation::SMOOTHING_FRAMES` frame intervals); `None` outside the track
+    /// or where it has fewer than two samples in the window (a gap).
     pub fn at(&self, t: f64, half_window_s: f64) -> Option<UnitQuaternion<f64>> {
         let lo = self.times_s.partition_point(|&x| x < t - half_window_s);
         let hi = self.times_s.partition_point(|&x| x <= t + half_window_s);
         if hi < lo + 2 || t < self.times_s[0] || t > *self.times_s.last()? {
             return None;
         }
-        local_linear_fit(
+        local_quadratic_fit(
             self.times_s[lo..hi]
                 .iter()
                 .copied()
@@ -204,13 +205,16 @@ mod tests {
         let mut count = 0;
         for k in 10..980 {
             let t = k as f64 * 0.01 + 0.0037;
-            let q = track.at(t, 1.0 / 30.0).unwrap();
+            let q = track
+                .at(t, crate::orientation::SMOOTHING_FRAMES / 30.0)
+                .unwrap();
             sq += q.angle_to(&truth(t)).to_degrees().powi(2);
             count += 1;
         }
         let rms = (sq / count as f64).sqrt();
-        // Raw noise of 0.3° per axis is √3 · 0.3° = 0.52° RMS; about 7 samples are averaged.
-        assert!(rms < 0.25, "{rms}");
+        // Raw noise of 0.3° per axis is √3 · 0.3° = 0.52° RMS; a parabola through about 10
+        // samples keeps 0.48 of it (0.25° RMS).
+        assert!(rms < 0.3, "{rms}");
         assert!(track.at(-1.0, 0.03).is_none() && track.at(20.0, 0.03).is_none());
     }
 }

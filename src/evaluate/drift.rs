@@ -5,7 +5,8 @@
 //!
 //! Inputs as the daemon will have them: the frames' commit times on the host clock, the MT9-B's
 //! samples replayed from the serial capture on the same clock, shifted by the calibration file's
-//! temporal offset and interpolated at each frame's time (a local linear fit over ± one frame),
+//! temporal offset and fitted at each frame's time (a local quadratic fit over ± 1.5 frames;
+//! the tracker's samples the same way),
 //! turned into the B-scan's orientation M_f = R_GS(f) · R_SB with the calibration's R_SB.
 //!
 //! Where the MT9-B's heading disagrees with the images' ([`crate::drift::magnetic`]) the
@@ -25,7 +26,9 @@ use crate::drift::{
     correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation,
     IncrementalSixDof,
 };
-use crate::orientation::tilt_yaw_roll;
+use crate::orientation::{
+    local_polynomial_fit, local_quadratic_fit, tilt_yaw_roll, SMOOTHING_FRAMES,
+};
 use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker, TrackedFrame};
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -112,7 +115,8 @@ pub struct Series {
 }
 
 /// The MT9-B's B-scan orientation M_f at every frame: the track at the frame's commit time minus
-/// the sensor offset (the offset is added to the sensor's timestamps), times R_SB.
+/// the sensor offset (the offset is added to the sensor's timestamps), fitted over
+/// ± [`SMOOTHING_FRAMES`] frame intervals, times R_SB.
 pub fn measured_orientations(
     session: &SessionFrames,
     sensor: &OrientationTrack,
@@ -120,17 +124,13 @@ pub fn measured_orientations(
     sensor_offset_s: f64,
 ) -> Result<Vec<UnitQuaternion<f64>>, DriftEvaluationError> {
     let times = frame_times(session);
-    let interval = times
-        .windows(2)
-        .map(|w| w[1] - w[0])
-        .fold(f64::INFINITY, f64::min)
-        .min(0.1);
+    let half_window = SMOOTHING_FRAMES * frame_interval(&times);
     times
         .iter()
         .enumerate()
         .map(|(frame, &t)| {
             sensor
-                .at(t - sensor_offset_s, interval)
+                .at(t - sensor_offset_s, half_window)
                 .map(|q_gs| q_gs * r_sb)
                 .ok_or(DriftEvaluationError::NoOrientation { frame, time_s: t })
         })
@@ -146,9 +146,21 @@ fn frame_times(session: &SessionFrames) -> Vec<f64> {
         .collect()
 }
 
+/// The shortest interval between frames (s), at most 0.1 s.
+fn frame_interval(times: &[f64]) -> f64 {
+    times
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .fold(f64::INFINITY, f64::min)
+        .min(0.1)
+}
+
 /// The tracker's pose at every frame: its samples (sorted by time) at the frame's time minus the
-/// tracker offset, interpolated between the two neighbours (translation linearly, rotation by
-/// SLERP); within one sample interval before the first or after the last sample, that sample.
+/// tracker offset, fitted over ± [`SMOOTHING_FRAMES`] frame intervals as the MT9-B's are (a
+/// parabola in time through the translations and the rotation vectors, which averages the
+/// tracker's jitter), or interpolated between the two neighbours where that window holds fewer
+/// than three samples (translation linearly, rotation by SLERP); within one sample interval
+/// before the first or after the last sample, that sample.
 pub fn tracker_poses(
     session: &SessionFrames,
     samples: &[TrackerSample],
@@ -159,7 +171,9 @@ pub fn tracker_poses(
         .windows(2)
         .map(|w| time(&w[1]) - time(&w[0]))
         .fold(f64::INFINITY, f64::min);
-    frame_times(session)
+    let times = frame_times(session);
+    let half_window = SMOOTHING_FRAMES * frame_interval(&times);
+    times
         .into_iter()
         .enumerate()
         .map(|(frame, t)| {
@@ -175,6 +189,20 @@ pub fn tracker_poses(
                 (Some(a), None) if at - time(a) <= interval => (a, a),
                 _ => return Err(missing),
             };
+            let window = &samples[samples.partition_point(|s| time(s) < at - half_window)
+                ..samples.partition_point(|s| time(s) <= at + half_window)];
+            if !std::ptr::eq(a, b) && window.len() >= 3 {
+                let rotation =
+                    local_quadratic_fit(window.iter().map(|s| (time(s), s.pose.rotation)), at);
+                let translation = local_polynomial_fit(
+                    window.iter().map(|s| (time(s), s.pose.translation.vector)),
+                    at,
+                    2,
+                );
+                if let (Some(rotation), Some(translation)) = (rotation, translation) {
+                    return Ok(Isometry3::from_parts(translation.into(), rotation));
+                }
+            }
             let span = time(b) - time(a);
             let u = if span > 0.0 {
                 (at - time(a)) / span
