@@ -7,7 +7,7 @@
 //!
 //! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; a push allocates
 //! nothing). While a disturbance lasts, the heading error of each frame is estimated as the
-//! disagreement since the last frame trusted before it, and the measurement is repaired
+//! disagreement since the last frame trusted before it (its own smoothed over its last few frames), and the measurement is repaired
 //! ([`repaired`]): its heading then follows the images from that frame, its tilt and roll stay
 //! the sensor's. So the correction takes tilt and roll from the sensor and the heading from the
 //! images while the disturbance lasts; the daemon flags the frames (`MAGNETIC_DISTURBANCE`). A
@@ -174,14 +174,20 @@ impl HeadingMonitor {
     }
 
     /// During a disturbance, frame `frame`'s heading error: the disagreement since the last
-    /// frame trusted (for the frames of the disturbance still kept: the last
-    /// [`HISTORY_WINDOWS`] windows); `None` otherwise.
+    /// frame trusted, that frame's own taken as its smoothed one (for the frames of the
+    /// disturbance still kept: the last [`HISTORY_WINDOWS`] windows); `None` otherwise.
+    ///
+    /// The trusted frame's disagreement is its sensor's noise and its images' yaw jitter, and
+    /// every repaired frame would carry it as an offset; the median of the last
+    /// [`SMOOTHING_FRAMES`] undisturbed frames' (the release already compares with it) carries
+    /// less of both.
     pub fn heading_error(&self, frame: usize) -> Option<f64> {
         let d = self.disturbance?;
         if frame < d.since || frame >= self.frames {
             return None;
         }
-        disagreement(d.trusted, self.back(self.frames - 1 - frame)?)
+        let since_trusted = disagreement(d.trusted, self.back(self.frames - 1 - frame)?)?;
+        Some(since_trusted + d.trusted.accumulated - d.trusted.smoothed)
     }
 
     /// Frame `frames() - 1 - back`, if still kept.
@@ -433,6 +439,27 @@ mod tests {
             checks[140..].iter().all(|c| !c.disturbed()),
             "stays released"
         );
+    }
+
+    /// The images' yaw jitters from frame to frame (a pair's plane); when the frame trusted
+    /// before a disturbance jitters, a heading error measured from its own disagreement would
+    /// carry the jitter into every repaired frame. Measured from its smoothed disagreement, the
+    /// repaired headings stay within the sensor's noise of the truth.
+    #[test]
+    fn the_trusted_frames_own_jitter_is_not_carried_into_the_repair() {
+        let step = |f: usize| if (60..120).contains(&f) { 0.05 } else { 0.0 };
+        let (mut yaw, measured) = sweep(200, step);
+        // The frame before the jump: its images read 0.6° of yaw that is not there.
+        yaw[59] += 0.6f64.to_radians();
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        assert!(errors[59].is_none() && errors[60].is_some());
+        let (_, truth) = sweep(200, |_| 0.0);
+        for f in 60..120 {
+            let m = repaired(measured[f], errors[f].expect("disturbed"));
+            let off = m.angle_to(&truth[f]).to_degrees();
+            // The sensor's own noise is ~0.2° an axis here; the jitter would add 0.6°.
+            assert!(off < 0.45, "frame {f}: {off}° off");
+        }
     }
 
     /// A 3° bump rising too slowly for the window (over 40 frames) and falling fast is seen on
