@@ -124,20 +124,43 @@ fn quantiles(mut v: Vec<f64>) -> Value {
     json!({"n": v.len(), "p50_ms": q(0.5), "p99_ms": q(0.99), "max_ms": v[v.len() - 1]})
 }
 
-/// The daemon's CPU time (s) and RSS (KiB) from /proc.
-fn usage(pid: u32) -> Option<(f64, u64)> {
+/// The daemon's CPU time (s) and resident memory from /proc.
+#[derive(Clone, Copy)]
+struct Usage {
+    cpu_s: f64,
+    /// VmRSS (KiB): the three below together.
+    rss_kib: u64,
+    /// RssAnon: the daemon's own heap and stacks.
+    anon_kib: u64,
+    /// RssFile: file-backed mappings — the binary, its libraries, and the RF ring when its file
+    /// is on a disk (the bench's is in the temporary directory).
+    file_kib: u64,
+    /// RssShmem: shared memory — iceoryx2's pools and queues (/dev/shm), and the RF ring when
+    /// its file is on a tmpfs.
+    shmem_kib: u64,
+}
+
+fn usage(pid: u32) -> Option<Usage> {
     let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
     let fields: Vec<&str> = stat.rsplit(')').next()?.split_whitespace().collect();
     let ticks: u64 = fields.get(11)?.parse::<u64>().ok()? + fields.get(12)?.parse::<u64>().ok()?;
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    let rss = status
-        .lines()
-        .find(|l| l.starts_with("VmRSS:"))?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()?;
-    Some((ticks as f64 / 100.0, rss))
+    let kib = |key: &str| -> Option<u64> {
+        status
+            .lines()
+            .find(|l| l.starts_with(key))?
+            .split_whitespace()
+            .nth(1)?
+            .parse()
+            .ok()
+    };
+    Some(Usage {
+        cpu_s: ticks as f64 / 100.0,
+        rss_kib: kib("VmRSS:")?,
+        anon_kib: kib("RssAnon:").unwrap_or(0),
+        file_kib: kib("RssFile:").unwrap_or(0),
+        shmem_kib: kib("RssShmem:").unwrap_or(0),
+    })
 }
 
 /// Frames into the ring at `fps` for `seconds`, from a new test pattern (its ticks at that rate).
@@ -237,18 +260,17 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
 
     // Samples of CPU and RSS each second on a thread while the phases run.
     let pid = daemon.id();
-    let samples = Arc::new(Mutex::new(Vec::<(f64, f64, u64)>::new()));
+    let samples = Arc::new(Mutex::new(Vec::<(f64, Usage)>::new()));
     let sampler = {
         let (stop, samples) = (stop.clone(), samples.clone());
         std::thread::spawn(move || {
             let t0 = Instant::now();
             while !stop.load(Ordering::Relaxed) {
-                if let Some((cpu, rss)) = usage(pid) {
-                    samples.lock().expect("not poisoned").push((
-                        t0.elapsed().as_secs_f64(),
-                        cpu,
-                        rss,
-                    ));
+                if let Some(u) = usage(pid) {
+                    samples
+                        .lock()
+                        .expect("not poisoned")
+                        .push((t0.elapsed().as_secs_f64(), u));
                 }
                 std::thread::sleep(Duration::from_secs(1));
             }
@@ -315,11 +337,11 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
     // Growth after warm-up: RSS at the steady phase's end against 60 s into it (or its start).
     let steady_end = a.seconds;
     let warm = (60.0f64).min(a.seconds / 2.0);
-    let rss_at = |t: f64| samples.iter().filter(|s| s.0 <= t).map(|s| s.2).next_back();
-    let cpu = |t0: f64, t1: f64| {
-        let at = |t: f64| samples.iter().filter(|s| s.0 <= t).map(|s| s.1).next_back();
-        Some((at(t1)? - at(t0)?) / (t1 - t0) * 100.0)
-    };
+    let at = |t: f64| samples.iter().filter(|s| s.0 <= t).map(|s| s.1).next_back();
+    let rss_at = |t: f64| at(t).map(|u| u.rss_kib);
+    let cpu = |t0: f64, t1: f64| Some((at(t1)?.cpu_s - at(t0)?.cpu_s) / (t1 - t0) * 100.0);
+    let breakdown = at(steady_end)
+        .map(|u| json!({"anon": u.anon_kib, "file": u.file_kib, "shmem": u.shmem_kib}));
     let report = json!({
         "usb_latency_ms": a.usb_latency_ms,
         "smoothing_ms": a.smoothing_ms,
@@ -330,7 +352,8 @@ fn pipeline(a: PipelineArgs) -> anyhow::Result<()> {
         "cpu_percent_steady": cpu(warm, steady_end),
         "rss_kib_after_warm_up": rss_at(warm),
         "rss_kib_end_of_steady": rss_at(steady_end),
-        "rss_kib_max": samples.iter().map(|s| s.2).max(),
+        "rss_kib_max": samples.iter().map(|s| s.1.rss_kib).max(),
+        "rss_kib_end_of_steady_by_kind": breakdown,
         "daemon_exit": ended.code(),
     });
     if a.json {
