@@ -790,3 +790,52 @@ fn frames_placed_unseen_at_a_start_are_placed_again_once_later_frames_see_them()
     // As pushed 0.13 mm (placed at the hold); revised 0.050–0.059 mm on scanner seeds 33–36.
     assert!(worst(&last) < 0.08, "{}", worst(&last));
 }
+
+/// With a measured tilt the curves' tilt shift (`BandCurve::tilt_shift_mm`) is taken out of each
+/// patch's distance before the RANSAC filter (issue 13: the rotation-decorrelation compensation
+/// uses the measured tilt). Curves whose every band reads `SHIFT_MM` further per unit of the
+/// pair's depth slope c move each pair's filtered offset by −c · `SHIFT_MM` against the same
+/// curves without it; planted in the curves and not in the frames, so the offsets move by it
+/// and by nothing else, and without the compensation they would not move at all.
+#[test]
+fn a_measured_tilt_takes_the_curves_tilt_shift_out_of_the_distances() {
+    const SHIFT_MM: f64 = 10.0;
+    const TILT_PER_FRAME_DEG: f64 = 0.3;
+    let mut scanner = Scanner::new(43);
+    let plain = scanner.calibrated_curves();
+    let mut shifted = plain.clone();
+    for band in &mut shifted.bands {
+        band.tilt_shift_mm = Some(SHIFT_MM);
+    }
+    let measured = |k: usize| {
+        UnitQuaternion::from_euler_angles((TILT_PER_FRAME_DEG * k as f64).to_radians(), 0.0, 0.0)
+    };
+    let mut without = SensorlessTracker::new(plain, grid(), vec![1, 2]);
+    let mut with = SensorlessTracker::new(shifted, grid(), vec![1, 2]);
+    let mut compared = 0;
+    for k in 0..16 {
+        let frame = scanner.frame(40.0 + k as f64 * 0.15, 6000 + k as u64);
+        without.push_oriented(&frame, measured(k));
+        with.push_oriented(&frame, measured(k));
+        for a in without.references() {
+            let Some(b) = with.references().iter().find(|b| b.back == a.back) else {
+                continue;
+            };
+            if a.measured_relative.is_none() || b.measured_relative.is_none() {
+                continue;
+            }
+            let c = (TILT_PER_FRAME_DEG * a.back as f64).to_radians().tan();
+            let moved = b.offset_mm - a.offset_mm;
+            // The sweep moves out, so the pair's slope has the measured tilt's sign.
+            assert!(
+                (moved + c * SHIFT_MM).abs() < 1e-6,
+                "frame {k}, {} back: the offset moved {moved} mm, not {} mm",
+                a.back,
+                -c * SHIFT_MM
+            );
+            assert_eq!(a.outliers, b.outliers, "frame {k}, {} back", a.back);
+            compared += 1;
+        }
+    }
+    assert!(compared >= 20, "{compared} pairs compared");
+}
