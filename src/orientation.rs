@@ -73,9 +73,9 @@ where
 
 /// The half-width of the window [`local_quadratic_fit`] takes around a frame, in frame intervals.
 /// By the noise budget of a 100 Hz sensor with 0.05° of white noise a sample and 0.1° of 8–10 Hz
-/// tremor, at 30 frames/s: the line over ± 1 interval errs 0.035° a frame (0.029° of it the
-/// tremor averaged away, the same at every seed), the parabola over ± 1.5 intervals 0.025°
-/// (0.009° of it tremor), its least (± 1 interval: 0.030°, ± 2: 0.027°).
+/// tremor, at 30 frames/s: the line over ± 1 interval errs 0.035° a frame (0.029° of it the tremor
+/// averaged away, the same at every seed), the parabola over ± 1.5 intervals 0.025° (0.009° of it
+/// tremor), its least (± 1 interval: 0.030°, ± 2: 0.027°).
 pub const SMOOTHING_FRAMES: f64 = 1.5;
 
 fn local_rotation_fit<I>(samples: I, t: f64, degree: usize) -> Option<UnitQuaternion<f64>>

@@ -363,8 +363,8 @@ fn weakest(svd: &nalgebra::SVD<f64, nalgebra::Dyn, nalgebra::Dyn>) -> String {
 /// Pairs every frame's line with the sensor's orientation at the frame's time. `sensor_offset_s`
 /// is added to the sensor's timestamps to put them on the frames' timeline (the negative of the
 /// sensor's lag, from temporal calibration); the orientation is fitted over
-/// ± [`SMOOTHING_FRAMES`](crate::orientation::SMOOTHING_FRAMES) frame intervals. Returns the observations and the number of frames without a line or without a
-/// sensor reading.
+/// ± [`SMOOTHING_FRAMES`](crate::orientation::SMOOTHING_FRAMES) frame intervals. Returns the
+/// observations and the number of frames without a line or without a sensor reading.
 pub fn observations(
     lines: &[super::streams::FrameLine],
     sensor: &super::streams::OrientationTrack,

@@ -5,16 +5,16 @@
 //! pair's own plane, never the sensor's): slow, over a window, or a jump from one frame to the
 //! next.
 //!
-//! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; a push allocates
-//! nothing). While a disturbance lasts, the heading error of each frame is estimated as the
-//! disagreement since the last frame trusted before it (its own smoothed over its last few frames), and the measurement is repaired
-//! ([`repaired`]): its heading then follows the images from that frame, its tilt and roll stay
-//! the sensor's. So the correction takes tilt and roll from the sensor and the heading from the
-//! images while the disturbance lasts; the daemon flags the frames (`MAGNETIC_DISTURBANCE`). A
-//! disturbance is seen only once the window's disagreement has grown past the onset threshold,
-//! so the frames since the last one trusted are repaired and flagged after the fact
-//! ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live path's first poses of
-//! those frames carry the disturbed heading, their final revision does not.
+//! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; a push allocates nothing).
+//! While a disturbance lasts, the heading error of each frame is estimated as the disagreement
+//! since the last frame trusted before it (that frame's own smoothed over its last few frames), and
+//! the measurement is repaired ([`repaired`]): its heading then follows the images from that frame,
+//! its tilt and roll stay the sensor's. So the correction takes tilt and roll from the sensor and
+//! the heading from the images while the disturbance lasts; the daemon flags the frames
+//! (`MAGNETIC_DISTURBANCE`). A disturbance is seen only once the window's disagreement has grown
+//! past the onset threshold, so the frames since the last one trusted are repaired and flagged
+//! after the fact ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live path's
+//! first poses of those frames carry the disturbed heading, their final revision does not.
 //!
 //! The thresholds are set above what the undisturbed sweeps show: over 15 frames the smoothed
 //! disagreement (the sensor's noise and the images' own yaw drift)

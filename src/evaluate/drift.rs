@@ -166,32 +166,35 @@ pub fn tracker_poses(
     samples: &[TrackerSample],
     tracker_offset_s: f64,
 ) -> Result<Vec<Isometry3<f64>>, DriftEvaluationError> {
-    let time = |s: &TrackerSample| seconds(s.at.as_nanos());
-    let interval = samples
-        .windows(2)
-        .map(|w| time(&w[1]) - time(&w[0]))
-        .fold(f64::INFINITY, f64::min);
     let times = frame_times(session);
     let half_window = SMOOTHING_FRAMES * frame_interval(&times);
     times
         .into_iter()
         .enumerate()
         .map(|(frame, t)| {
-            let at = t - tracker_offset_s;
-            let i = samples.partition_point(|s| time(s) < at);
-            let missing = DriftEvaluationError::NoTrackerPose { frame, time_s: t };
-            let (a, b) = match (
-                i.checked_sub(1).and_then(|k| samples.get(k)),
-                samples.get(i),
-            ) {
-                (Some(a), Some(b)) => (a, b),
-                (None, Some(b)) if time(b) - at <= interval => (b, b),
-                (Some(a), None) if at - time(a) <= interval => (a, a),
-                _ => return Err(missing),
-            };
+            tracker_pose_at(samples, t - tracker_offset_s, half_window)
+                .ok_or(DriftEvaluationError::NoTrackerPose { frame, time_s: t })
+        })
+        .collect()
+}
+
+/// The tracker's pose at `at` (its clock) from its samples (sorted by time), as
+/// [`tracker_poses`] takes it; `None` outside the samples.
+fn tracker_pose_at(samples: &[TrackerSample], at: f64, half_window: f64) -> Option<Isometry3<f64>> {
+    let time = |s: &TrackerSample| seconds(s.at.as_nanos());
+    let interval = samples
+        .windows(2)
+        .map(|w| time(&w[1]) - time(&w[0]))
+        .fold(f64::INFINITY, f64::min);
+    let i = samples.partition_point(|s| time(s) < at);
+    let (a, b) = match (
+        i.checked_sub(1).and_then(|k| samples.get(k)),
+        samples.get(i),
+    ) {
+        (Some(a), Some(b)) => {
             let window = &samples[samples.partition_point(|s| time(s) < at - half_window)
                 ..samples.partition_point(|s| time(s) <= at + half_window)];
-            if !std::ptr::eq(a, b) && window.len() >= 3 {
+            if window.len() >= 3 {
                 let rotation =
                     local_quadratic_fit(window.iter().map(|s| (time(s), s.pose.rotation)), at);
                 let translation = local_polynomial_fit(
@@ -200,24 +203,28 @@ pub fn tracker_poses(
                     2,
                 );
                 if let (Some(rotation), Some(translation)) = (rotation, translation) {
-                    return Ok(Isometry3::from_parts(translation.into(), rotation));
+                    return Some(Isometry3::from_parts(translation.into(), rotation));
                 }
             }
-            let span = time(b) - time(a);
-            let u = if span > 0.0 {
-                (at - time(a)) / span
-            } else {
-                0.0
-            };
-            let translation = a
-                .pose
-                .translation
-                .vector
-                .lerp(&b.pose.translation.vector, u);
-            let rotation = a.pose.rotation.slerp(&b.pose.rotation, u);
-            Ok(Isometry3::from_parts(translation.into(), rotation))
-        })
-        .collect()
+            (a, b)
+        }
+        (None, Some(b)) if time(b) - at <= interval => (b, b),
+        (Some(a), None) if at - time(a) <= interval => (a, a),
+        _ => return None,
+    };
+    let span = time(b) - time(a);
+    let u = if span > 0.0 {
+        (at - time(a)) / span
+    } else {
+        0.0
+    };
+    let translation = a
+        .pose
+        .translation
+        .vector
+        .lerp(&b.pose.translation.vector, u);
+    let rotation = a.pose.rotation.slerp(&b.pose.rotation, u);
+    Some(Isometry3::from_parts(translation.into(), rotation))
 }
 
 /// What the correction uses besides the images: the MT9-B's stream with its calibration, and the
@@ -595,6 +602,39 @@ pub fn summary_table(summary: &[MethodSummary]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The tracker's 60 Hz samples with 0.08 mm of jitter, read at 30 frames/s: the parabola over
+    /// ± 1.5 frame intervals keeps less of the jitter than the two nearest samples interpolated
+    /// (by the noise budget 0.62 of a sample's against ~0.8), and follows the hand's tremor.
+    #[test]
+    fn tracker_poses_average_the_jitter_the_interpolation_keeps() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let truth = |t: f64| 2.0 * t + 0.02 * (std::f64::consts::TAU * 9.0 * t).sin();
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
+        let jitter = Normal::new(0.0, 0.08).unwrap();
+        let samples: Vec<TrackerSample> = (0..600)
+            .map(|k| {
+                let t = 1.0 + k as f64 / 60.0;
+                TrackerSample {
+                    counter: k,
+                    at: freehand_clock::HostTime::from_nanos((t * 1e9).round() as u64),
+                    pose: Isometry3::translation(0.0, 0.0, truth(t) + jitter.sample(&mut rng)),
+                }
+            })
+            .collect();
+        let (mut fitted, mut interpolated, mut n) = (0.0, 0.0, 0.0);
+        for f in 3..290 {
+            let t = 1.0037 + f as f64 / 30.0;
+            let fit = tracker_pose_at(&samples, t, SMOOTHING_FRAMES / 30.0).unwrap();
+            let nearest = tracker_pose_at(&samples, t, 0.0).unwrap();
+            fitted += (fit.translation.z - truth(t)).powi(2);
+            interpolated += (nearest.translation.z - truth(t)).powi(2);
+            n += 1.0;
+        }
+        let (fitted, interpolated) = ((fitted / n).sqrt(), (interpolated / n).sqrt());
+        assert!(fitted < 0.85 * interpolated, "{fitted} {interpolated}");
+    }
 
     fn part(errors: &[(&'static str, f64, f64)]) -> DriftPart {
         DriftPart {
