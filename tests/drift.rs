@@ -297,22 +297,25 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
     let m = &magnetic["parts"][0]["methods"];
     let of = |method: &str, key: &str| m[method][key].as_f64().unwrap();
     // Issue 13's goals for this sweep: tilt within 0.1° and yaw no worse than the images
-    // alone, for the filtered method (the daemon's): the tilt met (0.01°), the yaw 0.04° short
-    // (1.07° against the images' 1.03°: from frame 2 the heading is the images' from frame 1,
-    // whose own disagreement, smoothed over frames 0 and 1, carries the disturbance's tail and
-    // the sensor's noise; 1.13° with frame 1's alone, 1.04° when the MT9-B was read by a line
-    // over ± one frame, docs/drift-correction.md, fourteenth change; 1.07° with the 0.3°
-    // sensor; the onset at 2° flags an undisturbed shipped sweep with either). Before, the
-    // disturbance was seen only once the raw disagreement over 15 frames passed 3.5° and
-    // released as soon as it came within 1°: 2.62°. The unfiltered correction, fitted to the
-    // images' own tilt, is close behind (1.04°).
+    // alone, for the filtered method (the daemon's): both met (0.01°; 0.84° against the images'
+    // 1.03°). The repaired heading follows the images' slow change (each frame's error the
+    // median over it and two frames either side), not their frame-to-frame jitter: 1.07° with
+    // each frame's own error, the worst frame being one where the images' yaw jumped by 0.4°
+    // for a single frame. Before 2026-12-23 the disturbance was seen only once the raw
+    // disagreement over 15 frames passed 3.5° and released as soon as it came within 1°:
+    // 2.62°. The unfiltered correction, fitted to the images' own tilt, is close behind.
     assert!(
         of("orientation_filtered", "tilt_error_deg").abs() < 0.1,
         "{magnetic}"
     );
+    eprintln!(
+        "magnetic sweep: filtered worst yaw {:.3}°, images alone {:.3}°",
+        of("orientation_filtered", "worst_yaw_error_deg"),
+        of("sensorless", "worst_yaw_error_deg")
+    );
     assert!(
         of("orientation_filtered", "worst_yaw_error_deg")
-            < of("sensorless", "worst_yaw_error_deg") + 0.1,
+            <= of("sensorless", "worst_yaw_error_deg"),
         "{magnetic}"
     );
     assert!(

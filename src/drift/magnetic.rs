@@ -7,9 +7,11 @@
 //!
 //! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; a push allocates nothing).
 //! While a disturbance lasts, the heading error of each frame is estimated as the disagreement
-//! since the last frame trusted before it (that frame's own smoothed over its last few frames), and
-//! the measurement is repaired ([`repaired`]): its heading then follows the images from that frame,
-//! its tilt and roll stay the sensor's. So the correction takes tilt and roll from the sensor and
+//! since the last frame trusted before it (that frame's own smoothed over its last few frames, the
+//! frame's own as the median over it and its neighbours: the error is slow, the images' yaw
+//! jitters), and the measurement is repaired ([`repaired`]): its heading then follows the images'
+//! slow change from that frame with the sensor's own frame-to-frame detail, its tilt and roll stay
+//! the sensor's. So the correction takes tilt and roll from the sensor and
 //! the heading from the images while the disturbance lasts; the daemon flags the frames
 //! (`MAGNETIC_DISTURBANCE`). A disturbance is seen only once the window's disagreement has grown
 //! past the onset threshold, so the frames since the last one trusted are repaired and flagged
@@ -44,9 +46,8 @@ pub struct HeadingConfig {
     /// ... for this many frames in a row (a bump's far flank passes through agreement on its
     /// way down; a disturbance ends only where the sensor stays there).
     pub release_frames: usize,
-    /// A disturbance seen only on its far flank (the window's first frame off the baseline
-    /// further than the newest) is dated from the last frame before the window within this of
-    /// the baseline (rad).
+    /// A disturbance seen over the window is dated from the last frame at or before the
+    /// window's first within this of the baseline (rad; [`HeadingMonitor`]'s `onset_trusted`).
     pub departure_rad: f64,
 }
 
@@ -88,6 +89,17 @@ impl HeadingCheck {
 /// yaw about the B-scan's y) taken out.
 pub fn repaired(measured: UnitQuaternion<f64>, error_rad: f64) -> UnitQuaternion<f64> {
     measured * crate::orientation::rotation(0.0, -error_rad, 0.0)
+}
+
+/// The median of a non-empty run of values (sorted in place; nothing allocated).
+fn median(values: &mut [f64]) -> f64 {
+    values.sort_by(f64::total_cmp);
+    let k = values.len();
+    if k % 2 == 1 {
+        values[k / 2]
+    } else {
+        0.5 * (values[k / 2 - 1] + values[k / 2])
+    }
 }
 
 /// The sensor's yaw change from `then` to `now` minus the images'.
@@ -174,20 +186,38 @@ impl HeadingMonitor {
     }
 
     /// During a disturbance, frame `frame`'s heading error: the disagreement since the last
-    /// frame trusted, that frame's own taken as its smoothed one (for the frames of the
-    /// disturbance still kept: the last [`HISTORY_WINDOWS`] windows); `None` otherwise.
+    /// frame trusted, that frame's own taken as its smoothed one, the frame's own as the median
+    /// over it and the [`SMOOTHING_FRAMES`]` / 2` measured frames either side of it (as many as
+    /// there are on its newer side; for the frames of the disturbance still kept: the last
+    /// [`HISTORY_WINDOWS`] windows); `None` otherwise.
     ///
-    /// The trusted frame's disagreement is its sensor's noise and its images' yaw jitter, and
-    /// every repaired frame would carry it as an offset; the median of the last
-    /// [`SMOOTHING_FRAMES`] undisturbed frames' (the release already compares with it) carries
-    /// less of both.
+    /// A repaired frame's heading is the sensor's with this error taken out. The error is slow
+    /// (a ferromagnetic part passes in a fraction of a second), but its raw value frame by frame
+    /// carries the images' yaw jitter — a pair's plane jumps by up to a degree from one frame to
+    /// the next and back — which the repaired heading would then take whole; the centred median
+    /// leaves the slow error and drops the jitter, and the frames' headings keep the sensor's own
+    /// low noise. The newest frames' window is narrower until the frames after them come (so a
+    /// frame's error is revised over the next two frames). The trusted frame's disagreement is
+    /// likewise its sensor's noise and its images' jitter, every repaired frame would carry it
+    /// as an offset; the median of its last [`SMOOTHING_FRAMES`] (the release compares with it)
+    /// carries less of both.
     pub fn heading_error(&self, frame: usize) -> Option<f64> {
         let d = self.disturbance?;
         if frame < d.since || frame >= self.frames {
             return None;
         }
-        let since_trusted = disagreement(d.trusted, self.back(self.frames - 1 - frame)?)?;
-        Some(since_trusted + d.trusted.accumulated - d.trusted.smoothed)
+        let back = self.frames - 1 - frame;
+        self.back(back)?.measured?;
+        let reach = (SMOOTHING_FRAMES / 2).min(back).min(frame);
+        let mut values = [0.0; SMOOTHING_FRAMES];
+        let mut k = 0;
+        for b in back - reach..=back + reach {
+            if let Some(e) = self.back(b).and_then(|seen| disagreement(d.trusted, seen)) {
+                values[k] = e;
+                k += 1;
+            }
+        }
+        (k > 0).then(|| median(&mut values[..k]) + d.trusted.accumulated - d.trusted.smoothed)
     }
 
     /// Frame `frames() - 1 - back`, if still kept.
@@ -245,39 +275,36 @@ impl HeadingMonitor {
         if k == 0 {
             return self.back(0).map_or(0.0, |s| s.accumulated);
         }
-        let values = &mut values[..k];
-        values.sort_by(f64::total_cmp);
-        if k % 2 == 1 {
-            values[k / 2]
-        } else {
-            0.5 * (values[k / 2 - 1] + values[k / 2])
-        }
+        median(&mut values[..k])
     }
 
-    /// An onset over the window seen on the disturbance's far flank — the window's first frame
-    /// further from the baseline (the oldest undisturbed frame kept, at least 5 frames before
-    /// it) than `now` is: the bump rose too slowly for the window and is falling now. Then the
-    /// trusted frame is the last one before the window still at the baseline (within
-    /// `departure_rad`, raw), or the baseline itself; as a `back` index.
-    fn far_flank_trusted(&self, now: Seen) -> Option<usize> {
+    /// The trusted frame of an onset over the window, as a `back` index: the last frame at or
+    /// before the window's first still at the baseline (within `departure_rad` of it, raw), the
+    /// baseline being the oldest undisturbed measured frame kept before the window; the
+    /// baseline itself when none is; the window's first frame when nothing is kept before it.
+    ///
+    /// A bump seen over the window may have begun before it: rising too slowly for the window
+    /// (it is then seen on its far flank, falling), or already under way when the window's
+    /// first frame came. Repairing from a frame inside the bump would add its error there to
+    /// every repaired frame.
+    fn onset_trusted(&self) -> usize {
         let w = self.config.window_frames;
         let oldest = self.frames.min(self.size) - 1;
         let usable = |b: usize| {
             self.back(b)
                 .filter(|s| s.measured.is_some() && !s.disturbed)
         };
-        let (base_back, base) = (w + 5..=oldest)
+        let Some((base_back, base)) = (w + 1..=oldest)
             .rev()
-            .find_map(|b| usable(b).map(|s| (b, s)))?;
-        let then = self.back(w)?;
-        if (then.smoothed - base.smoothed).abs() <= (now.smoothed - base.smoothed).abs() {
-            return None;
-        }
+            .find_map(|b| usable(b).map(|s| (b, s)))
+        else {
+            return w;
+        };
         let at_baseline = |b: &usize| {
             usable(*b)
                 .is_some_and(|s| (s.accumulated - base.smoothed).abs() < self.config.departure_rad)
         };
-        Some((w..base_back).find(at_baseline).unwrap_or(base_back))
+        (w..base_back).find(at_baseline).unwrap_or(base_back)
     }
 
     /// Frame `f`, seen as `now` (already in the ring).
@@ -296,12 +323,12 @@ impl HeadingMonitor {
                     .back(c.window_frames)
                     .filter(|then| !then.disturbed && then.measured.is_some())
                     .filter(|then| (now.smoothed - then.smoothed).abs() > c.onset_rad);
-                // A jump is at this frame; a slow disturbance began within the window, or before
-                // it when it is seen on its far flank.
+                // A jump is at this frame; a slow disturbance began within the window or before
+                // it, where the disagreement left the baseline.
                 let start = match (jump, onset) {
                     (Some(_), _) => Some((f, 1)),
                     (None, Some(_)) => {
-                        let back = self.far_flank_trusted(now).unwrap_or(c.window_frames);
+                        let back = self.onset_trusted();
                         Some((f + 1 - back, back))
                     }
                     (None, None) => None,
@@ -492,6 +519,53 @@ mod tests {
             .fold(0.0, f64::max);
         // Unrepaired up to 3° (and from the window's first frame, 3° after the bump too).
         assert!(worst < 1.8, "worst {worst}°");
+    }
+
+    /// A slow bump (6°, 20 frames' standard deviation) already 1.3° under way at the window's
+    /// first frame when the window sees it: dated from where the disagreement left the
+    /// baseline, not from the window's first frame (repairing from there adds its 1.3° to every
+    /// repaired frame).
+    #[test]
+    fn a_bump_under_way_at_the_windows_first_frame_is_dated_from_where_it_began() {
+        let bump = |f: usize| {
+            let u = (f as f64 - 100.0) / 20.0;
+            6f64.to_radians() * (-0.5 * u * u).exp()
+        };
+        let (yaw, measured) = sweep(200, bump);
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        let first = errors.iter().position(Option::is_some).expect("flagged");
+        // Seen at about frame 80, the window's first frame then about 65 (1.3° into the bump);
+        // the bump passes 0.35° at frame 53 (0.5° at 56, the sensor's noise ~0.2°).
+        assert!(first <= 58, "first flagged {first}");
+        let (_, truth) = sweep(200, |_| 0.0);
+        let worst = (0..200)
+            .filter_map(|f| {
+                let m = repaired(measured[f], errors[f]?);
+                Some(m.angle_to(&truth[f]).to_degrees())
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 0.7, "worst repaired {worst}°");
+    }
+
+    /// While a disturbance lasts, the images' yaw jumps by a degree at single frames (a pair's
+    /// plane): the repaired headings follow the images' slow change, not their jitter, so they
+    /// stay within the sensor's own noise of the truth at those frames too.
+    #[test]
+    fn the_images_yaw_jitter_is_not_carried_into_the_repaired_headings() {
+        let step = |f: usize| if (60..120).contains(&f) { 0.05 } else { 0.0 };
+        let (mut yaw, measured) = sweep(200, step);
+        let spikes = [70, 85, 101, 110];
+        for (k, &f) in spikes.iter().enumerate() {
+            yaw[f] += if k % 2 == 0 { 1.0 } else { -1.0 } * 1f64.to_radians();
+        }
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        let (_, truth) = sweep(200, |_| 0.0);
+        for f in 60..120 {
+            let m = repaired(measured[f], errors[f].expect("disturbed"));
+            let off = m.angle_to(&truth[f]).to_degrees();
+            // The sensor's own noise is ~0.2° an axis here; a spike would add 1°.
+            assert!(off < 0.45, "frame {f}: {off}° off");
+        }
     }
 
     /// The images' yaw strays by over a degree for a few frames and back (a pair's plane), in

@@ -342,8 +342,6 @@ pub fn drift_methods(
     let mut incremental = IncrementalOrientation::new(centre);
     let mut monitor = HeadingMonitor::new(HeadingConfig::default());
     let mut published = Vec::with_capacity(filtered_live.len());
-    // A disturbance's frames before this one are repaired once, when it is first seen.
-    let mut repaired: Option<(usize, usize)> = None;
     for (f, ((s, m), yaw)) in filtered_live
         .iter()
         .zip(&measured)
@@ -353,16 +351,13 @@ pub fn drift_methods(
         let check = monitor.push(*yaw, Some(*m));
         let now = match check.since {
             Some(since) => {
-                let first = match repaired {
-                    Some((of, before)) if of == since => before,
-                    _ => since,
-                };
-                for (k, m) in measured.iter().enumerate().take(f).skip(first) {
+                // The disturbance's frames before this one repaired again: their errors are
+                // revised as the frames after them come (`HeadingMonitor::heading_error`).
+                for (k, m) in measured.iter().enumerate().take(f).skip(since) {
                     if let Some(e) = monitor.heading_error(k) {
                         incremental.set_measured(k, magnetic::repaired(*m, e));
                     }
                 }
-                repaired = Some((since, f + 1));
                 monitor
                     .heading_error(f)
                     .map_or(*m, |e| magnetic::repaired(*m, e))
