@@ -420,6 +420,43 @@ mod tests {
         assert!(angle_deg(interpolated, q(40.0)) > 0.29);
     }
 
+    /// The hand's tremor (0.1° at 8.1 Hz, sampled at 100 Hz as the MT9-B is) read through the
+    /// daemon's smoothing window (`align.smoothing_ms` = 50): the window's fit is a parabola,
+    /// which keeps the tremor at its peaks (0.89 of it); a line over the same window is its
+    /// samples' mean there and keeps 0.22 (the frames' orientations would lose the tremor the
+    /// images see).
+    #[test]
+    fn the_smoothing_window_keeps_the_tremor_at_its_peaks() {
+        let amplitude = 0.1f64.to_radians();
+        let tremor = |ms: f64| {
+            let t = ms / 1000.0;
+            UnitQuaternion::from_axis_angle(
+                &Vector3::x_axis(),
+                amplitude * (std::f64::consts::TAU * 8.1 * t).sin(),
+            )
+        };
+        let mut config =
+            AlignConfig::new(0.0, Duration::from_millis(26), Duration::from_millis(200));
+        config.smoothing = Duration::from_millis(50);
+        let mut a = Aligner::new(config);
+        for k in 0..100 {
+            a.push(at_ms(10.0 * k as f64), tremor(10.0 * k as f64));
+        }
+        // The peaks after the first and before the last 100 ms (the window's reach).
+        for peak in 1..7 {
+            let ms = 1000.0 * (0.25 + peak as f64) / 8.1;
+            let Decision::Ready(Aligned::Interpolated(v)) = a.align(at_ms(ms), at_ms(1000.0))
+            else {
+                panic!("frame at {ms} ms not ready");
+            };
+            let kept = v.scaled_axis().x / amplitude;
+            assert!(
+                kept > 0.8,
+                "peak at {ms:.0} ms: {kept:.2} of the tremor kept"
+            );
+        }
+    }
+
     /// ±0.3° of alternating noise about the 10°/s rotation.
     fn noisy(k: i32) -> UnitQuaternion<f64> {
         let e = if k % 2 == 0 { 0.3f64 } else { -0.3 }.to_radians();
