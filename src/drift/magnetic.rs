@@ -5,15 +5,14 @@
 //! pair's own plane, never the sensor's): slow, over a window, or a jump from one frame to the
 //! next.
 //!
-//! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; a push allocates nothing).
-//! While a disturbance lasts, the heading error of each frame is estimated as the disagreement
-//! since the last frame trusted before it (that frame's own smoothed over its last few frames, the
-//! frame's own as the median over it and its neighbours: the error is slow, the images' yaw
-//! jitters), and the measurement is repaired ([`repaired`]): its heading then follows the images'
-//! slow change from that frame with the sensor's own frame-to-frame detail, its tilt and roll stay
-//! the sensor's. So the correction takes tilt and roll from the sensor and
-//! the heading from the images while the disturbance lasts; the daemon flags the frames
-//! (`MAGNETIC_DISTURBANCE`). A disturbance is seen only once the window's disagreement has grown
+//! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; nothing allocated).
+//! While a disturbance lasts, each frame's heading error is estimated as its disagreement since
+//! the last frame trusted before it (the median over the frame and its neighbours, the trusted
+//! frame's own smoothed over its last few frames: the error is slow, the images' yaw jitters), and
+//! the measurement is repaired ([`repaired`]): its heading then follows the images' slow change
+//! from that frame with the sensor's own frame-to-frame detail, its tilt and roll stay the
+//! sensor's. So the correction takes tilt and roll from the sensor and the heading from the images
+//! while the disturbance lasts; the daemon flags the frames (`MAGNETIC_DISTURBANCE`). A disturbance is seen only once the window's disagreement has grown
 //! past the onset threshold, so the frames since the last one trusted are repaired and flagged
 //! after the fact ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live path's
 //! first poses of those frames carry the disturbed heading, their final revision does not.
@@ -185,22 +184,20 @@ impl HeadingMonitor {
         self.frames
     }
 
-    /// During a disturbance, frame `frame`'s heading error: the disagreement since the last
-    /// frame trusted, that frame's own taken as its smoothed one, the frame's own as the median
-    /// over it and the [`SMOOTHING_FRAMES`]` / 2` measured frames either side of it (as many as
-    /// there are on its newer side; for the frames of the disturbance still kept: the last
-    /// [`HISTORY_WINDOWS`] windows); `None` otherwise.
+    /// During a disturbance, frame `frame`'s heading error: its disagreement since the last
+    /// frame trusted, as the median over it and up to two measured frames either side (as many
+    /// on its newer side as have come), the trusted frame's own taken as its smoothed one; for
+    /// the frames of the disturbance still kept (the last [`HISTORY_WINDOWS`] windows), `None`
+    /// otherwise.
     ///
     /// A repaired frame's heading is the sensor's with this error taken out. The error is slow
     /// (a ferromagnetic part passes in a fraction of a second), but its raw value frame by frame
     /// carries the images' yaw jitter — a pair's plane jumps by up to a degree from one frame to
     /// the next and back — which the repaired heading would then take whole; the centred median
-    /// leaves the slow error and drops the jitter, and the frames' headings keep the sensor's own
-    /// low noise. The newest frames' window is narrower until the frames after them come (so a
-    /// frame's error is revised over the next two frames). The trusted frame's disagreement is
-    /// likewise its sensor's noise and its images' jitter, every repaired frame would carry it
-    /// as an offset; the median of its last [`SMOOTHING_FRAMES`] (the release compares with it)
-    /// carries less of both.
+    /// keeps the slow error and drops the jitter. A frame's value is therefore revised over the
+    /// two frames after it, then stays. The trusted frame's raw disagreement would be an offset
+    /// in every repaired frame; the median of its last [`SMOOTHING_FRAMES`] (which the release
+    /// compares with) carries less of its noise.
     pub fn heading_error(&self, frame: usize) -> Option<f64> {
         let d = self.disturbance?;
         if frame < d.since || frame >= self.frames {
@@ -402,6 +399,14 @@ mod tests {
             .unzip()
     }
 
+    /// A heading error of `peak_deg` at frame `centre`, `sd` frames' standard deviation (rad).
+    fn gaussian_bump(peak_deg: f64, centre: f64, sd: f64) -> impl Fn(usize) -> f64 {
+        move |f| {
+            let u = (f as f64 - centre) / sd;
+            peak_deg.to_radians() * (-0.5 * u * u).exp()
+        }
+    }
+
     #[test]
     fn an_undisturbed_sweep_is_never_flagged() {
         let (yaw, measured) = sweep(200, |_| 0.0);
@@ -414,11 +419,7 @@ mod tests {
     /// headings within 1° of the truth (the error is up to 6°).
     #[test]
     fn a_heading_bump_is_flagged_while_it_lasts() {
-        let bump = |f: usize| {
-            let u = (f as f64 - 100.0) / 9.0;
-            6f64.to_radians() * (-0.5 * u * u).exp()
-        };
-        let (yaw, measured) = sweep(200, bump);
+        let (yaw, measured) = sweep(200, gaussian_bump(6.0, 100.0, 9.0));
         let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
         let flagged: Vec<bool> = errors.iter().map(Option::is_some).collect();
         let first = flagged.iter().position(|&d| d).expect("flagged");
@@ -527,11 +528,7 @@ mod tests {
     /// repaired frame).
     #[test]
     fn a_bump_under_way_at_the_windows_first_frame_is_dated_from_where_it_began() {
-        let bump = |f: usize| {
-            let u = (f as f64 - 100.0) / 20.0;
-            6f64.to_radians() * (-0.5 * u * u).exp()
-        };
-        let (yaw, measured) = sweep(200, bump);
+        let (yaw, measured) = sweep(200, gaussian_bump(6.0, 100.0, 20.0));
         let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
         let first = errors.iter().position(Option::is_some).expect("flagged");
         // Seen at about frame 80, the window's first frame then about 65 (1.3° into the bump);
@@ -566,6 +563,36 @@ mod tests {
             // The sensor's own noise is ~0.2° an axis here; a spike would add 1°.
             assert!(off < 0.45, "frame {f}: {off}° off");
         }
+    }
+
+    /// The live paths repair a disturbance's frames again every frame: a frame's heading error
+    /// as first given is revised over the two frames after it and then stays, at what the
+    /// finished sweep gives it (so the final revision is the batch's).
+    #[test]
+    fn a_frames_heading_error_settles_two_frames_after_it() {
+        let (mut yaw, measured) = sweep(200, gaussian_bump(6.0, 100.0, 9.0));
+        yaw[95] += 1f64.to_radians();
+        let batch = heading_errors(&yaw, &measured, HeadingConfig::default());
+        let mut monitor = HeadingMonitor::new(HeadingConfig::default());
+        let mut given: Vec<Vec<f64>> = vec![Vec::new(); 200];
+        for (f, (&y, m)) in yaw.iter().zip(&measured).enumerate() {
+            monitor.push(y, Some(*m));
+            let recent = f.saturating_sub(5);
+            for (k, values) in given.iter_mut().enumerate().take(f + 1).skip(recent) {
+                values.extend(monitor.heading_error(k));
+            }
+        }
+        let mut revised = 0;
+        for (k, values) in given.iter().enumerate().filter(|(_, v)| v.len() == 6) {
+            revised += usize::from(values[0] != values[2]);
+            assert!(
+                values[2..].iter().all(|&e| e == values[2]),
+                "frame {k}: {values:?}"
+            );
+            assert_eq!(Some(values[2]), batch[k], "frame {k}");
+        }
+        // The jitter at frame 95 is seen by the frames around it only once they are centred.
+        assert!(revised > 0);
     }
 
     /// The images' yaw strays by over a degree for a few frames and back (a pair's plane), in
