@@ -5,23 +5,24 @@
 //! pair's own plane, never the sensor's): slow, over a window, or a jump from one frame to the
 //! next.
 //!
-//! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; nothing allocated).
-//! While a disturbance lasts, each frame's heading error is estimated as its disagreement since
-//! the last frame trusted before it (the median over the frame and its neighbours, the trusted
-//! frame's own smoothed over its last few frames: the error is slow, the images' yaw jitters), and
-//! the measurement is repaired ([`repaired`]): its heading then follows the images' slow change
-//! from that frame with the sensor's own frame-to-frame detail, its tilt and roll stay the
-//! sensor's. So the correction takes tilt and roll from the sensor and the heading from the images
-//! while the disturbance lasts; the daemon flags the frames (`MAGNETIC_DISTURBANCE`). A disturbance is seen only once the window's disagreement has grown
-//! past the onset threshold, so the frames since the last one trusted are repaired and flagged
-//! after the fact ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live path's
-//! first poses of those frames carry the disturbed heading, their final revision does not.
+//! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; nothing allocated). While
+//! a disturbance lasts, each frame's heading error is estimated as its disagreement since the last
+//! frame trusted before it (the median over the frame and its neighbours, the trusted frame's own
+//! smoothed over its last few frames: the error is slow, the images' yaw jitters), and the
+//! measurement is repaired ([`repaired`]): its heading then follows the images' slow change from
+//! that frame with the sensor's own frame-to-frame detail, its tilt and roll stay the sensor's. So
+//! the correction takes tilt and roll from the sensor and the heading from the images while the
+//! disturbance lasts; the daemon flags the frames (`MAGNETIC_DISTURBANCE`). A disturbance is seen
+//! only once the window's disagreement (over the first window, since the track's first frame) has
+//! grown past the onset threshold, so the frames since the last one trusted are repaired and
+//! flagged after the fact ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live
+//! path's first poses of those frames carry the disturbed heading, their final revision does not.
 //!
 //! The thresholds are set above what the undisturbed sweeps show: over 15 frames the smoothed
-//! disagreement (the sensor's noise and the images' own yaw drift)
-//! changes by 0.8° in the median, up to 1.3° on the paper's tissue sweeps, 1.8° on the speckle
-//! sweep with deliberate rotation and 2.2° on the faster shipped `linear-sweep-tissue`
-//! (docs/drift-correction.md, "Magnetic disturbance").
+//! disagreement (the sensor's noise and the images' own yaw drift) changes by 0.8° in the median,
+//! up to 1.3° on the paper's tissue sweeps, 1.8° on the speckle sweep with deliberate rotation and
+//! 2.2° on the faster shipped `linear-sweep-tissue` (docs/drift-correction.md, "Magnetic
+//! disturbance").
 
 use crate::orientation::tilt_yaw_roll;
 use nalgebra::UnitQuaternion;
@@ -29,7 +30,8 @@ use nalgebra::UnitQuaternion;
 /// When a disagreement is a disturbance.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct HeadingConfig {
-    /// The window over which the sensor's heading change is compared with the images' (frames).
+    /// The window over which the sensor's heading change is compared with the images' (frames;
+    /// until that many have come, since the track's first).
     pub window_frames: usize,
     /// A disagreement over the window beyond this starts a disturbance (rad; on the smoothed
     /// disagreement, [`SMOOTHING_FRAMES`]).
@@ -284,8 +286,20 @@ impl HeadingMonitor {
     /// (it is then seen on its far flank, falling), or already under way when the window's
     /// first frame came. Repairing from a frame inside the bump would add its error there to
     /// every repaired frame.
+    /// How far back the window's comparison reaches, as a `back` index: the window, or the
+    /// track's first frame while fewer have come. A sharp bump early in a sweep would otherwise
+    /// go unseen until the window has filled (at 30 frames/s, half a second of poses published
+    /// with the whole error); over fewer frames the images drift less, so the one threshold is
+    /// the more cautious there. Below [`SMOOTHING_FRAMES`] frames the comparison is not made
+    /// (the smoothed disagreement is the median of too few).
+    fn onset_reach(&self) -> usize {
+        self.config
+            .window_frames
+            .min(self.frames.min(self.size) - 1)
+    }
+
     fn onset_trusted(&self) -> usize {
-        let w = self.config.window_frames;
+        let w = self.onset_reach();
         let oldest = self.frames.min(self.size) - 1;
         let usable = |b: usize| {
             self.back(b)
@@ -316,8 +330,10 @@ impl HeadingMonitor {
                     .back(1)
                     .and_then(|then| disagreement(then, now))
                     .filter(|d| d.abs() > c.jump_rad);
-                let onset = self
-                    .back(c.window_frames)
+                let reach = self.onset_reach();
+                let onset = (reach >= SMOOTHING_FRAMES)
+                    .then(|| self.back(reach))
+                    .flatten()
                     .filter(|then| !then.disturbed && then.measured.is_some())
                     .filter(|then| (now.smoothed - then.smoothed).abs() > c.onset_rad);
                 // A jump is at this frame; a slow disturbance began within the window or before
@@ -542,6 +558,33 @@ mod tests {
             })
             .fold(0.0, f64::max);
         assert!(worst < 0.7, "worst repaired {worst}°");
+    }
+
+    /// A sharp bump in a sweep's first window (8°, peaking at frame 15, 4.5 frames' standard
+    /// deviation — 0.15 s at 30 frames/s — rising by under a degree a frame, below the jump
+    /// threshold) is seen before the window has filled, against the sweep's first frame: the
+    /// live headings (each frame repaired with its error as first given) stay within a few
+    /// degrees where the sensor is up to 8° off.
+    #[test]
+    fn a_bump_in_the_first_window_is_seen_before_the_window_fills() {
+        let bump = gaussian_bump(8.0, 15.0, 4.5);
+        let (yaw, measured) = sweep(60, &bump);
+        let (_, truth) = sweep(60, |_| 0.0);
+        let mut monitor = HeadingMonitor::new(HeadingConfig::default());
+        let mut first_flagged = None;
+        let mut worst_live = 0.0f64;
+        for (f, (&y, m)) in yaw.iter().zip(&measured).enumerate() {
+            let check = monitor.push(y, Some(*m));
+            if check.disturbed() {
+                first_flagged.get_or_insert(f);
+            }
+            let live = monitor.heading_error(f).map_or(*m, |e| repaired(*m, e));
+            worst_live = worst_live.max(live.angle_to(&truth[f]).to_degrees());
+        }
+        let first = first_flagged.expect("flagged");
+        // A window's comparison alone could not start before frame 15, the bump's peak.
+        assert!(first < 12, "first flagged at frame {first}");
+        assert!(worst_live < 4.0, "worst live heading {worst_live}° off");
     }
 
     /// While a disturbance lasts, the images' yaw jumps by a degree at single frames (a pair's
