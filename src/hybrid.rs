@@ -126,17 +126,19 @@ impl Record {
         *f |= flags::ORIENTATION_INTERPOLATED;
     }
 
-    /// A magnetic disturbance seen after the frame's first pose: flagged, and its measurement
-    /// (unless repaired already) with the heading error `error_rad` taken out — the repaired
-    /// one, when there was one to repair.
+    /// A magnetic disturbance seen after the frame's first pose, or its heading error revised
+    /// (a frame's is revised over the two frames after it, `HeadingMonitor::heading_error`):
+    /// flagged, and its measurement with the heading error `error_rad` taken out in place of
+    /// the one taken out before — the repaired one, when it changed.
     fn repair_heading(&mut self, error_rad: f64) -> Option<UnitQuaternion<f64>> {
-        let f = &mut self.update.flags;
-        if *f & flags::MAGNETIC_DISTURBANCE != 0 {
+        self.update.flags |= flags::MAGNETIC_DISTURBANCE;
+        let before = self.heading_error_rad.replace(error_rad);
+        if before == Some(error_rad) {
             return None;
         }
-        *f |= flags::MAGNETIC_DISTURBANCE;
-        self.heading_error_rad = Some(error_rad);
-        self.measured = self.measured.map(|m| repaired(m, error_rad));
+        // Both are yaw about the B-scan's y: the new repair is the old one's difference on top.
+        let change = error_rad - before.unwrap_or(0.0);
+        self.measured = self.measured.map(|m| repaired(m, change));
         self.measured
     }
 }
@@ -748,7 +750,7 @@ mod tests {
     /// A frame repaired for a magnetic disturbance, then its orientation refined (it had been
     /// extrapolated): the refined measurement keeps the repair, and a second repair is none.
     #[test]
-    fn a_refined_orientation_keeps_the_heading_repair() {
+    fn a_heading_repair_is_revised_in_place_and_kept_by_a_refined_orientation() {
         let mut record = Record {
             update: PoseUpdate {
                 frame: 7,
@@ -772,6 +774,12 @@ mod tests {
         assert_eq!(record.repair_heading(error), Some(repaired(q(7), error)));
         assert_ne!(record.update.flags & flags::MAGNETIC_DISTURBANCE, 0);
         assert_eq!(record.repair_heading(error), None, "repaired once");
+        // The error revised (the frames after it came): the repair replaced, not added to.
+        let revised = 0.08;
+        let fixed = record.repair_heading(revised).expect("revised");
+        assert!(fixed.angle_to(&repaired(q(7), revised)) < 1e-12);
+        assert_eq!(record.repair_heading(revised), None, "revised once");
+        let error = revised;
         let r_sb = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.3);
         record.refine(q(8), r_sb);
         let expected = repaired(q(8) * r_sb, error);

@@ -390,7 +390,7 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
         let mut sink = |o: Output<'_>| match o {
             Output::Pose(u) if u.revision == 0 => first.push((u.frame, u.flags)),
             Output::Pose(u) => {
-                last.insert(u.frame, (u.flags, u.sensorless));
+                last.insert(u.frame, (u.flags, u.sensorless, u.corrected));
             }
             Output::SweepEnded(c) => closed.push(c),
         };
@@ -418,7 +418,7 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
         hybrid.request_end(&mut sink);
         for mut c in closed {
             c.finish(&mut |u| {
-                last.insert(u.frame, (u.flags, u.sensorless));
+                last.insert(u.frame, (u.flags, u.sensorless, u.corrected));
             });
         }
         (first, last)
@@ -431,32 +431,43 @@ fn a_magnetic_disturbance_is_seen_and_the_heading_taken_from_the_images() {
         .expect("seen live");
     let began = last
         .values()
-        .position(|(f, _)| disturbed(f))
+        .position(|(f, _, _)| disturbed(f))
         .expect("flagged finally");
     assert!(began <= seen, "began {began}, seen {seen}");
     assert!(last.len() == frames.envelopes.len() && first.len() == last.len());
-    // The images' track as finally revised was re-tracked with the repaired headings: its yaw
-    // is the images' own, not the sensor's bump (5° at its peak; when the
-    // tracker kept the disturbed measurements: 4.8°; re-tracked 1.2°, the images alone 1.0°),
-    // also when every orientation came late and was refined (the refinement keeps the repair).
+    // The images' track as finally revised was re-tracked with the repaired headings, and the
+    // final poses corrected with them: their yaw is the images' own, not the sensor's bump (5°
+    // at its peak; when the tracker kept the disturbed measurements: 4.8°), also when every
+    // orientation came late and was refined (the refinement keeps the repair): 1.00° against
+    // the images' 1.03°. Each frame's repair is revised as its heading error is (over the two
+    // frames after it); repaired once, with the error as first given: 1.22°.
     let yaw = |a: &nalgebra::UnitQuaternion<f64>, b: &nalgebra::UnitQuaternion<f64>| {
         freehand::orientation::tilt_yaw_roll(&(a.inverse() * b))[1].to_degrees()
     };
     let late = daemon(true).1;
-    for (how, last) in [("in time", &last), ("late", &late)] {
-        let tracked: Vec<_> = last.values().map(|(_, s)| s.rotation).collect();
-        let worst = (0..tracked.len())
+    let worst_yaw = |rotations: Vec<nalgebra::UnitQuaternion<f64>>| {
+        (0..rotations.len())
             .map(|f| {
                 let truth = yaw(&frames.truth[0].rotation, &frames.truth[f].rotation);
-                (yaw(&tracked[0], &tracked[f]) - truth).abs()
+                (yaw(&rotations[0], &rotations[f]) - truth).abs()
             })
-            .fold(0.0, f64::max);
+            .fold(0.0, f64::max)
+    };
+    for (how, last) in [("in time", &last), ("late", &late)] {
+        let worst = worst_yaw(last.values().map(|(_, s, _)| s.rotation).collect());
+        let corrected = worst_yaw(last.values().map(|(_, _, c)| c.rotation).collect());
         eprintln!(
-            "daemon's final sensorless track, orientations {how}: worst yaw error {worst:.2}°"
+            "daemon's final revisions, orientations {how}: worst yaw error {worst:.2}° \
+             (sensorless track), {corrected:.2}° (corrected)"
+        );
+        let images = of("sensorless", "worst_yaw_error_deg");
+        assert!(
+            worst <= images + 0.05,
+            "the daemon's final track, orientations {how}, {worst:.2}° off in yaw: {magnetic}"
         );
         assert!(
-            worst < of("sensorless", "worst_yaw_error_deg") + 0.5,
-            "the daemon's final track, orientations {how}, {worst:.2}° off in yaw: {magnetic}"
+            corrected <= images + 0.05,
+            "the daemon's final poses, orientations {how}, {corrected:.2}° off in yaw: {magnetic}"
         );
     }
 }
