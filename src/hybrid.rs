@@ -500,17 +500,22 @@ impl HybridTracker {
         let mut heading_error_rad = None;
         if let Some(t) = &tracked {
             let check = self.heading.push(t.image_yaw, measured);
-            if let Some(since) = check.since {
+            if check.disturbed() {
                 flag |= flags::MAGNETIC_DISTURBANCE;
                 heading_error_rad = self.heading.heading_error(self.heading.frames() - 1);
                 if let Some(e) = heading_error_rad {
                     measured = measured.map(|m| repaired(m, e));
                 }
+            }
+            // While a disturbance lasts, and once more when it ends (its errors bridged to the
+            // sensor's then), its earlier frames are repaired again.
+            if let Some(since) = check.since.or(check.ended) {
                 self.repair_heading(since);
                 // The images tracked again with the repaired headings (this frame's and those
                 // `repair_heading` repaired): the frames not yet final take their revised poses,
                 // this one its revised state.
-                if let (Some(tracker), Some(i), Some(m)) = (self.tracker.as_mut(), index, measured)
+                if let (true, Some(tracker), Some(i), Some(m)) =
+                    (check.disturbed(), self.tracker.as_mut(), index, measured)
                 {
                     tracker.refine(i, m);
                 }

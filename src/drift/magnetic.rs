@@ -17,6 +17,8 @@
 //! grown past the onset threshold, so the frames since the last one trusted are repaired and
 //! flagged after the fact ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live
 //! path's first poses of those frames carry the disturbed heading, their final revision does not.
+//! When the sensor agrees again, the images' drift over the disturbance is taken out of its
+//! frames' errors, so that their headings meet the sensor's ([`HeadingCheck::ended`]).
 //!
 //! The thresholds are set above what the undisturbed sweeps show: over 15 frames the smoothed
 //! disagreement (the sensor's noise and the images' own yaw drift) changes by 0.8° in the median,
@@ -77,6 +79,10 @@ pub struct HeadingCheck {
     /// During a disturbance, its first frame (counted from the monitor's first push or
     /// restart): the frames from there on are disturbed, including ones already pushed.
     pub since: Option<usize>,
+    /// At the frame after a disturbance's last (the sensor agrees again), when its frames are
+    /// all still kept, its first frame: their heading errors are final now, bridged to the
+    /// sensor's at the end ([`HeadingMonitor::heading_error`]), to be repaired once more.
+    pub ended: Option<usize>,
 }
 
 impl HeadingCheck {
@@ -132,6 +138,24 @@ struct Seen {
 /// many windows back.
 pub const HISTORY_WINDOWS: usize = 3;
 
+/// A disturbance that has ended with all its frames still kept (within [`HISTORY_WINDOWS`]
+/// windows), kept for their final heading errors.
+///
+/// The disagreement left at the release is the images' own yaw drift since the trusted frame
+/// (the sensor agrees again): taken out of the frames' errors as it grew, in proportion to the
+/// frames, the repaired headings meet the sensor's at the release instead of stepping back to
+/// it. A longer disturbance is released within a tolerance grown with it (`drift_rad_per_frame`),
+/// where what is left may still be its tail: its errors stay the images' alone.
+#[derive(Clone, Copy)]
+struct Ended {
+    since: usize,
+    /// The frame after its last, where it was released.
+    end: usize,
+    trusted: Seen,
+    /// The disagreement left at the release, since the trusted frame (rad).
+    left: f64,
+}
+
 /// A disturbance under way.
 #[derive(Clone, Copy)]
 struct Disturbance {
@@ -154,6 +178,7 @@ pub struct HeadingMonitor {
     /// The last frame with a measurement (it may have left the ring).
     last_measured: Option<Seen>,
     disturbance: Option<Disturbance>,
+    ended: Option<Ended>,
 }
 
 impl HeadingMonitor {
@@ -170,6 +195,7 @@ impl HeadingMonitor {
             frames: 0,
             last_measured: None,
             disturbance: None,
+            ended: None,
         }
     }
 
@@ -179,6 +205,7 @@ impl HeadingMonitor {
         self.frames = 0;
         self.last_measured = None;
         self.disturbance = None;
+        self.ended = None;
     }
 
     /// Frames pushed since the start or the last restart.
@@ -189,8 +216,9 @@ impl HeadingMonitor {
     /// During a disturbance, frame `frame`'s heading error: its disagreement since the last
     /// frame trusted, as the median over it and up to two measured frames either side (as many
     /// on its newer side as have come), the trusted frame's own taken as its smoothed one; for
-    /// the frames of the disturbance still kept (the last [`HISTORY_WINDOWS`] windows), `None`
-    /// otherwise.
+    /// the frames of the disturbance still kept with their older neighbours (the last
+    /// [`HISTORY_WINDOWS`] windows), `None` otherwise (a frame leaving keeps its last value). Once a disturbance has ended ([`HeadingCheck::ended`]), and until the next
+    /// starts, its frames' final errors, bridged to the sensor's at the release ([`Ended`]).
     ///
     /// A repaired frame's heading is the sensor's with this error taken out. The error is slow
     /// (a ferromagnetic part passes in a fraction of a second), but its raw value frame by frame
@@ -201,22 +229,38 @@ impl HeadingMonitor {
     /// in every repaired frame; the median of its last [`SMOOTHING_FRAMES`] (which the release
     /// compares with) carries less of its noise.
     pub fn heading_error(&self, frame: usize) -> Option<f64> {
-        let d = self.disturbance?;
-        if frame < d.since || frame >= self.frames {
+        let (since, trusted, ended) = match (self.disturbance, self.ended) {
+            (Some(d), _) => (d.since, d.trusted, None),
+            (None, Some(e)) if frame < e.end => (e.since, e.trusted, Some(e)),
+            _ => return None,
+        };
+        if frame < since || frame >= self.frames {
             return None;
         }
         let back = self.frames - 1 - frame;
         self.back(back)?.measured?;
         let reach = (SMOOTHING_FRAMES / 2).min(back).min(frame);
+        // A frame whose older neighbours have left the ring keeps the value given before.
+        if back + reach >= self.frames.min(self.size) {
+            return None;
+        }
         let mut values = [0.0; SMOOTHING_FRAMES];
         let mut k = 0;
         for b in back - reach..=back + reach {
-            if let Some(e) = self.back(b).and_then(|seen| disagreement(d.trusted, seen)) {
+            if let Some(e) = self.back(b).and_then(|seen| disagreement(trusted, seen)) {
                 values[k] = e;
                 k += 1;
             }
         }
-        (k > 0).then(|| median(&mut values[..k]) + d.trusted.accumulated - d.trusted.smoothed)
+        if k == 0 {
+            return None;
+        }
+        let error = median(&mut values[..k]) + trusted.accumulated - trusted.smoothed;
+        // An ended disturbance: what was left at its release taken out as it grew ([`Ended`]).
+        let bridge = ended.map_or(0.0, |e| {
+            e.left * (frame + 1 - e.since) as f64 / (e.end + 1 - e.since) as f64
+        });
+        Some(error - bridge)
     }
 
     /// Frame `frames() - 1 - back`, if still kept.
@@ -355,6 +399,7 @@ impl HeadingMonitor {
                 }
                 HeadingCheck {
                     since: start.map(|(since, _)| since),
+                    ended: None,
                 }
             }
             Some(mut d) => {
@@ -365,8 +410,19 @@ impl HeadingMonitor {
                 d.agreeing = if agrees { d.agreeing + 1 } else { 0 };
                 let released = d.agreeing >= c.release_frames.max(1);
                 self.disturbance = (!released).then_some(d);
+                // Bridged when its first frame's error is still given (its older neighbours kept).
+                let oldest_kept = self.frames - self.frames.min(self.size);
+                let older = (SMOOTHING_FRAMES / 2).min(d.since);
+                let bridged = released && d.since - older >= oldest_kept;
+                self.ended = bridged.then_some(Ended {
+                    since: d.since,
+                    end: f,
+                    trusted: d.trusted,
+                    left: now.smoothed - d.trusted.smoothed,
+                });
                 HeadingCheck {
                     since: (!released).then_some(d.since),
+                    ended: bridged.then_some(d.since),
                 }
             }
         }
@@ -383,7 +439,8 @@ pub fn heading_errors(
     let mut monitor = HeadingMonitor::new(config);
     let mut errors = vec![None; image_yaw.len()];
     for (f, (&yaw, m)) in image_yaw.iter().zip(measured).enumerate() {
-        if let Some(since) = monitor.push(yaw, Some(*m)).since {
+        let check = monitor.push(yaw, Some(*m));
+        if let Some(since) = check.since.or(check.ended) {
             for (k, e) in errors.iter_mut().enumerate().take(f + 1).skip(since) {
                 *e = monitor.heading_error(k).or(*e);
             }
@@ -587,6 +644,39 @@ mod tests {
         assert!(worst_live < 4.0, "worst live heading {worst_live}° off");
     }
 
+    /// The images' own yaw drifts (0.015° a frame) through a disturbance that ends mid-sweep
+    /// (a 6° bump, 4 frames' standard deviation; flagged over 40 frames): repaired from the
+    /// images alone, the last disturbed frames would carry their drift since the trusted frame
+    /// (0.6°; 0.70° off at worst) and the heading would step back to the sensor's by as much at
+    /// the release; the drift left at the release is taken out as it grew, so the repaired
+    /// headings stay near the truth (0.21°) and meet the sensor's without a step.
+    #[test]
+    fn an_ended_disturbance_is_bridged_to_the_sensors_heading() {
+        let (mut yaw, measured) = sweep(200, gaussian_bump(6.0, 100.0, 4.0));
+        let drift = 0.015f64.to_radians();
+        for (f, y) in yaw.iter_mut().enumerate() {
+            *y += drift * f as f64;
+        }
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        let (_, truth) = sweep(200, |_| 0.0);
+        let flagged: Vec<usize> = (0..200).filter(|&f| errors[f].is_some()).collect();
+        let (first, last) = (flagged[0], *flagged.last().unwrap());
+        assert!(
+            last < 199,
+            "released before the sweep's end: {first}..={last}"
+        );
+        let heading = |f: usize| errors[f].map_or(measured[f], |e| repaired(measured[f], e));
+        let worst = (first..=last)
+            .map(|f| heading(f).angle_to(&truth[f]).to_degrees())
+            .fold(0.0, f64::max);
+        // The sensor's own noise is ~0.2° an axis; the images' drift over the disturbance 0.6°.
+        assert!(worst < 0.45, "worst repaired {worst}° ({first}..={last})");
+        // The heading's error just before the release against just after (the sensor's own).
+        let yaw_error = |f: usize| tilt_yaw_roll(&(truth[f].inverse() * heading(f)))[1];
+        let step = (yaw_error(last) - yaw_error(last + 1)).to_degrees();
+        assert!(step.abs() < 0.4, "step of {step}° at the release");
+    }
+
     /// While a disturbance lasts, the images' yaw jumps by a degree at single frames (a pair's
     /// plane): the repaired headings follow the images' slow change, not their jitter, so they
     /// stay within the sensor's own noise of the truth at those frames too.
@@ -608,31 +698,41 @@ mod tests {
         }
     }
 
-    /// The live paths repair a disturbance's frames again every frame: a frame's heading error
-    /// as first given is revised over the two frames after it and then stays, at what the
-    /// finished sweep gives it (so the final revision is the batch's).
+    /// The live paths repair a disturbance's frames again every frame, and once more when it
+    /// ends: a frame's heading error as first given is revised over the two frames after it and
+    /// then stays while the disturbance lasts; the last value given (at its end, when it is
+    /// bridged) is what the finished sweep gives it, so the final revision is the batch's.
     #[test]
     fn a_frames_heading_error_settles_two_frames_after_it() {
         let (mut yaw, measured) = sweep(200, gaussian_bump(6.0, 100.0, 9.0));
         yaw[95] += 1f64.to_radians();
         let batch = heading_errors(&yaw, &measured, HeadingConfig::default());
         let mut monitor = HeadingMonitor::new(HeadingConfig::default());
+        // Per frame, the values given while the disturbance lasts, and the one given at its end.
         let mut given: Vec<Vec<f64>> = vec![Vec::new(); 200];
+        let mut at_end: Vec<Option<f64>> = vec![None; 200];
         for (f, (&y, m)) in yaw.iter().zip(&measured).enumerate() {
-            monitor.push(y, Some(*m));
-            let recent = f.saturating_sub(5);
-            for (k, values) in given.iter_mut().enumerate().take(f + 1).skip(recent) {
-                values.extend(monitor.heading_error(k));
+            let check = monitor.push(y, Some(*m));
+            if let Some(since) = check.since {
+                for (k, values) in given.iter_mut().enumerate().take(f + 1).skip(since) {
+                    values.extend(monitor.heading_error(k));
+                }
+            }
+            if let Some(since) = check.ended {
+                for (k, e) in at_end.iter_mut().enumerate().take(f).skip(since) {
+                    *e = monitor.heading_error(k);
+                }
             }
         }
         let mut revised = 0;
-        for (k, values) in given.iter().enumerate().filter(|(_, v)| v.len() == 6) {
+        for (k, values) in given.iter().enumerate().filter(|(_, v)| v.len() > 2) {
             revised += usize::from(values[0] != values[2]);
             assert!(
                 values[2..].iter().all(|&e| e == values[2]),
                 "frame {k}: {values:?}"
             );
-            assert_eq!(Some(values[2]), batch[k], "frame {k}");
+            let last = at_end[k].unwrap_or(values[2]);
+            assert_eq!(Some(last), batch[k], "frame {k}");
         }
         // The jitter at frame 95 is seen by the frames around it only once they are centred.
         assert!(revised > 0);

@@ -349,20 +349,22 @@ pub fn drift_methods(
         .enumerate()
     {
         let check = monitor.push(*yaw, Some(*m));
-        let now = match check.since {
-            Some(since) => {
-                // The disturbance's frames before this one repaired again: their errors are
-                // revised as the frames after them come (`HeadingMonitor::heading_error`).
-                for (k, m) in measured.iter().enumerate().take(f).skip(since) {
-                    if let Some(e) = monitor.heading_error(k) {
-                        incremental.set_measured(k, magnetic::repaired(*m, e));
-                    }
+        if let Some(since) = check.since.or(check.ended) {
+            // The disturbance's frames before this one repaired again: their errors are
+            // revised as the frames after them come, and bridged to the sensor's when it ends
+            // (`HeadingMonitor::heading_error`).
+            for (k, m) in measured.iter().enumerate().take(f).skip(since) {
+                if let Some(e) = monitor.heading_error(k) {
+                    incremental.set_measured(k, magnetic::repaired(*m, e));
                 }
-                monitor
-                    .heading_error(f)
-                    .map_or(*m, |e| magnetic::repaired(*m, e))
             }
-            None => *m,
+        }
+        let now = if check.disturbed() {
+            monitor
+                .heading_error(f)
+                .map_or(*m, |e| magnetic::repaired(*m, e))
+        } else {
+            *m
         };
         published.push(incremental.push(*s, now));
     }
