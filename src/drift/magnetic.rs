@@ -213,12 +213,13 @@ impl HeadingMonitor {
         self.frames
     }
 
-    /// During a disturbance, frame `frame`'s heading error: its disagreement since the last
-    /// frame trusted, as the median over it and up to two measured frames either side (as many
-    /// on its newer side as have come), the trusted frame's own taken as its smoothed one; for
-    /// the frames of the disturbance still kept with their older neighbours (the last
-    /// [`HISTORY_WINDOWS`] windows), `None` otherwise (a frame leaving keeps its last value). Once a disturbance has ended ([`HeadingCheck::ended`]), and until the next
-    /// starts, its frames' final errors, bridged to the sensor's at the release ([`Ended`]).
+    /// During a disturbance, frame `frame`'s heading error: its disagreement since the last frame
+    /// trusted, as the median over it and up to two measured frames either side (as many on its
+    /// newer side as have come), the trusted frame's own taken as its smoothed one; for the frames
+    /// of the disturbance still kept with their older neighbours (the last [`HISTORY_WINDOWS`]
+    /// windows), `None` otherwise (a frame leaving keeps its last value). Once a disturbance has
+    /// ended ([`HeadingCheck::ended`]), and until the next starts, its frames' final errors,
+    /// bridged to the sensor's at the release (the disagreement left then taken out as it grew).
     ///
     /// A repaired frame's heading is the sensor's with this error taken out. The error is slow
     /// (a ferromagnetic part passes in a fraction of a second), but its raw value frame by frame
