@@ -473,6 +473,18 @@ mod tests {
             .unzip()
     }
 
+    /// How far each frame's heading is from the truth (degrees): the measured one repaired by
+    /// its heading error where there is one, the sensor's own elsewhere.
+    fn off_deg(measured: &[UnitQuaternion<f64>], errors: &[Option<f64>]) -> Vec<f64> {
+        let (_, truth) = sweep(measured.len(), |_| 0.0);
+        measured
+            .iter()
+            .zip(errors)
+            .zip(&truth)
+            .map(|((m, e), t)| e.map_or(*m, |e| repaired(*m, e)).angle_to(t).to_degrees())
+            .collect()
+    }
+
     /// A heading error of `peak_deg` at frame `centre`, `sd` frames' standard deviation (rad).
     fn gaussian_bump(peak_deg: f64, centre: f64, sd: f64) -> impl Fn(usize) -> f64 {
         move |f| {
@@ -503,10 +515,7 @@ mod tests {
         assert!((70..=85).contains(&first), "first flagged {first}");
         assert!((115..=140).contains(&last), "last flagged {last}");
         assert!(flagged[first..=last].iter().all(|&d| d));
-        let (_, truth) = sweep(200, |_| 0.0);
-        for (f, e) in errors.iter().enumerate() {
-            let m = e.map_or(measured[f], |e| repaired(measured[f], e));
-            let off = m.angle_to(&truth[f]).to_degrees();
+        for (f, (e, off)) in errors.iter().zip(off_deg(&measured, &errors)).enumerate() {
             // Repaired: the images' heading; released once within the release threshold.
             let allowed = if e.is_some() { 1.0 } else { 2.5 };
             assert!(off < allowed, "frame {f}: {off}° off ({e:?})");
@@ -554,11 +563,9 @@ mod tests {
         // The frame before the jump: its images read 0.6° of yaw that is not there.
         yaw[59] += 0.6f64.to_radians();
         let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
-        assert!(errors[59].is_none() && errors[60].is_some());
-        let (_, truth) = sweep(200, |_| 0.0);
-        for f in 60..120 {
-            let m = repaired(measured[f], errors[f].expect("disturbed"));
-            let off = m.angle_to(&truth[f]).to_degrees();
+        assert!(errors[59].is_none() && errors[60..120].iter().all(Option::is_some));
+        let off = off_deg(&measured, &errors);
+        for (f, &off) in off.iter().enumerate().take(120).skip(60) {
             // The sensor's own noise is ~0.2° an axis here; the jitter would add 0.6°.
             assert!(off < 0.45, "frame {f}: {off}° off");
         }
@@ -585,13 +592,7 @@ mod tests {
         let first = errors.iter().position(Option::is_some).expect("flagged");
         // Seen at about frame 106; the window's first frame then is about 91, at the bump's top.
         assert!(first < 80, "first flagged {first}");
-        let (_, truth) = sweep(200, |_| 0.0);
-        let worst = (0..200)
-            .map(|f| {
-                let m = errors[f].map_or(measured[f], |e| repaired(measured[f], e));
-                m.angle_to(&truth[f]).to_degrees()
-            })
-            .fold(0.0, f64::max);
+        let worst = off_deg(&measured, &errors).into_iter().fold(0.0, f64::max);
         // Unrepaired up to 3° (and from the window's first frame, 3° after the bump too).
         assert!(worst < 1.8, "worst {worst}°");
     }
@@ -608,12 +609,10 @@ mod tests {
         // Seen at about frame 80, the window's first frame then about 65 (1.3° into the bump);
         // the bump passes 0.35° at frame 53 (0.5° at 56, the sensor's noise ~0.2°).
         assert!(first <= 58, "first flagged {first}");
-        let (_, truth) = sweep(200, |_| 0.0);
-        let worst = (0..200)
-            .filter_map(|f| {
-                let m = repaired(measured[f], errors[f]?);
-                Some(m.angle_to(&truth[f]).to_degrees())
-            })
+        let worst = off_deg(&measured, &errors)
+            .into_iter()
+            .zip(&errors)
+            .filter_map(|(off, e)| e.map(|_| off))
             .fold(0.0, f64::max);
         assert!(worst < 0.7, "worst repaired {worst}°");
     }
@@ -666,13 +665,14 @@ mod tests {
             last < 199,
             "released before the sweep's end: {first}..={last}"
         );
-        let heading = |f: usize| errors[f].map_or(measured[f], |e| repaired(measured[f], e));
-        let worst = (first..=last)
-            .map(|f| heading(f).angle_to(&truth[f]).to_degrees())
+        let worst = off_deg(&measured, &errors)[first..=last]
+            .iter()
+            .copied()
             .fold(0.0, f64::max);
         // The sensor's own noise is ~0.2° an axis; the images' drift over the disturbance 0.6°.
         assert!(worst < 0.45, "worst repaired {worst}° ({first}..={last})");
         // The heading's error just before the release against just after (the sensor's own).
+        let heading = |f: usize| errors[f].map_or(measured[f], |e| repaired(measured[f], e));
         let yaw_error = |f: usize| tilt_yaw_roll(&(truth[f].inverse() * heading(f)))[1];
         let step = (yaw_error(last) - yaw_error(last + 1)).to_degrees();
         assert!(step.abs() < 0.4, "step of {step}° at the release");
@@ -690,10 +690,9 @@ mod tests {
             yaw[f] += if k % 2 == 0 { 1.0 } else { -1.0 } * 1f64.to_radians();
         }
         let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
-        let (_, truth) = sweep(200, |_| 0.0);
-        for f in 60..120 {
-            let m = repaired(measured[f], errors[f].expect("disturbed"));
-            let off = m.angle_to(&truth[f]).to_degrees();
+        assert!(errors[60..120].iter().all(Option::is_some));
+        let off = off_deg(&measured, &errors);
+        for (f, &off) in off.iter().enumerate().take(120).skip(60) {
             // The sensor's own noise is ~0.2° an axis here; a spike would add 1°.
             assert!(off < 0.45, "frame {f}: {off}° off");
         }
