@@ -753,7 +753,8 @@ mod tests {
     }
 
     /// A frame repaired for a magnetic disturbance, then its orientation refined (it had been
-    /// extrapolated): the refined measurement keeps the repair, and a second repair is none.
+    /// extrapolated): a repair with the same error again is none, a revised error replaces the
+    /// repair, and the refined measurement keeps it.
     #[test]
     fn a_heading_repair_is_revised_in_place_and_kept_by_a_refined_orientation() {
         let mut record = Record {
