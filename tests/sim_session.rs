@@ -57,6 +57,56 @@ fn shipped_scenarios_parse() {
     );
 }
 
+/// `config/scenarios/full/paper/` is the paper's data sets at the cart's geometry
+/// (docs/drift-correction.md, "At the cart's full geometry"): each file the small one with only
+/// the probe's size and the name changed, so a change to one set reaches the other.
+#[test]
+fn the_full_geometry_paper_sets_are_the_small_ones_at_the_carts_size() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(root.join("paper")).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            names.push(path.file_name().unwrap().to_owned());
+        }
+    }
+    assert_eq!(names.len(), 12);
+    let mut full_count = 0;
+    for entry in std::fs::read_dir(root.join("full/paper")).unwrap() {
+        full_count += usize::from(
+            entry
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|e| e == "toml"),
+        );
+    }
+    assert_eq!(
+        full_count,
+        names.len(),
+        "one full-geometry file for each small one"
+    );
+    for name in names {
+        let small = Scenario::load(&root.join("paper").join(&name)).unwrap();
+        let full_path = root.join("full/paper").join(&name);
+        let full = Scenario::load(&full_path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(
+            (full.probe.vectors, full.probe.samples),
+            (127, 3818),
+            "{full_path:?}"
+        );
+        assert_eq!(full.name, format!("{}-full", small.name));
+        let mut as_full = small.clone();
+        as_full.name.clone_from(&full.name);
+        as_full.probe.vectors = full.probe.vectors;
+        as_full.probe.samples = full.probe.samples;
+        assert_eq!(
+            as_full, full,
+            "{full_path:?} differs from its small scenario"
+        );
+    }
+}
+
 #[test]
 fn same_seed_same_bytes() {
     let mut s = tiny(WOBBLE);
