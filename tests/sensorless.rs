@@ -536,6 +536,42 @@ fn measured_orientations_give_the_frames_tilt_and_yaw_exactly() {
     );
 }
 
+/// With a measured orientation the images' own yaw (`image_yaw`, the check of the sensor's
+/// heading) is what the images alone say, as if no sensor were there: the same references,
+/// each weighted by the images' own accumulated variance — not the sensor's, which is the same
+/// through every reference and would favour the short baselines whose errors add up (on the
+/// cart's full geometry the magnetic repair then followed a yaw 0.03° worse than the images').
+#[test]
+fn the_images_own_yaw_is_the_same_with_a_sensor_as_without() {
+    let mut scanner = Scanner::new(43);
+    let curves = scanner.calibrated_curves();
+    let zs: Vec<f64> = (0..30).map(|k| 40.0 + k as f64 * 0.12).collect();
+    // The sensor's heading wandering off by degrees (a magnetic disturbance) and tilting.
+    let measured = |k: usize| {
+        let t = k as f64 / 10.0;
+        UnitQuaternion::from_euler_angles((0.8 * t).to_radians(), (3.0 * t * t).to_radians(), 0.0)
+    };
+    let mut alone = SensorlessTracker::new(curves.clone(), grid(), vec![1, 2, 3]);
+    let mut oriented = SensorlessTracker::new(curves, grid(), vec![1, 2, 3]);
+    let mut spread = 0.0f64;
+    for (k, &z) in zs.iter().enumerate() {
+        let frame = scanner.frame(z, 7000 + k as u64);
+        let a = alone.push(&frame);
+        let o = oriented.push_oriented(&frame, measured(k));
+        assert!(
+            (a.yaw - o.image_yaw).abs() < 1e-9 && (a.yaw_var - o.image_yaw_var).abs() < 1e-15,
+            "frame {k}: the images alone {} ± {}, with the sensor {} ± {} (rad)",
+            a.yaw,
+            a.yaw_var.sqrt(),
+            o.image_yaw,
+            o.image_yaw_var.sqrt()
+        );
+        spread = spread.max((o.yaw - o.image_yaw).abs());
+    }
+    // Not vacuous: the sensor's yaw is far from the images'.
+    assert!(spread.to_degrees() > 5.0, "{}°", spread.to_degrees());
+}
+
 /// The direction's diagnostics: each frame says whether the probe moved (a step beyond twice its
 /// uncertainty) and how strongly the distances to the older references favour the direction
 /// believed. A pause mid-sweep is stillness — not a reversal.

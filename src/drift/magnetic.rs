@@ -7,18 +7,19 @@
 //!
 //! [`HeadingMonitor`] decides it frame by frame (sans-IO, deterministic; nothing allocated). While
 //! a disturbance lasts, each frame's heading error is estimated as its disagreement since the last
-//! frame trusted before it (the median over the frame and its neighbours, the trusted frame's own
-//! smoothed over its last few frames: the error is slow, the images' yaw jitters), and the
-//! measurement is repaired ([`repaired`]): its heading then follows the images' slow change from
-//! that frame with the sensor's own frame-to-frame detail, its tilt and roll stay the sensor's. So
-//! the correction takes tilt and roll from the sensor and the heading from the images while the
-//! disturbance lasts; the daemon flags the frames (`MAGNETIC_DISTURBANCE`). A disturbance is seen
-//! only once the window's disagreement (over the first window, since the track's first frame) has
-//! grown past the onset threshold, so the frames since the last one trusted are repaired and
-//! flagged after the fact ([`HeadingCheck::since`], [`HeadingMonitor::heading_error`]): the live
-//! path's first poses of those frames carry the disturbed heading, their final revision does not.
-//! When the sensor agrees again, the images' drift over the disturbance is taken out of its
-//! frames' errors, so that their headings meet the sensor's ([`HeadingCheck::ended`]).
+//! frame trusted before it (smoothed over the frame and its neighbours — a parabola where it fits
+//! them, their median where the images' yaw jitters — the trusted frame's own over its last few
+//! frames: the error is slow), and the measurement is repaired ([`repaired`]): its heading then
+//! follows the images' slow change from that frame with the sensor's own frame-to-frame detail, its
+//! tilt and roll stay the sensor's. So the correction takes tilt and roll from the sensor and the
+//! heading from the images while the disturbance lasts; the daemon flags the frames
+//! (`MAGNETIC_DISTURBANCE`). A disturbance is seen only once the window's disagreement (over the
+//! first window, since the track's first frame) has grown past the onset threshold, so the frames
+//! since the last one trusted are repaired and flagged after the fact ([`HeadingCheck::since`],
+//! [`HeadingMonitor::heading_error`]): the live path's first poses of those frames carry the
+//! disturbed heading, their final revision does not. When the sensor agrees again, the images'
+//! drift over the disturbance is taken out of its frames' errors, so that their headings meet the
+//! sensor's ([`HeadingCheck::ended`]).
 //!
 //! The thresholds are set above what the undisturbed sweeps show: over 15 frames the smoothed
 //! disagreement (the sensor's noise and the images' own yaw drift) changes by 0.8° in the median,
@@ -96,6 +97,37 @@ impl HeadingCheck {
 /// yaw about the B-scan's y) taken out.
 pub fn repaired(measured: UnitQuaternion<f64>, error_rad: f64) -> UnitQuaternion<f64> {
     measured * crate::orientation::rotation(0.0, -error_rad, 0.0)
+}
+
+/// The parabola of [`curve_at_centre`] is taken only when every value lies within this of it
+/// (rad): beyond, the images' yaw jitters more than the disturbance turns.
+const JITTER_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
+
+/// A frame's disagreement from it and its two neighbours either side (`(frames after it,
+/// disagreement)`): a least-squares parabola through them evaluated at the frame when all five
+/// lie within [`JITTER_RAD`] of it, their median otherwise. The median drops the images' yaw
+/// jitter — a pair's plane jumps by up to a degree from one frame to the next and back at the
+/// small geometry — but flattens the disturbance itself where it turns: at the top of a 6° bump
+/// with 4.5 frames' standard deviation it returns a neighbour's value, 0.15° short, where the
+/// images' own yaw at the cart's geometry is good to 0.1° over a whole sweep. Nothing allocated.
+fn curve_at_centre(values: &[(f64, f64); SMOOTHING_FRAMES]) -> f64 {
+    let points = values
+        .iter()
+        .map(|&(x, e)| (x, nalgebra::Vector3::new(e, 0.0, 0.0)));
+    let parabola = |x: f64| {
+        crate::orientation::local_polynomial_fit(points.clone(), x, 2)
+            .expect("five values")
+            .x
+    };
+    if values
+        .iter()
+        .all(|&(x, e)| (e - parabola(x)).abs() <= JITTER_RAD)
+    {
+        parabola(0.0)
+    } else {
+        let mut errors = values.map(|(_, e)| e);
+        median(&mut errors)
+    }
 }
 
 /// The median of a non-empty run of values (sorted in place; nothing allocated).
@@ -214,8 +246,10 @@ impl HeadingMonitor {
     }
 
     /// During a disturbance, frame `frame`'s heading error: its disagreement since the last frame
-    /// trusted, as the median over it and up to two measured frames either side (as many on its
-    /// newer side as have come), the trusted frame's own taken as its smoothed one; for the frames
+    /// trusted, smoothed over it and up to two measured frames either side (as many on its newer
+    /// side as have come: their median; with all five, the parabola through them where it fits
+    /// them within [`JITTER_RAD`], [`curve_at_centre`]), the trusted frame's own taken as its
+    /// smoothed one; for the frames
     /// of the disturbance still kept with their older neighbours (the last [`HISTORY_WINDOWS`]
     /// windows), `None` otherwise (a frame leaving keeps its last value). Once a disturbance has
     /// ended ([`HeadingCheck::ended`]), and until the next starts, its frames' final errors,
@@ -224,9 +258,9 @@ impl HeadingMonitor {
     /// A repaired frame's heading is the sensor's with this error taken out. The error is slow
     /// (a ferromagnetic part passes in a fraction of a second), but its raw value frame by frame
     /// carries the images' yaw jitter — a pair's plane jumps by up to a degree from one frame to
-    /// the next and back — which the repaired heading would then take whole; the centred median
-    /// keeps the slow error and drops the jitter. A frame's value is therefore revised over the
-    /// two frames after it, then stays. The trusted frame's raw disagreement would be an offset
+    /// the next and back — which the repaired heading would then take whole; the centred
+    /// smoothing keeps the slow error and drops the jitter. A frame's value is therefore revised
+    /// over the two frames after it, then stays. The trusted frame's raw disagreement would be an offset
     /// in every repaired frame; the median of its last [`SMOOTHING_FRAMES`] (which the release
     /// compares with) carries less of its noise.
     pub fn heading_error(&self, frame: usize) -> Option<f64> {
@@ -245,18 +279,27 @@ impl HeadingMonitor {
         if back + reach >= self.frames.min(self.size) {
             return None;
         }
-        let mut values = [0.0; SMOOTHING_FRAMES];
+        // (frames after `frame`, disagreement)
+        let mut values = [(0.0, 0.0); SMOOTHING_FRAMES];
         let mut k = 0;
         for b in back - reach..=back + reach {
             if let Some(e) = self.back(b).and_then(|seen| disagreement(trusted, seen)) {
-                values[k] = e;
+                values[k] = (back as f64 - b as f64, e);
                 k += 1;
             }
         }
-        if k == 0 {
-            return None;
-        }
-        let error = median(&mut values[..k]) + trusted.accumulated - trusted.smoothed;
+        let centre = match k {
+            0 => return None,
+            SMOOTHING_FRAMES => curve_at_centre(&values),
+            _ => {
+                let mut errors = [0.0; SMOOTHING_FRAMES];
+                for (e, (_, v)) in errors.iter_mut().zip(&values[..k]) {
+                    *e = *v;
+                }
+                median(&mut errors[..k])
+            }
+        };
+        let error = centre + trusted.accumulated - trusted.smoothed;
         // An ended disturbance: what was left at its release taken out as it grew ([`Ended`]).
         let bridge = ended.map_or(0.0, |e| {
             e.left * (frame + 1 - e.since) as f64 / (e.end + 1 - e.since) as f64
@@ -458,14 +501,23 @@ mod tests {
     /// A sweep turning slowly in yaw (the images see it exactly), the sensor's heading
     /// disturbed by `bump(f)` (rad) on top.
     fn sweep(frames: usize, bump: impl Fn(usize) -> f64) -> (Vec<f64>, Vec<UnitQuaternion<f64>>) {
+        // Sensor noise, deterministic: about 0.2° per axis.
+        noisy_sweep(frames, 0.0035, bump)
+    }
+
+    /// [`sweep`] with `noise_rad` of the sensor's noise per axis.
+    fn noisy_sweep(
+        frames: usize,
+        noise_rad: f64,
+        bump: impl Fn(usize) -> f64,
+    ) -> (Vec<f64>, Vec<UnitQuaternion<f64>>) {
         let base = rotation(-90f64.to_radians(), 0.0, 0.0);
         (0..frames)
             .map(|f| {
                 let yaw = 0.02f64.to_radians() * f as f64;
-                // Sensor noise, deterministic: about 0.2° per axis.
                 let noise = rotation(
-                    0.0035 * (f as f64 * 1.7).sin(),
-                    0.0035 * (f as f64 * 2.3).cos(),
+                    noise_rad * (f as f64 * 1.7).sin(),
+                    noise_rad * (f as f64 * 2.3).cos(),
                     0.0,
                 );
                 (yaw, base * rotation(0.0, yaw + bump(f), 0.0) * noise)
@@ -476,7 +528,17 @@ mod tests {
     /// How far each frame's heading is from the truth (degrees): the measured one repaired by
     /// its heading error where there is one, the sensor's own elsewhere.
     fn off_deg(measured: &[UnitQuaternion<f64>], errors: &[Option<f64>]) -> Vec<f64> {
-        let (_, truth) = sweep(measured.len(), |_| 0.0);
+        off_deg_with(0.0035, measured, errors)
+    }
+
+    /// [`off_deg`] for a [`noisy_sweep`] with `noise_rad`: the truth with the sensor's noise,
+    /// so that only the repair's error is left.
+    fn off_deg_with(
+        noise_rad: f64,
+        measured: &[UnitQuaternion<f64>],
+        errors: &[Option<f64>],
+    ) -> Vec<f64> {
+        let (_, truth) = noisy_sweep(measured.len(), noise_rad, |_| 0.0);
         measured
             .iter()
             .zip(errors)
@@ -696,6 +758,24 @@ mod tests {
             // The sensor's own noise is ~0.2° an axis here; a spike would add 1°.
             assert!(off < 0.45, "frame {f}: {off}° off");
         }
+    }
+
+    /// With a quiet sensor and images (the cart's geometry: their disagreement good to a few
+    /// hundredths of a degree) a narrow bump's top is repaired as it turns. A median of five
+    /// frames there returns a neighbour's value: 0.15° short at the top of this bump.
+    #[test]
+    fn a_narrow_bumps_top_is_repaired_as_it_turns_when_the_images_are_quiet() {
+        let bump = gaussian_bump(6.0, 100.0, 4.5);
+        let top = |f: usize| bump(100) - bump(f);
+        assert!(top(99).to_degrees() > 0.14, "{}", top(99).to_degrees());
+        let (yaw, measured) = noisy_sweep(200, 0.0003, &bump);
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        let off = off_deg_with(0.0003, &measured, &errors);
+        for (f, &off) in off.iter().enumerate().take(106).skip(94) {
+            assert!(errors[f].is_some() && off < 0.04, "frame {f}: {off}° off");
+        }
+        // The sensor's noise of the other tests (0.2° an axis) is the small geometry's images'
+        // jitter: there the median still drops it (the jitter test below).
     }
 
     /// The live paths repair a disturbance's frames again every frame, and once more when it

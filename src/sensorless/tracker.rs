@@ -184,6 +184,11 @@ pub struct TrackedFrame {
     /// `yaw` takes the sensor's, what the images saw independently of it — the check of the
     /// sensor's magnetic heading ([`crate::drift::magnetic`]).
     pub image_yaw: f64,
+    /// Its accumulated variance (rad²): `yaw_var` without an orientation; with one, the
+    /// images' own, which weighs their references as the images alone would (`yaw_var` is then
+    /// the sensor's, the same through every reference, and would favour the short baselines
+    /// whose errors add up frame after frame).
+    pub image_yaw_var: f64,
 }
 
 /// Where a frame's elevational speed stands against what the references can read.
@@ -1395,16 +1400,20 @@ impl SensorlessTracker {
         };
         let tilt = fuse(&|b, f, _, s| (proposed(b, f, s).0, b.tilt_var + f.tilt_sigma.powi(2)));
         let yaw = fuse(&|b, f, _, s| (proposed(b, f, s).1, b.yaw_var + f.yaw_sigma.powi(2)));
-        // The images' own yaw, weighted as the pairs' own planes are (the variance is only the
-        // weight: `yaw_var` is the one reported).
-        let image_yaw =
-            fuse(&|b, _, own, s| (b.image_yaw + s * own.yaw, b.yaw_var + own.yaw_sigma.powi(2)));
+        // The images' own yaw, each reference weighted by the images' own accumulated
+        // variance of it, as the images alone would fuse it.
+        let image_yaw = fuse(&|b, _, own, s| {
+            (
+                b.image_yaw + s * own.yaw,
+                b.image_yaw_var + own.yaw_sigma.powi(2),
+            )
+        });
         match (z, tilt, yaw, image_yaw) {
-            (Some(z), Some(tilt), Some(yaw), Some((image_yaw, _))) => {
+            (Some(z), Some(tilt), Some(yaw), Some(image_yaw)) => {
                 (t.elevation_mm, t.elevation_var) = z;
                 (t.tilt, t.tilt_var) = tilt;
                 (t.yaw, t.yaw_var) = yaw;
-                t.image_yaw = image_yaw;
+                (t.image_yaw, t.image_yaw_var) = image_yaw;
             }
             // No reference read well (the probe faster than the curves can follow, or held
             // longer than the references reach back): on at the recent speed, the orientation
@@ -1422,7 +1431,7 @@ impl SensorlessTracker {
                     _ => (prev.tilt, prev.yaw),
                 };
                 (t.elevation_mm, t.tilt, t.yaw) = (predicted, tilt, yaw);
-                t.image_yaw = prev.image_yaw;
+                (t.image_yaw, t.image_yaw_var) = (prev.image_yaw, prev.image_yaw_var);
                 let step = predicted - prev.elevation_mm;
                 (t.elevation_var, t.tilt_var, t.yaw_var) = (
                     prev.elevation_var + step * step,
