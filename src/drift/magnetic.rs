@@ -130,6 +130,14 @@ fn curve_at_centre(values: &[(f64, f64); SMOOTHING_FRAMES]) -> f64 {
     }
 }
 
+/// A disturbance seen over the window is dated from where its disagreement left the baseline
+/// by more than this many times the undisturbed frames' own frame-to-frame scatter (over the
+/// frames kept before the window; [`HeadingConfig::departure_rad`] at most, and that alone
+/// over fewer than [`SMOOTHING_FRAMES`] runs of three). The small geometry's
+/// images jitter past the 0.35° there; at the cart's geometry their yaw and the sensor's
+/// agree to a few hundredths, and a bump rising slowly was dated from a frame already 0.26° in.
+const DEPARTURE_JITTERS: f64 = 3.0;
+
 /// The median of a non-empty run of values (sorted in place; nothing allocated).
 fn median(values: &mut [f64]) -> f64 {
     values.sort_by(f64::total_cmp);
@@ -399,9 +407,23 @@ impl HeadingMonitor {
         else {
             return w;
         };
+        // The undisturbed frames' scatter before the window, from their disagreement's second
+        // differences (a slow rise already under way adds almost nothing to them; white noise
+        // of σ gives σ√6): the departure is taken as [`DEPARTURE_JITTERS`] times it.
+        let (mut sum, mut n) = (0.0, 0usize);
+        for b in w + 1..oldest.saturating_sub(1) {
+            if let (Some(a), Some(m), Some(c)) = (usable(b), usable(b + 1), usable(b + 2)) {
+                sum += (a.accumulated - 2.0 * m.accumulated + c.accumulated).powi(2);
+                n += 1;
+            }
+        }
+        let departure = if n >= SMOOTHING_FRAMES {
+            (DEPARTURE_JITTERS * (sum / (6.0 * n as f64)).sqrt()).min(self.config.departure_rad)
+        } else {
+            self.config.departure_rad
+        };
         let at_baseline = |b: &usize| {
-            usable(*b)
-                .is_some_and(|s| (s.accumulated - base.smoothed).abs() < self.config.departure_rad)
+            usable(*b).is_some_and(|s| (s.accumulated - base.smoothed).abs() < departure)
         };
         (w..base_back).find(at_baseline).unwrap_or(base_back)
     }
@@ -677,6 +699,24 @@ mod tests {
             .filter_map(|(off, e)| e.map(|_| off))
             .fold(0.0, f64::max);
         assert!(worst < 0.7, "worst repaired {worst}°");
+    }
+
+    /// With a quiet sensor and images (the cart's geometry) a slow bump is dated from where it
+    /// left the baseline by more than the undisturbed frames stray, not by the 0.35° the small
+    /// geometry's images need: its offset there would be in every repaired frame.
+    #[test]
+    fn a_slow_bump_is_dated_from_where_it_left_quiet_frames() {
+        let (yaw, measured) = noisy_sweep(200, 0.0003, gaussian_bump(6.0, 100.0, 20.0));
+        let errors = heading_errors(&yaw, &measured, HeadingConfig::default());
+        let first = errors.iter().position(Option::is_some).expect("flagged");
+        // The bump passes 0.35° at frame 53, 0.05° at 38.
+        assert!(first <= 45, "first flagged {first}");
+        let worst = off_deg_with(0.0003, &measured, &errors)
+            .into_iter()
+            .zip(&errors)
+            .filter_map(|(off, e)| e.map(|_| off))
+            .fold(0.0, f64::max);
+        assert!(worst < 0.1, "worst repaired {worst}°");
     }
 
     /// A sharp bump in a sweep's first window (8°, peaking at frame 15, 4.5 frames' standard
