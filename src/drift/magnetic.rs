@@ -130,12 +130,12 @@ fn curve_at_centre(values: &[(f64, f64); SMOOTHING_FRAMES]) -> f64 {
     }
 }
 
-/// A disturbance seen over the window is dated from where its disagreement left the baseline
-/// by more than this many times the undisturbed frames' own frame-to-frame scatter (over the
-/// frames kept before the window; [`HeadingConfig::departure_rad`] at most, and that alone
-/// over fewer than [`SMOOTHING_FRAMES`] runs of three). The small geometry's
-/// images jitter past the 0.35° there; at the cart's geometry their yaw and the sensor's
-/// agree to a few hundredths, and a bump rising slowly was dated from a frame already 0.26° in.
+/// A disturbance seen over the window is dated from where its disagreement left the baseline by
+/// more than this many times the undisturbed frames' own frame-to-frame scatter (over the frames
+/// kept before the window; [`HeadingConfig::departure_rad`] at most, and that alone over fewer than
+/// [`SMOOTHING_FRAMES`] runs of three). The small geometry's images jitter past the 0.35° there; at
+/// the cart's geometry their yaw and the sensor's agree to a few hundredths, and a bump rising
+/// slowly was dated from a frame already 0.26° in.
 const DEPARTURE_JITTERS: f64 = 3.0;
 
 /// The median of a non-empty run of values (sorted in place; nothing allocated).
@@ -255,21 +255,21 @@ impl HeadingMonitor {
 
     /// During a disturbance, frame `frame`'s heading error: its disagreement since the last frame
     /// trusted, smoothed over it and up to two measured frames either side (as many on its newer
-    /// side as have come: their median; with all five, the parabola through them where it fits
-    /// them within [`JITTER_RAD`], [`curve_at_centre`]), the trusted frame's own taken as its
-    /// smoothed one; for the frames
-    /// of the disturbance still kept with their older neighbours (the last [`HISTORY_WINDOWS`]
-    /// windows), `None` otherwise (a frame leaving keeps its last value). Once a disturbance has
-    /// ended ([`HeadingCheck::ended`]), and until the next starts, its frames' final errors,
-    /// bridged to the sensor's at the release (the disagreement left then taken out as it grew).
+    /// side as have come: their median; with all five, the parabola through them where it fits them
+    /// within [`JITTER_RAD`], [`curve_at_centre`]), the trusted frame's own taken as its smoothed
+    /// one; for the frames of the disturbance still kept with their older neighbours (the last
+    /// [`HISTORY_WINDOWS`] windows), `None` otherwise (a frame leaving keeps its last value). Once
+    /// a disturbance has ended ([`HeadingCheck::ended`]), and until the next starts, its frames'
+    /// final errors, bridged to the sensor's at the release (the disagreement left then taken out
+    /// as it grew).
     ///
-    /// A repaired frame's heading is the sensor's with this error taken out. The error is slow
-    /// (a ferromagnetic part passes in a fraction of a second), but its raw value frame by frame
+    /// A repaired frame's heading is the sensor's with this error taken out. The error is slow (a
+    /// ferromagnetic part passes in a fraction of a second), but its raw value frame by frame
     /// carries the images' yaw jitter — a pair's plane jumps by up to a degree from one frame to
-    /// the next and back — which the repaired heading would then take whole; the centred
-    /// smoothing keeps the slow error and drops the jitter. A frame's value is therefore revised
-    /// over the two frames after it, then stays. The trusted frame's raw disagreement would be an offset
-    /// in every repaired frame; the median of its last [`SMOOTHING_FRAMES`] (which the release
+    /// the next and back — which the repaired heading would then take whole; the centred smoothing
+    /// keeps the slow error and drops the jitter. A frame's value is therefore revised over the two
+    /// frames after it, then stays. The trusted frame's raw disagreement would be an offset in
+    /// every repaired frame; the median of its last [`SMOOTHING_FRAMES`] (which the release
     /// compares with) carries less of its noise.
     pub fn heading_error(&self, frame: usize) -> Option<f64> {
         let (since, trusted, ended) = match (self.disturbance, self.ended) {
