@@ -98,33 +98,71 @@ pub fn local_polynomial_fit<I>(samples: I, t: f64, degree: usize) -> Option<Vect
 where
     I: Iterator<Item = (f64, Vector3<f64>)> + Clone,
 {
-    let (mut n, mut st) = (0usize, 0.0);
-    for (ts, _) in samples.clone() {
-        n += 1;
-        st += ts;
+    Some(LocalPolynomial::fit(samples, degree)?.at(t))
+}
+
+/// The polynomial of [`local_polynomial_fit`], fitted once to be evaluated at several times.
+#[derive(Clone, Copy, Debug)]
+pub struct LocalPolynomial {
+    /// The samples' mean time, which the polynomial is written about (so that the normal
+    /// equations stay well conditioned).
+    mean_t: f64,
+    degree: usize,
+    /// Row k: the coefficient of (t − mean_t)ᵏ of each component.
+    coefficients: nalgebra::Matrix3<f64>,
+}
+
+impl LocalPolynomial {
+    /// The least-squares fit of [`local_polynomial_fit`]; `None` for fewer than two samples.
+    pub fn fit<I>(samples: I, degree: usize) -> Option<LocalPolynomial>
+    where
+        I: Iterator<Item = (f64, Vector3<f64>)> + Clone,
+    {
+        let (mut n, mut st) = (0usize, 0.0);
+        for (ts, _) in samples.clone() {
+            n += 1;
+            st += ts;
+        }
+        if n < 2 {
+            return None;
+        }
+        let degree = degree.clamp(1, 2).min(n - 1);
+        let mean_t = st / n as f64;
+        let (mut normal, mut moments) = (nalgebra::Matrix3::zeros(), nalgebra::Matrix3::zeros());
+        for (ts, v) in samples {
+            let b = basis(ts - mean_t, degree);
+            normal += b * b.transpose();
+            moments += b * v.transpose();
+        }
+        if degree == 1 {
+            // The unused third row and column: the identity, so the system stays solvable.
+            normal[(2, 2)] = 1.0;
+        }
+        let coefficients = match normal.cholesky() {
+            Some(c) => c.solve(&moments),
+            // Samples all at one time: their mean, a constant.
+            None => {
+                let mut mean = nalgebra::Matrix3::zeros();
+                mean.set_row(0, &(moments.row(0) / n as f64));
+                mean
+            }
+        };
+        Some(LocalPolynomial {
+            mean_t,
+            degree,
+            coefficients,
+        })
     }
-    if n < 2 {
-        return None;
+
+    /// The polynomial's value at `t`.
+    pub fn at(&self, t: f64) -> Vector3<f64> {
+        self.coefficients.transpose() * basis(t - self.mean_t, self.degree)
     }
-    let degree = degree.clamp(1, 2).min(n - 1);
-    // About the samples' mean time, so that the normal equations stay well conditioned.
-    let mean_t = st / n as f64;
-    let basis = |dt: f64| Vector3::new(1.0, dt, if degree == 2 { dt * dt } else { 0.0 });
-    let (mut normal, mut moments) = (nalgebra::Matrix3::zeros(), nalgebra::Matrix3::zeros());
-    for (ts, v) in samples {
-        let b = basis(ts - mean_t);
-        normal += b * b.transpose();
-        moments += b * v.transpose();
-    }
-    if degree == 1 {
-        // The unused third row and column: the identity, so the system stays solvable.
-        normal[(2, 2)] = 1.0;
-    }
-    Some(match normal.cholesky() {
-        Some(c) => c.solve(&moments).transpose() * basis(t - mean_t),
-        // Samples all at one time: their mean.
-        None => moments.row(0).transpose() / n as f64,
-    })
+}
+
+/// 1, dt and (for degree 2) dt².
+fn basis(dt: f64, degree: usize) -> Vector3<f64> {
+    Vector3::new(1.0, dt, if degree == 2 { dt * dt } else { 0.0 })
 }
 
 #[cfg(test)]

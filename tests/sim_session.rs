@@ -31,19 +31,26 @@ amplitude_mm = [1.0, 1.0, 1.0]
 frequency_hz = 0.3
 "#;
 
+/// The scenario files of `dir` (under the crate's root), by file name.
+fn scenario_files(dir: &str) -> Vec<std::path::PathBuf> {
+    let mut files: Vec<_> = std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(dir))
+        .unwrap()
+        .map(|entry| entry.unwrap().path())
+        .filter(|path| path.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    files.sort();
+    files
+}
+
 #[test]
 fn shipped_scenarios_parse() {
     for dir in ["config/scenarios", "config/scenarios/full"] {
-        let mut n = 0;
-        for entry in std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(dir)).unwrap() {
-            let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "toml") {
-                let s = Scenario::load(&path).unwrap_or_else(|e| panic!("{e}"));
-                assert!(s.frames() >= 30, "{}", path.display());
-                n += 1;
-            }
+        let files = scenario_files(dir);
+        for path in &files {
+            let s = Scenario::load(path).unwrap_or_else(|e| panic!("{e}"));
+            assert!(s.frames() >= 30, "{}", path.display());
         }
-        assert_eq!(n, 9, "{dir}");
+        assert_eq!(files.len(), 9, "{dir}");
     }
     let e = Scenario::parse(
         "name = \"x\"\nseed = 1\n[phantom]\n[trajectory]\nkind = \"spin\"\n",
@@ -63,26 +70,13 @@ fn shipped_scenarios_parse() {
 #[test]
 fn the_full_geometry_paper_sets_are_the_small_ones_at_the_carts_size() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("config/scenarios");
-    let mut names = Vec::new();
-    for entry in std::fs::read_dir(root.join("paper")).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_some_and(|e| e == "toml") {
-            names.push(path.file_name().unwrap().to_owned());
-        }
-    }
+    let names: Vec<_> = scenario_files("config/scenarios/paper")
+        .iter()
+        .map(|path| path.file_name().unwrap().to_owned())
+        .collect();
     assert_eq!(names.len(), 12);
-    let mut full_count = 0;
-    for entry in std::fs::read_dir(root.join("full/paper")).unwrap() {
-        full_count += usize::from(
-            entry
-                .unwrap()
-                .path()
-                .extension()
-                .is_some_and(|e| e == "toml"),
-        );
-    }
     assert_eq!(
-        full_count,
+        scenario_files("config/scenarios/full/paper").len(),
         names.len(),
         "one full-geometry file for each small one"
     );

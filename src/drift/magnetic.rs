@@ -27,7 +27,7 @@
 //! 2.2° on the faster shipped `linear-sweep-tissue` (docs/drift-correction.md, "Magnetic
 //! disturbance").
 
-use crate::orientation::tilt_yaw_roll;
+use crate::orientation::{tilt_yaw_roll, LocalPolynomial};
 use nalgebra::UnitQuaternion;
 
 /// When a disagreement is a disturbance.
@@ -103,30 +103,28 @@ pub fn repaired(measured: UnitQuaternion<f64>, error_rad: f64) -> UnitQuaternion
 /// (rad): beyond, the images' yaw jitters more than the disturbance turns.
 const JITTER_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
 
-/// A frame's disagreement from it and its two neighbours either side (`(frames after it,
-/// disagreement)`): a least-squares parabola through them evaluated at the frame when all five
-/// lie within [`JITTER_RAD`] of it, their median otherwise. The median drops the images' yaw
-/// jitter — a pair's plane jumps by up to a degree from one frame to the next and back at the
-/// small geometry — but flattens the disturbance itself where it turns: at the top of a 6° bump
-/// with 4.5 frames' standard deviation it returns a neighbour's value, 0.15° short, where the
-/// images' own yaw at the cart's geometry is good to 0.1° over a whole sweep. Nothing allocated.
-fn curve_at_centre(values: &[(f64, f64); SMOOTHING_FRAMES]) -> f64 {
-    let points = values
+/// A frame's disagreement from it and its two neighbours either side (`errors[i]` at
+/// `after[i]` frames after it): a least-squares parabola through them evaluated at the frame
+/// when all five lie within [`JITTER_RAD`] of it, their median otherwise. The median drops the
+/// images' yaw jitter — a pair's plane jumps by up to a degree from one frame to the next and
+/// back at the small geometry — but flattens the disturbance itself where it turns: at the top
+/// of a 6° bump with 4.5 frames' standard deviation it returns a neighbour's value, 0.15° short,
+/// where the images' own yaw at the cart's geometry is good to 0.1° over a whole sweep. Nothing
+/// allocated.
+fn curve_at_centre(after: &[f64; SMOOTHING_FRAMES], errors: &mut [f64; SMOOTHING_FRAMES]) -> f64 {
+    let points = after
         .iter()
-        .map(|&(x, e)| (x, nalgebra::Vector3::new(e, 0.0, 0.0)));
-    let parabola = |x: f64| {
-        crate::orientation::local_polynomial_fit(points.clone(), x, 2)
-            .expect("five values")
-            .x
-    };
-    if values
+        .zip(errors.iter())
+        .map(|(&x, &e)| (x, nalgebra::Vector3::new(e, 0.0, 0.0)));
+    let parabola = LocalPolynomial::fit(points, 2).expect("five values");
+    if after
         .iter()
-        .all(|&(x, e)| (e - parabola(x)).abs() <= JITTER_RAD)
+        .zip(errors.iter())
+        .all(|(&x, &e)| (e - parabola.at(x).x).abs() <= JITTER_RAD)
     {
-        parabola(0.0)
+        parabola.at(0.0).x
     } else {
-        let mut errors = values.map(|(_, e)| e);
-        median(&mut errors)
+        median(errors)
     }
 }
 
@@ -287,25 +285,19 @@ impl HeadingMonitor {
         if back + reach >= self.frames.min(self.size) {
             return None;
         }
-        // (frames after `frame`, disagreement)
-        let mut values = [(0.0, 0.0); SMOOTHING_FRAMES];
+        // The disagreements, each `after` frames after `frame`.
+        let (mut after, mut errors) = ([0.0; SMOOTHING_FRAMES], [0.0; SMOOTHING_FRAMES]);
         let mut k = 0;
         for b in back - reach..=back + reach {
             if let Some(e) = self.back(b).and_then(|seen| disagreement(trusted, seen)) {
-                values[k] = (back as f64 - b as f64, e);
+                (after[k], errors[k]) = (back as f64 - b as f64, e);
                 k += 1;
             }
         }
         let centre = match k {
             0 => return None,
-            SMOOTHING_FRAMES => curve_at_centre(&values),
-            _ => {
-                let mut errors = [0.0; SMOOTHING_FRAMES];
-                for (e, (_, v)) in errors.iter_mut().zip(&values[..k]) {
-                    *e = *v;
-                }
-                median(&mut errors[..k])
-            }
+            SMOOTHING_FRAMES => curve_at_centre(&after, &mut errors),
+            _ => median(&mut errors[..k]),
         };
         let error = centre + trusted.accumulated - trusted.smoothed;
         // An ended disturbance: what was left at its release taken out as it grew ([`Ended`]).
