@@ -202,7 +202,8 @@ fn spatial_calibration_from_the_scanner_video_matches_the_sessions() {
     let t = json(&run_ok(
         freehand().args(["seq", "info", "--json"]).arg(&tracker),
     ));
-    assert_eq!(t["dim_size"], serde_json::json!([0, 0, 481]), "{t}");
+    // Every tracker sample: 0.7 s before the first frame to 0.3 s past the 8 s session, at 60 Hz.
+    assert_eq!(t["dim_size"], serde_json::json!([0, 0, 541]), "{t}");
     assert_eq!(t["transforms"]["StylusToTracker"]["ok"], 0, "{t}");
     assert!(
         t["transforms"]["ProbeToTracker"]["invalid"]

@@ -357,3 +357,34 @@ fn sensor_streams_reproduce_noise_latency_and_calibration() {
         bias_mm.norm()
     );
 }
+
+/// The tracker streams from before the first frame to past the last, as the MT9-B does and a
+/// real cart's sensors do, so the first and last frames have samples on both sides (the drift
+/// evaluation fits a parabola through ± 1.5 frame intervals of them): until 2026-12-24 it started
+/// at the first frame, and frame 0's pose came from one side alone.
+#[test]
+fn the_tracker_streams_before_the_first_frame_and_past_the_last() {
+    let s = tiny(WOBBLE);
+    let dir = tempfile::tempdir().unwrap();
+    session::run(&s, dir.path()).unwrap();
+    let dir = freehand::session_dir::SessionDir::new(dir.path());
+    let frames = dir.read_truth_frames().unwrap();
+    let samples = dir.read_truth_tracker().unwrap();
+    let seconds = |ns: u64| ns as f64 * 1e-9;
+    let first_frame = seconds(frames[0].acquired_ns);
+    let last_frame = seconds(frames.last().unwrap().acquired_ns);
+    let first = seconds(samples[0].true_ns);
+    let last = seconds(samples.last().unwrap().true_ns);
+    assert!(
+        first <= first_frame - 0.5 && last >= last_frame + 0.2,
+        "tracker from {:.3} s to {:.3} s of the frames' {first_frame:.3}–{last_frame:.3} s",
+        first,
+        last
+    );
+    // Evenly, at its rate, with no gap where the frames begin.
+    let period = 1.0 / s.tracker.rate_hz;
+    for w in samples.windows(2) {
+        let step = seconds(w[1].true_ns) - seconds(w[0].true_ns);
+        assert!((step - period).abs() < 1e-6, "a step of {step} s");
+    }
+}

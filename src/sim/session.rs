@@ -34,6 +34,12 @@ use std::time::Duration;
 pub const SESSION_T0_NS: u64 = 10_000_000_000;
 /// A frame is committed this long after it was acquired.
 pub const COMMIT_DELAY_NS: u64 = 1_000_000;
+/// The MT9-B is powered and the tracker streams from this long before the first frame, and both
+/// run this long past the sweep's end: a real cart's sensors are running before the operator
+/// starts recording, so the first and last frames have samples on both sides, as every other
+/// frame has.
+const LEAD_IN: Duration = Duration::from_millis(700);
+const RUN_OUT: Duration = Duration::from_millis(300);
 
 #[derive(Debug, thiserror::Error)]
 pub enum SessionError {
@@ -174,7 +180,7 @@ fn write_sensor(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
     let scenario = s.clone();
     let latency = spec.latency_ms * 1e-3;
     let script = move |t: f64| scenario.true_q_gs(t - latency);
-    let start = origin - Duration::from_millis(700);
+    let start = origin - LEAD_IN;
     let mut mt9b = VirtualMt9b::new(device, Box::new(script), origin);
     let emitted: Arc<Mutex<Vec<EmittedSample>>> = Arc::default();
     let log = emitted.clone();
@@ -194,7 +200,7 @@ fn write_sensor(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
         s.seed ^ 0x05B_05B,
         &mut recorder,
     );
-    let end = origin + Duration::from_secs_f64(s.trajectory.duration_s() + 0.3);
+    let end = origin + Duration::from_secs_f64(s.trajectory.duration_s() + RUN_OUT.as_secs_f64());
     link.run_until(end, &mut recorder, |_| {});
     link.close("end of simulation", &mut recorder);
     recorder.finish()?;
@@ -213,7 +219,8 @@ fn write_sensor(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
     Ok(emitted.len())
 }
 
-/// The optical tracker: poses of the B-scan at its rate with noise, stamped after its latency.
+/// The optical tracker: poses of the B-scan at its rate with noise, stamped after its latency,
+/// from [`LEAD_IN`] before the first frame to [`RUN_OUT`] after the sweep.
 fn write_tracker(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
     let spec = &s.tracker;
     let mut recorder = TrackerRecorder::create(
@@ -224,11 +231,13 @@ fn write_tracker(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> 
     let mut truth = TruthWriter::create(&dir.truth_tracker())?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed ^ 0x7AC4_E400);
     let error = TrackerError::new(spec, &mut rng);
-    let n = (s.trajectory.duration_s() * spec.rate_hz).floor() as u64 + 1;
+    let lead_in = LEAD_IN.as_secs_f64();
+    let span = lead_in + s.trajectory.duration_s() + RUN_OUT.as_secs_f64();
+    let n = (span * spec.rate_hz).floor() as u64 + 1;
     for k in 0..n {
-        let t = k as f64 / spec.rate_hz;
+        let t = k as f64 / spec.rate_hz - lead_in;
         let pose = s.pose(t);
-        let true_ns = SESSION_T0_NS + (t * 1e9).round() as u64;
+        let true_ns = (SESSION_T0_NS as f64 + t * 1e9).round() as u64;
         let stamped = true_ns + (spec.latency_ms * 1e6).round() as u64;
         recorder.append(&TrackerSample {
             counter: k,
