@@ -9,7 +9,7 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use freehand::drift::ransac::{filter, slopes, DistanceEstimate, MeasuredSlopes};
 use freehand::drift::{
-    correct_orientation, correct_six_dof, IncrementalOrientation, IncrementalSixDof,
+    correct_orientation, correct_six_dof, IncrementalOrientation, IncrementalSixDof, SixDofCurves,
 };
 use freehand::orientation::rotation;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
@@ -79,7 +79,18 @@ fn bench(c: &mut Criterion) {
         bench.iter(|| black_box(correct_orientation(&sensorless, &measured, CENTRE).unwrap()))
     });
     g.bench_function("six-dof", |bench| {
-        bench.iter(|| black_box(correct_six_dof(&sensorless, &tracker, 37.8, 44.0).unwrap()))
+        bench.iter(|| {
+            black_box(
+                correct_six_dof(
+                    &sensorless,
+                    &tracker,
+                    37.8,
+                    44.0,
+                    SixDofCurves::PositionAndOrientation,
+                )
+                .unwrap(),
+            )
+        })
     });
     // The incremental correction of the same sweep: every frame pushed (a corrected pose at
     // once), then the final revision.
@@ -95,7 +106,7 @@ fn bench(c: &mut Criterion) {
     // The 6-DOF one (the evaluation's `six_dof_incremental`; the daemon has no tracker stream).
     g.bench_function("six-dof-incremental", |bench| {
         bench.iter(|| {
-            let mut inc = IncrementalSixDof::new(37.8, 44.0);
+            let mut inc = IncrementalSixDof::new(37.8, 44.0, SixDofCurves::PositionAndOrientation);
             for (s, p) in sensorless.iter().zip(&tracker) {
                 black_box(inc.push(*s, *p));
             }

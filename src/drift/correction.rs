@@ -13,7 +13,8 @@
 //!   orientations. 15 parameters.
 //! - [`correct_six_dof`] (a 6-DOF tracker): C_f = Trans(x, y, z) · Rz(ψ) Ry(φ) Rx(θ) (6 cubics),
 //!   O rigid (6); minimises the distances of the frames' corners, Σ_f Σ_c |Q_f w_c − P_f w_c|²,
-//!   with P_f the tracker's poses. 30 parameters.
+//!   with P_f the tracker's poses. 30 parameters; 18 for a track made with measured
+//!   orientations, whose C_f is Trans(x, y, z) alone ([`SixDofCurves::Position`]).
 //!
 //! Plain inputs, no files; poses are `recon_from_bscan` ([`Isometry3`]).
 
@@ -265,10 +266,38 @@ pub fn correct_orientation(
     })
 }
 
+/// What the 6-DOF fit's C_f corrects, by what the track's orientations are.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SixDofCurves {
+    /// The images' own track, whose orientation drifts as its positions do: cubics of x, y, z,
+    /// tilt, yaw and roll (the paper's 24 coefficients).
+    PositionAndOrientation,
+    /// A track made with measured orientations (`SensorlessTracker::push_oriented`): they do not
+    /// drift, so C_f is Trans(x, y, z) alone. Rotation cubics there have only the tracker's
+    /// position jitter to follow, through the corners 40 mm apart (the paper's data sets,
+    /// docs/drift-correction.md: 10 of 144 parts' tilt above 0.05° with them, 4 without).
+    Position,
+}
+
+impl SixDofCurves {
+    fn count(self) -> usize {
+        match self {
+            SixDofCurves::PositionAndOrientation => 6,
+            SixDofCurves::Position => 3,
+        }
+    }
+
+    /// The cubics' coefficients, then O's six.
+    pub(super) fn parameters(self) -> usize {
+        4 * self.count() + 6
+    }
+}
+
 pub(super) struct SixDofProblem<'a> {
     pub(super) relative: &'a [Isometry3<f64>],
     pub(super) tracker: &'a [Isometry3<f64>],
     pub(super) corners: [Point3<f64>; 4],
+    pub(super) curves: SixDofCurves,
 }
 
 /// The image's corners w_1..w_4 (B-scan mm) for an image `width_mm` × `depth_mm`.
@@ -282,32 +311,53 @@ pub fn corners(width_mm: f64, depth_mm: f64) -> [Point3<f64>; 4] {
 }
 
 /// The 6-DOF fit's start: no correction, O the first tracker pose relative to S_0.
-pub(super) fn six_dof_start(s0: &Isometry3<f64>, p0: &Isometry3<f64>) -> Vec<f64> {
-    let mut start = vec![0.0; 30];
+pub(super) fn six_dof_start(
+    s0: &Isometry3<f64>,
+    p0: &Isometry3<f64>,
+    curves: SixDofCurves,
+) -> Vec<f64> {
+    let mut start = vec![0.0; curves.parameters()];
     let o = p0 * s0.inverse();
-    start[24..27].copy_from_slice(o.translation.vector.as_slice());
-    start[27..30].copy_from_slice(o.rotation.scaled_axis().as_slice());
+    let k = 4 * curves.count();
+    start[k..k + 3].copy_from_slice(o.translation.vector.as_slice());
+    start[k + 3..k + 6].copy_from_slice(o.rotation.scaled_axis().as_slice());
     start
 }
 
 impl SixDofProblem<'_> {
-    /// Q_f of every frame in turn, to `visit`. Parameters: 24 cubic coefficients (x, y, z,
-    /// tilt, yaw, roll), then O as translation and rotation vector.
+    /// O, the parameters' last six: translation and rotation vector.
+    fn offset(&self, p: &[f64]) -> Isometry3<f64> {
+        let k = 4 * self.curves.count();
+        Isometry3::from_parts(
+            Translation3::new(p[k], p[k + 1], p[k + 2]),
+            UnitQuaternion::from_scaled_axis(Vector3::new(p[k + 3], p[k + 4], p[k + 5])),
+        )
+    }
+
+    /// The cubics' (tilt, yaw, roll) at t: zero for [`SixDofCurves::Position`].
+    fn angles(&self, p: &[f64], t: f64) -> [f64; 3] {
+        match self.curves {
+            SixDofCurves::PositionAndOrientation => {
+                std::array::from_fn(|k| cubic(&p[4 * (k + 3)..4 * (k + 4)], t))
+            }
+            SixDofCurves::Position => [0.0; 3],
+        }
+    }
+
+    /// Q_f of every frame in turn, to `visit`. Parameters: the cubics' coefficients (x, y, z,
+    /// and tilt, yaw, roll where they are fitted), then O as translation and rotation vector.
     fn each_pose(&self, p: &[f64], visit: impl FnMut(usize, &Isometry3<f64>)) {
         let n = self.relative.len();
         let correction = |f: usize| {
             let t = t_of(f, n);
             let c = |k: usize| cubic(&p[4 * k..4 * k + 4], t);
+            let [tilt, yaw, roll] = self.angles(p, t);
             Isometry3::from_parts(
                 Translation3::new(c(0), c(1), c(2)),
-                rotation(c(3), c(4), c(5)),
+                rotation(tilt, yaw, roll),
             )
         };
-        let offset = Isometry3::from_parts(
-            Translation3::new(p[24], p[25], p[26]),
-            UnitQuaternion::from_scaled_axis(Vector3::new(p[27], p[28], p[29])),
-        );
-        compose_each(offset, self.relative, correction, visit);
+        compose_each(self.offset(p), self.relative, correction, visit);
     }
 
     pub(super) fn poses(&self, p: &[f64]) -> Vec<Isometry3<f64>> {
@@ -321,7 +371,7 @@ impl LeastSquares for SixDofProblem<'_> {
     type Point = Vec<f64>;
 
     fn dimension(&self) -> usize {
-        30
+        self.curves.parameters()
     }
 
     fn residuals(&self, p: &Vec<f64>) -> DVector<f64> {
@@ -355,13 +405,12 @@ impl LeastSquares for SixDofProblem<'_> {
     fn jacobian_into(&self, p: &Vec<f64>, _: &mut crate::optimize::Scratch, j: &mut Vec<f64>) {
         let n = self.relative.len();
         let m = 12 * n;
+        let curves = self.curves.count();
+        let coefficients = 4 * curves;
         j.clear();
-        j.resize(30 * m, 0.0);
-        let rotation_vector = Vector3::new(p[27], p[28], p[29]);
-        let offset = Isometry3::from_parts(
-            Translation3::new(p[24], p[25], p[26]),
-            UnitQuaternion::from_scaled_axis(rotation_vector),
-        );
+        j.resize(self.curves.parameters() * m, 0.0);
+        let offset = self.offset(p);
+        let rotation_vector = offset.rotation.scaled_axis();
         // The world angular change of a unit step of each component of O's rotation vector.
         let o_jacobian = left_jacobian(&rotation_vector);
         let o_axes: [Vector3<f64>; 3] = std::array::from_fn(|k| o_jacobian.column(k).into_owned());
@@ -375,13 +424,13 @@ impl LeastSquares for SixDofProblem<'_> {
                 let t = t_of(f, n);
                 let c = |k: usize| cubic(&p[4 * k..4 * k + 4], t);
                 let ra = a.rotation;
-                let (turn, omegas) = turned(&ra, [c(3), c(4), c(5)]);
+                let (turn, omegas) = turned(&ra, self.angles(p, t));
                 q = a * Isometry3::from_parts(Translation3::new(c(0), c(1), c(2)), turn);
                 let origin = q.translation.vector;
                 // The world twist of a unit change of each curve: the translations move the
                 // frame along A's axes; the angles turn it about its origin.
                 let powers = [t * t * t, t * t, t, 1.0];
-                for curve in 0..6 {
+                for curve in 0..curves {
                     let (omega, v) = if curve < 3 {
                         (Vector3::zeros(), ra * Vector3::ith(curve, 1.0))
                     } else {
@@ -400,12 +449,15 @@ impl LeastSquares for SixDofProblem<'_> {
                 let mut put = |k: usize, d: Vector3<f64>| {
                     j[k * m + row..k * m + row + 3].copy_from_slice(d.as_slice());
                 };
-                for k in 0..24 {
+                for k in 0..coefficients {
                     put(k, sum_omega[k].cross(&x) + sum_v[k]);
                 }
                 for (axis, omega) in o_axes.iter().enumerate() {
-                    put(24 + axis, Vector3::ith(axis, 1.0));
-                    put(27 + axis, omega.cross(&(x - offset.translation.vector)));
+                    put(coefficients + axis, Vector3::ith(axis, 1.0));
+                    put(
+                        coefficients + 3 + axis,
+                        omega.cross(&(x - offset.translation.vector)),
+                    );
                 }
             }
         }
@@ -462,12 +514,14 @@ fn angle_rates([_, yaw, roll]: [f64; 3]) -> nalgebra::Matrix3<f64> {
 
 /// 6-DOF correction: `sensorless` poses (`recon_from_bscan`) and the tracker's poses P_f
 /// (`tracker_from_bscan`) at the frames' times; `width_mm` × `depth_mm` the image (its corners
-/// w_1..w_4). The corrected poses are `tracker_from_bscan`.
+/// w_1..w_4); `curves` by what the track's orientations are. The corrected poses are
+/// `tracker_from_bscan`.
 pub fn correct_six_dof(
     sensorless: &[Isometry3<f64>],
     tracker: &[Isometry3<f64>],
     width_mm: f64,
     depth_mm: f64,
+    curves: SixDofCurves,
 ) -> Result<CorrectedSweep, CorrectionError> {
     check(sensorless.len(), tracker.len(), SIX_DOF_MIN_FRAMES)?;
     let relative = relative_motions(sensorless);
@@ -475,8 +529,9 @@ pub fn correct_six_dof(
         relative: &relative,
         tracker,
         corners: corners(width_mm, depth_mm),
+        curves,
     };
-    let start = six_dof_start(&sensorless[0], &tracker[0]);
+    let start = six_dof_start(&sensorless[0], &tracker[0], curves);
     let (p, cost) = levenberg_marquardt(&problem, start, SIX_DOF_ITERATIONS);
     Ok(CorrectedSweep {
         poses: problem.poses(&p),
@@ -565,18 +620,25 @@ pub(super) mod tests {
         let sensorless = drifted(&truth);
         let (tracker, _) = tracked(&truth);
         let relative = relative_motions(&sensorless);
-        let problem = SixDofProblem {
-            relative: &relative,
-            tracker: &tracker,
-            corners: corners(38.0, 44.0),
-        };
-        let p: Vec<f64> = (0..30)
-            .map(|k| match k {
-                27..=29 => 0.7 - 0.3 * (k - 27) as f64,
-                _ => 0.05 * ((k as f64) * 1.3).sin(),
-            })
-            .collect();
-        assert_jacobian_is_the_derivative(&problem, &p);
+        for curves in [SixDofCurves::PositionAndOrientation, SixDofCurves::Position] {
+            let problem = SixDofProblem {
+                relative: &relative,
+                tracker: &tracker,
+                corners: corners(38.0, 44.0),
+                curves,
+            };
+            let rotation = curves.parameters() - 3;
+            let p: Vec<f64> = (0..curves.parameters())
+                .map(|k| {
+                    if k >= rotation {
+                        0.7 - 0.3 * (k - rotation) as f64
+                    } else {
+                        0.05 * ((k as f64) * 1.3).sin()
+                    }
+                })
+                .collect();
+            assert_jacobian_is_the_derivative(&problem, &p);
+        }
     }
 
     pub(in crate::drift) const CENTRE: Vector3<f64> = Vector3::new(19.0, 22.0, 0.0);
@@ -701,7 +763,14 @@ pub(super) mod tests {
         let true_length = length(&truth);
         let sensorless_error = (length(&sensorless) - true_length) / true_length;
         assert!(sensorless_error > 0.1, "{sensorless_error}");
-        let c = correct_six_dof(&sensorless, &tracker, 38.0, 44.0).unwrap();
+        let c = correct_six_dof(
+            &sensorless,
+            &tracker,
+            38.0,
+            44.0,
+            SixDofCurves::PositionAndOrientation,
+        )
+        .unwrap();
         let corrected_error = (length(&c.poses) - true_length) / true_length;
         eprintln!("length error: sensorless {sensorless_error:.4}, corrected {corrected_error:.5}; rms {:.3} mm", c.residual_rms);
         assert!(
@@ -717,6 +786,44 @@ pub(super) mod tests {
         assert!(worst_tilt < 0.1, "{worst_tilt}°");
     }
 
+    /// A track made with measured (here exact) orientations and stretched distances: the fit of
+    /// positions alone removes the stretch and keeps every orientation the track was made with;
+    /// the rotation cubics, given the same track, turn it after the tracker's position noise.
+    #[test]
+    fn a_track_with_measured_orientations_keeps_them_through_the_position_fit() {
+        let truth = truth();
+        let mut oriented = vec![Isometry3::identity()];
+        for (f, w) in truth.windows(2).enumerate() {
+            let r = w[0].inverse() * w[1];
+            let mut v = r.translation.vector;
+            v.z *= 1.12;
+            oriented.push(oriented[f] * Isometry3::from_parts(Translation3::from(v), r.rotation));
+        }
+        let (tracker, _) = tracked(&truth);
+        let worst_turn = |curves: SixDofCurves| {
+            let c = correct_six_dof(&oriented, &tracker, 38.0, 44.0, curves).unwrap();
+            let (q0, t0) = (c.poses[0], truth[0]);
+            let turn = c
+                .poses
+                .iter()
+                .zip(&truth)
+                .map(|(q, t)| angle_deg(&(q0.inverse() * q).rotation, &(t0.inverse() * t).rotation))
+                .fold(0.0, f64::max);
+            let c_mm = Point3::from(CENTRE);
+            let length = (c.poses[119] * c_mm - c.poses[0] * c_mm).norm();
+            let true_length = (truth[119] * c_mm - truth[0] * c_mm).norm();
+            (turn, (length - true_length) / true_length)
+        };
+        let (kept, length_error) = worst_turn(SixDofCurves::Position);
+        let (turned, _) = worst_turn(SixDofCurves::PositionAndOrientation);
+        eprintln!("relative orientation off by {kept:.2e}° (positions), {turned:.4}° (and orientations); length {length_error:.4}");
+        assert!(kept < 1e-9, "{kept}°");
+        assert!(length_error.abs() < 0.01, "length error {length_error}");
+        // (0.0018° here, where the constructed noise is fast; on the paper's data sets the
+        // rotation cubics left 10 of 144 parts' tilt above 0.05°, against 4 without them.)
+        assert!(turned > 1e-3, "{turned}°");
+    }
+
     #[test]
     fn too_few_frames_and_mismatched_inputs_are_refused() {
         let p = vec![Isometry3::identity(); 3];
@@ -729,7 +836,7 @@ pub(super) mod tests {
             }
         );
         assert!(matches!(
-            correct_six_dof(&p, &p[..2], 1.0, 1.0),
+            correct_six_dof(&p, &p[..2], 1.0, 1.0, SixDofCurves::Position),
             Err(CorrectionError::Mismatch { .. })
         ));
     }

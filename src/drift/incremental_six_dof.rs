@@ -9,7 +9,7 @@
 //! has no 6-DOF tracker stream yet.
 
 use super::correction::{
-    corners, keep_cubics_in_frames, six_dof_start, CorrectionError, SixDofProblem,
+    corners, keep_cubics_in_frames, six_dof_start, CorrectionError, SixDofCurves, SixDofProblem,
     SIX_DOF_ITERATIONS, SIX_DOF_MIN_FRAMES,
 };
 use crate::optimize::{levenberg_marquardt_in, Workspace};
@@ -24,6 +24,7 @@ const STEPS_PER_FRAME: usize = 10;
 /// The incremental 6-DOF corrector of one sweep. See the module documentation.
 pub struct IncrementalSixDof {
     corners: [Point3<f64>; 4],
+    curves: SixDofCurves,
     /// The first sensorless pose and the last.
     first: Option<Isometry3<f64>>,
     last: Option<Isometry3<f64>>,
@@ -36,15 +37,16 @@ pub struct IncrementalSixDof {
 }
 
 impl IncrementalSixDof {
-    /// A new sweep of `width_mm` × `depth_mm` images.
-    pub fn new(width_mm: f64, depth_mm: f64) -> IncrementalSixDof {
+    /// A new sweep of `width_mm` × `depth_mm` images, its track's `curves` corrected.
+    pub fn new(width_mm: f64, depth_mm: f64, curves: SixDofCurves) -> IncrementalSixDof {
         IncrementalSixDof {
             corners: corners(width_mm, depth_mm),
+            curves,
             first: None,
             last: None,
             relative: Vec::new(),
             tracker: Vec::new(),
-            parameters: vec![0.0; 30],
+            parameters: vec![0.0; curves.parameters()],
             workspace: Workspace::default(),
         }
     }
@@ -54,6 +56,7 @@ impl IncrementalSixDof {
             relative: &self.relative,
             tracker: &self.tracker,
             corners: self.corners,
+            curves: self.curves,
         }
     }
 
@@ -70,16 +73,18 @@ impl IncrementalSixDof {
         self.tracker.push(tracker);
         let first = *self.first.get_or_insert(sensorless);
         if n == 0 {
-            self.parameters = six_dof_start(&first, &tracker);
+            self.parameters = six_dof_start(&first, &tracker, self.curves);
         }
         if n + 1 >= SIX_DOF_MIN_FRAMES {
             if n >= SIX_DOF_MIN_FRAMES {
-                keep_cubics_in_frames(&mut self.parameters[..24], n);
+                let coefficients = self.curves.parameters() - 6;
+                keep_cubics_in_frames(&mut self.parameters[..coefficients], n);
             }
             let problem = SixDofProblem {
                 relative: &self.relative,
                 tracker: &self.tracker,
                 corners: self.corners,
+                curves: self.curves,
             };
             let start = std::mem::take(&mut self.parameters);
             let (p, _) =
@@ -106,11 +111,12 @@ impl IncrementalSixDof {
                 needed: SIX_DOF_MIN_FRAMES,
             });
         };
-        let start = six_dof_start(&first, p0);
+        let start = six_dof_start(&first, p0, self.curves);
         let problem = SixDofProblem {
             relative: &self.relative,
             tracker: &self.tracker,
             corners: self.corners,
+            curves: self.curves,
         };
         let (p, _) =
             levenberg_marquardt_in(&problem, start, SIX_DOF_ITERATIONS, &mut self.workspace);
@@ -125,6 +131,9 @@ mod tests {
     use crate::drift::correct_six_dof;
     use crate::drift::correction::tests::{drifted, tracked, truth, CENTRE};
 
+    /// The constructed sweep's orientation drifts (the images' own track).
+    const CURVES: SixDofCurves = SixDofCurves::PositionAndOrientation;
+
     #[test]
     fn each_frame_is_corrected_at_once_and_the_final_revision_is_the_batch_result() {
         // 15 mm over 120 frames, the sensorless track stretched by 12 % and tilting 0.03° a
@@ -133,15 +142,21 @@ mod tests {
         let sensorless = drifted(&truth);
         let (tracker, tracker_from_recon) = tracked(&truth);
         let half = truth.len() / 2;
-        let mut inc = IncrementalSixDof::new(2.0 * CENTRE.x, 2.0 * CENTRE.y);
+        let mut inc = IncrementalSixDof::new(2.0 * CENTRE.x, 2.0 * CENTRE.y, CURVES);
         let published: Vec<Isometry3<f64>> = sensorless
             .iter()
             .zip(&tracker)
             .map(|(s, p)| inc.push(*s, *p))
             .collect();
-        let batch = correct_six_dof(&sensorless, &tracker, 2.0 * CENTRE.x, 2.0 * CENTRE.y)
-            .unwrap()
-            .poses;
+        let batch = correct_six_dof(
+            &sensorless,
+            &tracker,
+            2.0 * CENTRE.x,
+            2.0 * CENTRE.y,
+            CURVES,
+        )
+        .unwrap()
+        .poses;
         let final_revision = inc.finish().unwrap();
         let c = nalgebra::Point3::from(CENTRE);
         let worst = final_revision
@@ -181,7 +196,7 @@ mod tests {
         let sensorless = drifted(&truth);
         let (tracker, _) = tracked(&truth);
         let (width, depth) = (2.0 * CENTRE.x, 2.0 * CENTRE.y);
-        let mut inc = IncrementalSixDof::new(width, depth);
+        let mut inc = IncrementalSixDof::new(width, depth, CURVES);
         let published: Vec<Isometry3<f64>> = sensorless
             .iter()
             .zip(&tracker)
@@ -189,7 +204,7 @@ mod tests {
             .collect();
         let corners = corners(width, depth);
         for f in [20, 45, 80, 119] {
-            let so_far = correct_six_dof(&sensorless[..=f], &tracker[..=f], width, depth)
+            let so_far = correct_six_dof(&sensorless[..=f], &tracker[..=f], width, depth, CURVES)
                 .unwrap()
                 .poses;
             let off = corners
@@ -205,7 +220,7 @@ mod tests {
 
     #[test]
     fn too_short_a_sweep_is_refused() {
-        let mut inc = IncrementalSixDof::new(10.0, 10.0);
+        let mut inc = IncrementalSixDof::new(10.0, 10.0, CURVES);
         assert!(inc.finish().is_err());
         for _ in 0..SIX_DOF_MIN_FRAMES - 1 {
             inc.push(Isometry3::identity(), Isometry3::identity());

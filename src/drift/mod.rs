@@ -11,6 +11,8 @@
 //!   final revision is the batch result;
 //! - [`incremental_six_dof`]: the 6-DOF correction during the sweep, the same way (for the
 //!   evaluation: the daemon has no tracker stream yet);
+//! - [`fusion`]: the tracker's orientation with the MT9-B's tilt and roll averaged in, for a
+//!   session with both;
 //! - [`magnetic`]: magnetic disturbance of the sensor's heading, seen against the images' own
 //!   yaw; the disturbed measurements repaired (heading from the images, tilt and roll kept);
 //! - [`sweep`]: sweep boundaries — motion starts a sweep, stillness ends it, requests override.
@@ -19,13 +21,17 @@
 //! `crate::evaluate::drift`.
 
 pub mod correction;
+pub mod fusion;
 pub mod incremental;
 pub mod incremental_six_dof;
 pub mod magnetic;
 pub mod ransac;
 pub mod sweep;
 
-pub use correction::{correct_orientation, correct_six_dof, CorrectedSweep, CorrectionError};
+pub use correction::{
+    correct_orientation, correct_six_dof, CorrectedSweep, CorrectionError, SixDofCurves,
+};
+pub use fusion::{fuse_orientations, OrientationFusion};
 pub use incremental::IncrementalOrientation;
 pub use incremental_six_dof::IncrementalSixDof;
 pub use ransac::{filter, DistanceEstimate, FilteredPlane};

@@ -23,8 +23,8 @@ use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
 use crate::drift::magnetic::{self, heading_errors, HeadingConfig, HeadingMonitor};
 use crate::drift::{
-    correct_orientation, correct_six_dof, CorrectionError, IncrementalOrientation,
-    IncrementalSixDof,
+    correct_orientation, correct_six_dof, fuse_orientations, CorrectionError,
+    IncrementalOrientation, IncrementalSixDof, OrientationFusion, SixDofCurves,
 };
 use crate::orientation::{
     local_polynomial_fit, local_quadratic_fit, tilt_yaw_roll, SMOOTHING_FRAMES,
@@ -375,14 +375,26 @@ pub fn drift_methods(
         Some((samples, offset)) => {
             let p = tracker_poses(session, samples, offset)?;
             let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
-            // The tracker measures orientation too (optically: no magnetic disturbance), so
-            // the sweep tracked with its relative orientations as the measured ones — its
-            // tilt and yaw per pair, the distances through the RANSAC filter — is what the
-            // filtered 6-DOF fit corrects, and (as pushed) the incremental one, as the
-            // orientation methods do with the MT9-B.
+            // The tracker measures orientation too (optically: no magnetic disturbance), and
+            // with the MT9-B's tilt and roll averaged in (`drift::fusion`) it is what the sweep
+            // is tracked with — tilt and yaw per pair, the distances through the RANSAC filter —
+            // for the filtered 6-DOF fit (X between the two sensors' frames from the whole
+            // sweep) and, as pushed, the incremental one (X from the frames so far), as the
+            // orientation methods do with the MT9-B alone. That track's orientations are
+            // measured, so its fit corrects positions only.
             let rotations: Vec<UnitQuaternion<f64>> = p.iter().map(|p| p.rotation).collect();
-            let (pushed, by_tracker) = oriented(&rotations);
-            let mut incremental = IncrementalSixDof::new(width, depth);
+            let (_, by_sensors) = oriented(&fuse_orientations(&rotations, &measured));
+            let mut fusion = OrientationFusion::default();
+            let live: Vec<UnitQuaternion<f64>> = rotations
+                .iter()
+                .zip(&measured)
+                .map(|(p, m)| {
+                    fusion.observe(p, m);
+                    fusion.fused(p, m)
+                })
+                .collect();
+            let (pushed, _) = oriented(&live);
+            let mut incremental = IncrementalSixDof::new(width, depth, SixDofCurves::Position);
             let published: Vec<Isometry3<f64>> = poses(&pushed)
                 .iter()
                 .zip(&p)
@@ -391,11 +403,25 @@ pub fn drift_methods(
             Some([
                 (
                     "six_dof",
-                    correct_six_dof(&sensorless, &p, width, depth)?.poses,
+                    correct_six_dof(
+                        &sensorless,
+                        &p,
+                        width,
+                        depth,
+                        SixDofCurves::PositionAndOrientation,
+                    )?
+                    .poses,
                 ),
                 (
                     "six_dof_filtered",
-                    correct_six_dof(&poses(&by_tracker), &p, width, depth)?.poses,
+                    correct_six_dof(
+                        &poses(&by_sensors),
+                        &p,
+                        width,
+                        depth,
+                        SixDofCurves::Position,
+                    )?
+                    .poses,
                 ),
                 ("six_dof_incremental", published),
             ])
