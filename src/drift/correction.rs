@@ -287,9 +287,14 @@ impl SixDofCurves {
         }
     }
 
+    /// The cubics' coefficients (a, b, c, d per curve), which come first.
+    pub(super) fn coefficients(self) -> usize {
+        4 * self.count()
+    }
+
     /// The cubics' coefficients, then O's six.
     pub(super) fn parameters(self) -> usize {
-        4 * self.count() + 6
+        self.coefficients() + 6
     }
 }
 
@@ -318,7 +323,7 @@ pub(super) fn six_dof_start(
 ) -> Vec<f64> {
     let mut start = vec![0.0; curves.parameters()];
     let o = p0 * s0.inverse();
-    let k = 4 * curves.count();
+    let k = curves.coefficients();
     start[k..k + 3].copy_from_slice(o.translation.vector.as_slice());
     start[k + 3..k + 6].copy_from_slice(o.rotation.scaled_axis().as_slice());
     start
@@ -327,7 +332,7 @@ pub(super) fn six_dof_start(
 impl SixDofProblem<'_> {
     /// O, the parameters' last six: translation and rotation vector.
     fn offset(&self, p: &[f64]) -> Isometry3<f64> {
-        let k = 4 * self.curves.count();
+        let k = self.curves.coefficients();
         Isometry3::from_parts(
             Translation3::new(p[k], p[k + 1], p[k + 2]),
             UnitQuaternion::from_scaled_axis(Vector3::new(p[k + 3], p[k + 4], p[k + 5])),
@@ -406,7 +411,7 @@ impl LeastSquares for SixDofProblem<'_> {
         let n = self.relative.len();
         let m = 12 * n;
         let curves = self.curves.count();
-        let coefficients = 4 * curves;
+        let coefficients = self.curves.coefficients();
         j.clear();
         j.resize(self.curves.parameters() * m, 0.0);
         let offset = self.offset(p);

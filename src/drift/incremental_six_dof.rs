@@ -77,7 +77,7 @@ impl IncrementalSixDof {
         }
         if n + 1 >= SIX_DOF_MIN_FRAMES {
             if n >= SIX_DOF_MIN_FRAMES {
-                let coefficients = self.curves.parameters() - 6;
+                let coefficients = self.curves.coefficients();
                 keep_cubics_in_frames(&mut self.parameters[..coefficients], n);
             }
             let problem = SixDofProblem {

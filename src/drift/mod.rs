@@ -11,8 +11,8 @@
 //!   final revision is the batch result;
 //! - [`incremental_six_dof`]: the 6-DOF correction during the sweep, the same way (for the
 //!   evaluation: the daemon has no tracker stream yet);
-//! - [`fusion`]: the tracker's orientation with the MT9-B's tilt and roll averaged in, for a
-//!   session with both;
+//! - [`fusion`]: the tracker's orientation turned halfway to the MT9-B's inclination (tilt and
+//!   roll from gravity, the heading the tracker's), for a session with both;
 //! - [`magnetic`]: magnetic disturbance of the sensor's heading, seen against the images' own
 //!   yaw; the disturbed measurements repaired (heading from the images, tilt and roll kept);
 //! - [`sweep`]: sweep boundaries — motion starts a sweep, stillness ends it, requests override.

@@ -376,11 +376,11 @@ pub fn drift_methods(
             let p = tracker_poses(session, samples, offset)?;
             let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
             // The tracker measures orientation too (optically: no magnetic disturbance), and
-            // with the MT9-B's tilt and roll averaged in (`drift::fusion`) it is what the sweep
+            // turned halfway to the MT9-B's inclination (`drift::fusion`) it is what the sweep
             // is tracked with — tilt and yaw per pair, the distances through the RANSAC filter —
-            // for the filtered 6-DOF fit (X between the two sensors' frames from the whole
-            // sweep) and, as pushed, the incremental one (X from the frames so far), as the
-            // orientation methods do with the MT9-B alone. That track's orientations are
+            // for the filtered 6-DOF fit (G's vertical in the tracker's frame from the whole
+            // sweep) and, as pushed, the incremental one (the vertical from the frames so far),
+            // as the orientation methods do with the MT9-B alone. That track's orientations are
             // measured, so its fit corrects positions only.
             let rotations: Vec<UnitQuaternion<f64>> = p.iter().map(|p| p.rotation).collect();
             let (_, by_sensors) = oriented(&fuse_orientations(&rotations, &measured));
