@@ -668,8 +668,11 @@ fn recording_onto_a_full_disk_says_so_and_keeps_what_was_written() {
         1000,
         &format!("digitiser record --seconds 4 --ring {ring:?} --out {rf_cap:?}"),
     );
+    // 3 s of the sensor's stream is about 10 kB (some 60 bytes a record); a limit of 4 kB
+    // (dash's `ulimit -f` counts 512-byte blocks) is reached after about 1.2 s, even when a
+    // loaded machine delivers fewer records. At 20 blocks, the stream fitted on a loaded CI run.
     let serial = limited(
-        20,
+        8,
         &format!("sensor record --seconds 3 --port {link:?} --out {serial_cap:?}"),
     );
     signal(&digitiser, "TERM");
@@ -697,7 +700,9 @@ fn recording_onto_a_full_disk_says_so_and_keeps_what_was_written() {
     );
     let last = said(&serial).lines().last().unwrap_or("").to_string();
     assert!(
-        last.contains(&serial_cap.display().to_string()) && last.contains("File too large"),
+        last.contains(&serial_cap.display().to_string())
+            && last.contains("File too large")
+            && last.contains("link events not recorded"),
         "{last}"
     );
     assert_eq!(damaged, 0, "what was written replays");

@@ -290,12 +290,13 @@ fn stream(config: &Config, limit: Option<Duration>, record: Option<PathBuf>) -> 
                 .unwrap_or_else(|poisoned| poisoned.into_inner());
             let (records, errors) = (recorder.records, recorder.write_errors);
             let first_error = recorder.first_error.clone();
-            recorder
-                .finish()
-                .with_context(|| format!("finishing {}", out.display()))?;
+            // After a failed write, finishing fails the same way; the first error and the count
+            // of events lost say more, so they come first.
+            let finished = recorder.finish();
             if let Some(e) = first_error {
                 bail!("{e}: {errors} link events not recorded ({records} were); the capture is complete up to the first of them");
             }
+            finished.with_context(|| format!("finishing {}", out.display()))?;
             eprintln!("{records} link events recorded to {}", out.display());
         }
         Ok(())
