@@ -30,7 +30,7 @@ use crate::orientation::{
     local_polynomial_fit, local_quadratic_fit, tilt_yaw_roll, SMOOTHING_FRAMES,
 };
 use crate::sensorless::{DecorrelationCurves, PatchGrid, SensorlessTracker, TrackedFrame};
-use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use std::collections::BTreeMap;
 
@@ -227,6 +227,75 @@ fn tracker_pose_at(samples: &[TrackerSample], at: f64, half_window: f64) -> Opti
     Some(Isometry3::from_parts(translation.into(), rotation))
 }
 
+/// How far back (frame intervals) the live 6-DOF fit's tracker positions reach
+/// ([`carried_tracker_poses`]): about twelve samples at 60 Hz. The mean's jitter falls as the
+/// span grows and what the track misreads of the motion across it (its distances a few per cent
+/// long) rises; 3, 4, 6 and 9 were measured (docs/drift-correction.md, twenty-fourth change).
+pub const CARRIED_FRAMES: f64 = 6.0;
+
+/// The tracker's poses at the frames as the live 6-DOF fit takes them: each frame's centre from
+/// the tracker's samples of the last [`CARRIED_FRAMES`] frame intervals (within the track's
+/// span), each carried to the frame's time along the images' track — A = S_f⁻¹ · S(τ), S
+/// interpolated between its frames, the centre P_k · A⁻¹ · c — and averaged; the rotation stays
+/// `poses`' (the parabola of [`tracker_poses`]). Where fewer than three samples fall in the
+/// span, the pose stays as it is.
+///
+/// Why: each pose the live fit publishes is pinned to the newest tracker pose, and the parabola
+/// through ± [`SMOOTHING_FRAMES`] frame intervals cuts a reversal's corner (a V of speed v read
+/// 3hv/16 short at its apex, h the half-window) and leaves about 0.6 of a sample's jitter. The
+/// images see the turn; carried along them the samples keep it, and a mean of twelve leaves 0.3
+/// of the jitter. Frame f's value needs the track up to frame f only (`track` as pushed).
+pub fn carried_tracker_poses(
+    times: &[f64],
+    centre: Point3<f64>,
+    track: &[Isometry3<f64>],
+    samples: &[TrackerSample],
+    tracker_offset_s: f64,
+    poses: &[Isometry3<f64>],
+) -> Vec<Isometry3<f64>> {
+    if times.len() < 2 {
+        return poses.to_vec();
+    }
+    let span = CARRIED_FRAMES * frame_interval(times);
+    // A sample's time on the frames' clock (the offset is added to the tracker's stamps).
+    let time = |s: &TrackerSample| seconds(s.at.as_nanos()) + tracker_offset_s;
+    let track_at = |tau: f64| -> Isometry3<f64> {
+        let j = times
+            .partition_point(|&t| t <= tau)
+            .clamp(1, times.len() - 1)
+            - 1;
+        let gap = times[j + 1] - times[j];
+        let u = if gap > 0.0 {
+            ((tau - times[j]) / gap).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        track[j].lerp_slerp(&track[j + 1], u)
+    };
+    times
+        .iter()
+        .zip(track.iter().zip(poses))
+        .map(|(&t, (s_f, pose))| {
+            let from = (t - span).max(times[0]);
+            let window = &samples[samples.partition_point(|s| time(s) < from)
+                ..samples.partition_point(|s| time(s) <= t)];
+            if window.len() < 3 {
+                return *pose;
+            }
+            let to_frame = s_f.inverse();
+            let sum: Vector3<f64> = window
+                .iter()
+                .map(|s| (s.pose * ((to_frame * track_at(time(s))).inverse() * centre)).coords)
+                .sum();
+            let carried = sum / window.len() as f64;
+            Isometry3::from_parts(
+                (carried - pose.rotation * centre.coords).into(),
+                pose.rotation,
+            )
+        })
+        .collect()
+}
+
 /// What the correction uses besides the images: the MT9-B's stream with its calibration, and the
 /// tracker's samples with their offset when the session has a tracker.
 pub struct DriftInputs<'a> {
@@ -394,10 +463,21 @@ pub fn drift_methods(
                 })
                 .collect();
             let (pushed, _) = oriented(&live);
+            let pushed = poses(&pushed);
+            // Live, the tracker's positions are its recent samples carried along the track as
+            // pushed (the batch fits average the jitter over the whole sweep themselves).
+            let carried = carried_tracker_poses(
+                &frame_times(session),
+                Point3::from(centre),
+                &pushed,
+                samples,
+                offset,
+                &p,
+            );
             let mut incremental = IncrementalSixDof::new(width, depth, SixDofCurves::Position);
-            let published: Vec<Isometry3<f64>> = poses(&pushed)
+            let published: Vec<Isometry3<f64>> = pushed
                 .iter()
-                .zip(&p)
+                .zip(&carried)
                 .map(|(s, p)| incremental.push(*s, *p))
                 .collect();
             Some([
@@ -657,6 +737,75 @@ mod tests {
         }
         let (fitted, interpolated) = ((fitted / n).sqrt(), (interpolated / n).sqrt());
         assert!(fitted < 0.85 * interpolated, "{fitted} {interpolated}");
+    }
+
+    /// A sweep that goes 2.5 mm out at 2.5 mm/s and turns straight back, its images' track 3 %
+    /// long, the tracker 20 ms late in a frame of its own: carried along the track, the
+    /// tracker's samples keep the turn the parabola cuts, and average more of the jitter.
+    #[test]
+    fn the_live_tracker_positions_keep_the_turn_and_less_of_the_jitter() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let elevation = |t: f64| {
+            let moved = (t - 1.0).max(0.0);
+            2.5 * moved.min(1.0) - 2.5 * (moved - 1.0).max(0.0)
+        };
+        let tracker_from_recon =
+            Isometry3::new(Vector3::new(5.0, -3.0, 100.0), Vector3::new(0.2, 0.5, -0.3));
+        let centre = Point3::new(3.0, 20.0, 0.0);
+        let times: Vec<f64> = (0..60).map(|f| 1.0 + f as f64 / 30.0).collect();
+        let track: Vec<Isometry3<f64>> = times
+            .iter()
+            .map(|&t| Isometry3::translation(0.0, 0.0, 1.03 * elevation(t)))
+            .collect();
+        let truth = |t: f64| tracker_from_recon * Isometry3::translation(0.0, 0.0, elevation(t));
+        let latency = 0.02;
+        let errors = |sigma: f64| {
+            let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
+            let jitter = Normal::new(0.0, sigma).unwrap();
+            let samples: Vec<TrackerSample> = (0..180)
+                .map(|k| {
+                    let t = 0.3 + k as f64 / 60.0;
+                    let noise = Vector3::from_fn(|_, _| jitter.sample(&mut rng));
+                    TrackerSample {
+                        counter: k,
+                        at: freehand_clock::HostTime::from_nanos(
+                            ((t + latency) * 1e9).round() as u64
+                        ),
+                        pose: Isometry3::translation(noise.x, noise.y, noise.z) * truth(t),
+                    }
+                })
+                .collect();
+            let parabola: Vec<Isometry3<f64>> = times
+                .iter()
+                .map(|&t| tracker_pose_at(&samples, t + latency, SMOOTHING_FRAMES / 30.0).unwrap())
+                .collect();
+            let carried =
+                carried_tracker_poses(&times, centre, &track, &samples, -latency, &parabola);
+            let error = |poses: &[Isometry3<f64>], f: usize| {
+                (poses[f] * centre - truth(times[f]) * centre).norm()
+            };
+            let rms = |poses: &[Isometry3<f64>]| {
+                let n = (6..60).count() as f64;
+                ((6..60).map(|f| error(poses, f).powi(2)).sum::<f64>() / n).sqrt()
+            };
+            // Frame 30 is the turn's apex.
+            (
+                (error(&parabola, 30), error(&carried, 30)),
+                (rms(&parabola), rms(&carried)),
+            )
+        };
+        let ((parabola, carried), _) = errors(0.0);
+        assert!(
+            parabola > 0.015,
+            "the parabola cuts the turn by {parabola} mm"
+        );
+        assert!(carried < 0.4 * parabola, "carried {carried} mm at the turn");
+        let (_, (parabola, carried)) = errors(0.046);
+        assert!(
+            carried < 0.7 * parabola,
+            "jitter left: {carried} against {parabola} mm RMS"
+        );
     }
 
     fn part(errors: &[(&'static str, f64, f64)]) -> DriftPart {
