@@ -301,6 +301,9 @@ impl SixDofCurves {
 pub(super) struct SixDofProblem<'a> {
     pub(super) relative: &'a [Isometry3<f64>],
     pub(super) tracker: &'a [Isometry3<f64>],
+    /// Each frame's weight, the inverse of its tracker reading's variance relative to the
+    /// others' (empty: all 1).
+    pub(super) weights: &'a [f64],
     pub(super) corners: [Point3<f64>; 4],
     pub(super) curves: SixDofCurves,
 }
@@ -330,6 +333,11 @@ pub(super) fn six_dof_start(
 }
 
 impl SixDofProblem<'_> {
+    /// The square root of frame f's weight, which scales its residuals.
+    fn scale(&self, f: usize) -> f64 {
+        self.weights.get(f).map_or(1.0, |w| w.sqrt())
+    }
+
     /// O, the parameters' last six: translation and rotation vector.
     fn offset(&self, p: &[f64]) -> Isometry3<f64> {
         let k = self.curves.coefficients();
@@ -391,8 +399,9 @@ impl LeastSquares for SixDofProblem<'_> {
         out.resize(12 * self.relative.len(), 0.0);
         self.each_pose(p, |f, q| {
             let t = &self.tracker[f];
+            let scale = self.scale(f);
             for (c, w) in self.corners.iter().enumerate() {
-                let d = q * w - t * w;
+                let d = (q * w - t * w) * scale;
                 out[12 * f + 3 * c..12 * f + 3 * c + 3].copy_from_slice(d.as_slice());
             }
         });
@@ -451,8 +460,9 @@ impl LeastSquares for SixDofProblem<'_> {
             for (c, w) in self.corners.iter().enumerate() {
                 let x = (q * w).coords;
                 let row = 12 * f + 3 * c;
+                let scale = self.scale(f);
                 let mut put = |k: usize, d: Vector3<f64>| {
-                    j[k * m + row..k * m + row + 3].copy_from_slice(d.as_slice());
+                    j[k * m + row..k * m + row + 3].copy_from_slice((d * scale).as_slice());
                 };
                 for k in 0..coefficients {
                     put(k, sum_omega[k].cross(&x) + sum_v[k]);
@@ -528,11 +538,30 @@ pub fn correct_six_dof(
     depth_mm: f64,
     curves: SixDofCurves,
 ) -> Result<CorrectedSweep, CorrectionError> {
+    correct_six_dof_weighted(sensorless, tracker, &[], width_mm, depth_mm, curves)
+}
+
+/// [`correct_six_dof`] with each frame's corner distances weighted: `weights[f]` the inverse of
+/// frame f's tracker reading's variance relative to the others' (the sweep's first and last
+/// frames read through the samples before and after the sweep, `evaluate::drift`); empty: all
+/// 1. The residual RMS is of the weighted distances.
+pub fn correct_six_dof_weighted(
+    sensorless: &[Isometry3<f64>],
+    tracker: &[Isometry3<f64>],
+    weights: &[f64],
+    width_mm: f64,
+    depth_mm: f64,
+    curves: SixDofCurves,
+) -> Result<CorrectedSweep, CorrectionError> {
     check(sensorless.len(), tracker.len(), SIX_DOF_MIN_FRAMES)?;
+    if !weights.is_empty() {
+        check(sensorless.len(), weights.len(), SIX_DOF_MIN_FRAMES)?;
+    }
     let relative = relative_motions(sensorless);
     let problem = SixDofProblem {
         relative: &relative,
         tracker,
+        weights,
         corners: corners(width_mm, depth_mm),
         curves,
     };
@@ -625,10 +654,13 @@ pub(super) mod tests {
         let sensorless = drifted(&truth);
         let (tracker, _) = tracked(&truth);
         let relative = relative_motions(&sensorless);
+        // Uneven weights, as the sweep's ends get them.
+        let weights: Vec<f64> = (0..relative.len()).map(|f| 1.0 + (f % 3) as f64).collect();
         for curves in [SixDofCurves::PositionAndOrientation, SixDofCurves::Position] {
             let problem = SixDofProblem {
                 relative: &relative,
                 tracker: &tracker,
+                weights: &weights,
                 corners: corners(38.0, 44.0),
                 curves,
             };

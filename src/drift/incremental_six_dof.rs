@@ -55,6 +55,7 @@ impl IncrementalSixDof {
         SixDofProblem {
             relative: &self.relative,
             tracker: &self.tracker,
+            weights: &[],
             corners: self.corners,
             curves: self.curves,
         }
@@ -83,6 +84,7 @@ impl IncrementalSixDof {
             let problem = SixDofProblem {
                 relative: &self.relative,
                 tracker: &self.tracker,
+                weights: &[],
                 corners: self.corners,
                 curves: self.curves,
             };
@@ -115,6 +117,7 @@ impl IncrementalSixDof {
         let problem = SixDofProblem {
             relative: &self.relative,
             tracker: &self.tracker,
+            weights: &[],
             corners: self.corners,
             curves: self.curves,
         };

@@ -29,7 +29,8 @@ pub mod ransac;
 pub mod sweep;
 
 pub use correction::{
-    correct_orientation, correct_six_dof, CorrectedSweep, CorrectionError, SixDofCurves,
+    correct_orientation, correct_six_dof, correct_six_dof_weighted, CorrectedSweep,
+    CorrectionError, SixDofCurves,
 };
 pub use fusion::{fuse_orientations, OrientationFusion};
 pub use incremental::IncrementalOrientation;

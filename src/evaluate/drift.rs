@@ -23,7 +23,7 @@ use crate::calibrate::streams::{seconds, OrientationTrack};
 use crate::capture::tracker::TrackerSample;
 use crate::drift::magnetic::{self, heading_errors, HeadingConfig, HeadingMonitor};
 use crate::drift::{
-    correct_orientation, correct_six_dof, fuse_orientations, CorrectionError,
+    correct_orientation, correct_six_dof_weighted, fuse_orientations, CorrectionError,
     IncrementalOrientation, IncrementalSixDof, OrientationFusion, SixDofCurves,
 };
 use crate::orientation::{
@@ -296,6 +296,75 @@ pub fn carried_tracker_poses(
         .collect()
 }
 
+/// How far before the sweep's first frame and after its last the tracker's samples are read
+/// for those two frames ([`sweep_end_readings`]).
+pub const SWEEP_END_SPAN_S: f64 = 0.5;
+
+/// The variance of a frame's tracker reading through the parabola of [`tracker_poses`], in
+/// samples' variances: it keeps about 0.6 of a sample's jitter.
+const PARABOLA_VARIANCE: f64 = 0.36;
+
+/// The sweep's first and last frames read through the tracker's samples before and after the
+/// sweep, with the weights the batch 6-DOF fit gives them (every other frame: its pose in
+/// `poses`, the parabola's, weight 1).
+///
+/// Why: the corrected sweep's ends are a polynomial's ends, where one reading moves the fit
+/// most, and the parabola there is half stillness, half motion (a sweep that starts at speed v
+/// is read 3hv/32 ahead for a half-window h). The tracker streams before the operator records
+/// and after the sweep: a straight line through its samples of the [`SWEEP_END_SPAN_S`] before
+/// the first frame (after the last), at the frame's time, sees no motion of the sweep's and
+/// averages some thirty samples; its variance in samples' variances is 1/n + (t_f − t̄)²/Σ(t −
+/// t̄)², and the frame's weight [`PARABOLA_VARIANCE`] over that (2.7 for thirty samples, at
+/// least 1). The position is the frame centre's; the rotation stays the parabola's. Where
+/// fewer than ten samples are there, the frame keeps its pose and weight 1.
+pub fn sweep_end_readings(
+    times: &[f64],
+    centre: Point3<f64>,
+    samples: &[TrackerSample],
+    tracker_offset_s: f64,
+    poses: &[Isometry3<f64>],
+) -> (Vec<Isometry3<f64>>, Vec<f64>) {
+    let mut poses = poses.to_vec();
+    let mut weights = vec![1.0; poses.len()];
+    let (Some(&first), Some(&last)) = (times.first(), times.last()) else {
+        return (poses, weights);
+    };
+    // A sample's time on the frames' clock (the offset is added to the tracker's stamps).
+    let time = |s: &TrackerSample| seconds(s.at.as_nanos()) + tracker_offset_s;
+    let mut read = |f: usize, from: f64, to: f64| {
+        let window = &samples[samples.partition_point(|s| time(s) < from)
+            ..samples.partition_point(|s| time(s) <= to)];
+        if window.len() < 10 {
+            return;
+        }
+        let n = window.len() as f64;
+        let mean_t = window.iter().map(|s| time(s) - times[f]).sum::<f64>() / n;
+        let mean_c = window
+            .iter()
+            .map(|s| (s.pose * centre).coords)
+            .sum::<Vector3<f64>>()
+            / n;
+        let spread: f64 = window
+            .iter()
+            .map(|s| (time(s) - times[f] - mean_t).powi(2))
+            .sum();
+        let slope = window
+            .iter()
+            .map(|s| ((s.pose * centre).coords - mean_c) * (time(s) - times[f] - mean_t))
+            .sum::<Vector3<f64>>()
+            / spread;
+        let at_frame = mean_c - slope * mean_t;
+        let variance = 1.0 / n + mean_t * mean_t / spread;
+        let rotation = poses[f].rotation;
+        poses[f] = Isometry3::from_parts((at_frame - rotation * centre.coords).into(), rotation);
+        weights[f] = (PARABOLA_VARIANCE / variance).max(1.0);
+    };
+    read(0, first - SWEEP_END_SPAN_S, first);
+    let end = times.len() - 1;
+    read(end, last, last + SWEEP_END_SPAN_S);
+    (poses, weights)
+}
+
 /// What the correction uses besides the images: the MT9-B's stream with its calibration, and the
 /// tracker's samples with their offset when the session has a tracker.
 pub struct DriftInputs<'a> {
@@ -474,6 +543,15 @@ pub fn drift_methods(
                 offset,
                 &p,
             );
+            // The batch fit reads the sweep's first and last frames through the samples before
+            // and after the sweep (`sweep_end_readings`).
+            let (ends, end_weights) = sweep_end_readings(
+                &frame_times(session),
+                Point3::from(centre),
+                samples,
+                offset,
+                &p,
+            );
             let mut incremental = IncrementalSixDof::new(width, depth, SixDofCurves::Position);
             let published: Vec<Isometry3<f64>> = pushed
                 .iter()
@@ -483,9 +561,10 @@ pub fn drift_methods(
             Some([
                 (
                     "six_dof",
-                    correct_six_dof(
+                    correct_six_dof_weighted(
                         &sensorless,
-                        &p,
+                        &ends,
+                        &end_weights,
                         width,
                         depth,
                         SixDofCurves::PositionAndOrientation,
@@ -494,9 +573,10 @@ pub fn drift_methods(
                 ),
                 (
                     "six_dof_filtered",
-                    correct_six_dof(
+                    correct_six_dof_weighted(
                         &poses(&by_sensors),
-                        &p,
+                        &ends,
+                        &end_weights,
                         width,
                         depth,
                         SixDofCurves::Position,
@@ -739,13 +819,45 @@ mod tests {
         assert!(fitted < 0.85 * interpolated, "{fitted} {interpolated}");
     }
 
+    /// `count` tracker samples at 60 Hz from 0.3 s of the true poses `truth`, each with
+    /// `sigma` mm of jitter per axis, stamped `latency` late.
+    fn tracker_samples(
+        truth: &dyn Fn(f64) -> Isometry3<f64>,
+        count: u64,
+        latency: f64,
+        sigma: f64,
+        seed: u64,
+    ) -> Vec<TrackerSample> {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
+        let jitter = Normal::new(0.0, sigma).unwrap();
+        (0..count)
+            .map(|k| {
+                let t = 0.3 + k as f64 / 60.0;
+                let noise = Vector3::from_fn(|_, _| jitter.sample(&mut rng));
+                TrackerSample {
+                    counter: k,
+                    at: freehand_clock::HostTime::from_nanos(((t + latency) * 1e9).round() as u64),
+                    pose: Isometry3::translation(noise.x, noise.y, noise.z) * truth(t),
+                }
+            })
+            .collect()
+    }
+
+    /// The tracker's poses at 30 frames/s frames' `times` by the parabola of [`tracker_poses`].
+    fn parabola_at(times: &[f64], samples: &[TrackerSample], latency: f64) -> Vec<Isometry3<f64>> {
+        times
+            .iter()
+            .map(|&t| tracker_pose_at(samples, t + latency, SMOOTHING_FRAMES / 30.0).unwrap())
+            .collect()
+    }
+
     /// A sweep that goes 2.5 mm out at 2.5 mm/s and turns straight back, its images' track 3 %
     /// long, the tracker 20 ms late in a frame of its own: carried along the track, the
     /// tracker's samples keep the turn the parabola cuts, and average more of the jitter.
     #[test]
     fn the_live_tracker_positions_keep_the_turn_and_less_of_the_jitter() {
-        use rand::SeedableRng;
-        use rand_distr::{Distribution, Normal};
         let elevation = |t: f64| {
             let moved = (t - 1.0).max(0.0);
             2.5 * moved.min(1.0) - 2.5 * (moved - 1.0).max(0.0)
@@ -761,25 +873,8 @@ mod tests {
         let truth = |t: f64| tracker_from_recon * Isometry3::translation(0.0, 0.0, elevation(t));
         let latency = 0.02;
         let errors = |sigma: f64| {
-            let mut rng = rand_pcg::Pcg64::seed_from_u64(11);
-            let jitter = Normal::new(0.0, sigma).unwrap();
-            let samples: Vec<TrackerSample> = (0..180)
-                .map(|k| {
-                    let t = 0.3 + k as f64 / 60.0;
-                    let noise = Vector3::from_fn(|_, _| jitter.sample(&mut rng));
-                    TrackerSample {
-                        counter: k,
-                        at: freehand_clock::HostTime::from_nanos(
-                            ((t + latency) * 1e9).round() as u64
-                        ),
-                        pose: Isometry3::translation(noise.x, noise.y, noise.z) * truth(t),
-                    }
-                })
-                .collect();
-            let parabola: Vec<Isometry3<f64>> = times
-                .iter()
-                .map(|&t| tracker_pose_at(&samples, t + latency, SMOOTHING_FRAMES / 30.0).unwrap())
-                .collect();
+            let samples = tracker_samples(&truth, 180, latency, sigma, 11);
+            let parabola = parabola_at(&times, &samples, latency);
             let carried =
                 carried_tracker_poses(&times, centre, &track, &samples, -latency, &parabola);
             let error = |poses: &[Isometry3<f64>], f: usize| {
@@ -806,6 +901,58 @@ mod tests {
             carried < 0.7 * parabola,
             "jitter left: {carried} against {parabola} mm RMS"
         );
+    }
+
+    /// A sweep that starts at 2.5 mm/s from stillness and stops dead, the tracker 20 ms late,
+    /// streaming 0.7 s before and 0.5 s after: the parabola reads the first frame ahead of where
+    /// the probe is and the last behind; the line through the samples before (after) does not,
+    /// and keeps less of the jitter — about the weight it is given.
+    #[test]
+    fn the_sweeps_ends_are_read_through_the_samples_before_and_after_it() {
+        let elevation = |t: f64| 2.5 * (t - 1.0).clamp(0.0, 1.0);
+        let centre = Point3::new(3.0, 20.0, 0.0);
+        let truth = |t: f64| Isometry3::translation(0.0, 0.0, elevation(t));
+        let times: Vec<f64> = (0..31).map(|f| 1.0 + f as f64 / 30.0).collect();
+        let latency = 0.02;
+        let readings = |seed: u64, sigma: f64| {
+            let samples = tracker_samples(&truth, 133, latency, sigma, seed);
+            let parabola = parabola_at(&times, &samples, latency);
+            let (ends, weights) = sweep_end_readings(&times, centre, &samples, -latency, &parabola);
+            let error = |poses: &[Isometry3<f64>], f: usize| {
+                (poses[f] * centre - truth(times[f]) * centre).norm()
+            };
+            assert!(weights[1..30].iter().all(|&w| w == 1.0));
+            assert_eq!(ends[1..30], parabola[1..30]);
+            (
+                [error(&parabola, 0), error(&parabola, 30)],
+                [error(&ends, 0), error(&ends, 30)],
+                [weights[0], weights[30]],
+            )
+        };
+        let (parabola, ends, weights) = readings(1, 0.0);
+        for end in 0..2 {
+            assert!(parabola[end] > 0.008, "the parabola off by {parabola:?} mm");
+            assert!(ends[end] < 1e-9, "the line off by {ends:?} mm");
+        }
+        // 31 samples before, 31 after: the line's end keeps 4/31 of a sample's variance.
+        for w in weights {
+            assert!((2.5..3.0).contains(&w), "weights {weights:?}");
+        }
+        let draws = 200;
+        let (mut p2, mut e2) = ([0.0; 2], [0.0; 2]);
+        for seed in 0..draws {
+            let (parabola, ends, _) = readings(100 + seed, 0.046);
+            for end in 0..2 {
+                p2[end] += parabola[end].powi(2) / draws as f64;
+                e2[end] += ends[end].powi(2) / draws as f64;
+            }
+        }
+        for end in 0..2 {
+            assert!(
+                e2[end] < p2[end] / 2.0,
+                "mean square errors: parabola {p2:?}, line {e2:?}"
+            );
+        }
     }
 
     fn part(errors: &[(&'static str, f64, f64)]) -> DriftPart {
