@@ -955,6 +955,36 @@ mod tests {
         }
     }
 
+    /// The line assumes steady motion, not stillness: a probe already moving before the first
+    /// frame and on after the last is read where it is. A tracker that streams only while the
+    /// frames do leaves the ends the parabola's, weight 1.
+    #[test]
+    fn the_sweeps_ends_need_steady_motion_around_them_and_samples_there() {
+        let centre = Point3::new(3.0, 20.0, 0.0);
+        let truth = |t: f64| Isometry3::translation(0.1 * t, 0.0, 2.5 * t);
+        let times: Vec<f64> = (0..31).map(|f| 1.0 + f as f64 / 30.0).collect();
+        let latency = 0.02;
+        let samples = tracker_samples(&truth, 133, latency, 0.0, 1);
+        let parabola = parabola_at(&times, &samples, latency);
+        let (ends, weights) = sweep_end_readings(&times, centre, &samples, -latency, &parabola);
+        for f in [0, 30] {
+            let error = (ends[f] * centre - truth(times[f]) * centre).norm();
+            assert!(error < 1e-9, "frame {f} read {error} mm off");
+            assert!(weights[f] > 2.5, "frame {f}: weight {}", weights[f]);
+        }
+        let during: Vec<TrackerSample> = samples
+            .into_iter()
+            .filter(|s| {
+                let t = seconds(s.at.as_nanos()) - latency;
+                (times[0] - 1e-6..=times[30] + 1e-6).contains(&t)
+            })
+            .collect();
+        let parabola = parabola_at(&times, &during, latency);
+        let (ends, weights) = sweep_end_readings(&times, centre, &during, -latency, &parabola);
+        assert_eq!(ends, parabola);
+        assert!(weights.iter().all(|&w| w == 1.0), "{weights:?}");
+    }
+
     fn part(errors: &[(&'static str, f64, f64)]) -> DriftPart {
         DriftPart {
             part: "forward",
