@@ -233,12 +233,57 @@ fn tracker_pose_at(samples: &[TrackerSample], at: f64, half_window: f64) -> Opti
 /// long) rises; 3, 4, 6 and 9 were measured (docs/drift-correction.md, twenty-fourth change).
 pub const CARRIED_FRAMES: f64 = 6.0;
 
+/// How many frames back [`track_scale`] compares the track with the tracker.
+pub const TRACK_SCALE_FRAMES: usize = 20;
+
+/// How long the images' track is against the tracker lately: the slope of the tracker's
+/// elevational displacements on the track's, both in the frame's own axes, over the last
+/// [`TRACK_SCALE_FRAMES`] frames whose readings are complete — `poses` (the parabola's) reach
+/// ± 1.5 frame intervals, so the newest two are left out and nothing after the newest frame is
+/// used. 1 with fewer than eight frames or where the track moved less than 0.25 mm (standard
+/// deviation of its displacements: a still probe, or tremor); within 0.8–1.2.
+fn track_scale(centre: Point3<f64>, track: &[Isometry3<f64>], poses: &[Isometry3<f64>]) -> f64 {
+    let Some(newest) = track.len().checked_sub(3) else {
+        return 1.0;
+    };
+    if track.len() < 8 {
+        return 1.0;
+    }
+    let oldest = newest.saturating_sub(TRACK_SCALE_FRAMES);
+    let (track_to, poses_to) = (track[newest].inverse(), poses[newest].inverse());
+    let pairs: Vec<(f64, f64)> = (oldest..=newest)
+        .map(|j| {
+            (
+                (track_to * track[j] * centre).z - centre.z,
+                (poses_to * poses[j] * centre).z - centre.z,
+            )
+        })
+        .collect();
+    let n = pairs.len() as f64;
+    let (mean_track, mean_tracker) = (
+        pairs.iter().map(|p| p.0).sum::<f64>() / n,
+        pairs.iter().map(|p| p.1).sum::<f64>() / n,
+    );
+    let spread: f64 = pairs.iter().map(|p| (p.0 - mean_track).powi(2)).sum();
+    if spread < n * 0.25 * 0.25 {
+        return 1.0;
+    }
+    let covariance: f64 = pairs
+        .iter()
+        .map(|p| (p.0 - mean_track) * (p.1 - mean_tracker))
+        .sum();
+    (covariance / spread).clamp(0.8, 1.2)
+}
+
 /// The tracker's poses at the frames as the live 6-DOF fit takes them: each frame's centre from
 /// the tracker's samples of the last [`CARRIED_FRAMES`] frame intervals (within the track's
 /// span), each carried to the frame's time along the images' track — A = S_f⁻¹ · S(τ), S
 /// interpolated between its frames, the centre P_k · A⁻¹ · c — and averaged; the rotation stays
 /// `poses`' (the parabola of [`tracker_poses`]). Where fewer than three samples fall in the
 /// span, the pose stays as it is.
+///
+/// The track's motion is scaled by [`track_scale`] first: carried along a track 3–4 % long, the
+/// samples (on average three frame intervals back) land some 0.006 mm ahead of the frame.
 ///
 /// Why: each pose the live fit publishes is pinned to the newest tracker pose, and the parabola
 /// through ± [`SMOOTHING_FRAMES`] frame intervals cuts a reversal's corner (a V of speed v read
@@ -275,7 +320,9 @@ pub fn carried_tracker_poses(
     times
         .iter()
         .zip(track.iter().zip(poses))
-        .map(|(&t, (s_f, pose))| {
+        .enumerate()
+        .map(|(f, (&t, (s_f, pose)))| {
+            let scale = track_scale(centre, &track[..=f], &poses[..=f]);
             let from = (t - span).max(times[0]);
             let window = &samples[samples.partition_point(|s| time(s) < from)
                 ..samples.partition_point(|s| time(s) <= t)];
@@ -285,7 +332,11 @@ pub fn carried_tracker_poses(
             let to_frame = s_f.inverse();
             let sum: Vector3<f64> = window
                 .iter()
-                .map(|s| (s.pose * ((to_frame * track_at(time(s))).inverse() * centre)).coords)
+                .map(|s| {
+                    let mut motion = to_frame * track_at(time(s));
+                    motion.translation.vector *= scale;
+                    (s.pose * (motion.inverse() * centre)).coords
+                })
                 .sum();
             let carried = sum / window.len() as f64;
             Isometry3::from_parts(
@@ -534,7 +585,8 @@ pub fn drift_methods(
             let (pushed, _) = oriented(&live);
             let pushed = poses(&pushed);
             // Live, the tracker's positions are its recent samples carried along the track as
-            // pushed (the batch fits average the jitter over the whole sweep themselves).
+            // pushed, its stretch against the tracker taken out (the batch fits average the
+            // jitter over the whole sweep themselves).
             let carried = carried_tracker_poses(
                 &frame_times(session),
                 Point3::from(centre),
@@ -543,8 +595,10 @@ pub fn drift_methods(
                 offset,
                 &p,
             );
-            // The batch fit reads the sweep's first and last frames through the samples before
-            // and after the sweep (`sweep_end_readings`).
+            // The batch fits read the sweep's first and last frames through the samples before
+            // and after the sweep (`sweep_end_readings`); the live one its first frame so, the
+            // samples before it being there when it is pushed (unweighted: weighted, it did
+            // worse).
             let (ends, end_weights) = sweep_end_readings(
                 &frame_times(session),
                 Point3::from(centre),
@@ -556,7 +610,8 @@ pub fn drift_methods(
             let published: Vec<Isometry3<f64>> = pushed
                 .iter()
                 .zip(&carried)
-                .map(|(s, p)| incremental.push(*s, *p))
+                .enumerate()
+                .map(|(f, (s, p))| incremental.push(*s, if f == 0 { ends[0] } else { *p }))
                 .collect();
             Some([
                 (
@@ -953,6 +1008,31 @@ mod tests {
                 "mean square errors: parabola {p2:?}, line {e2:?}"
             );
         }
+    }
+
+    /// A track 4 % long against the tracker reads 1/1.04 of it, from the frames whose readings
+    /// are complete; a still one, or one too short yet, reads 1.
+    #[test]
+    fn the_tracks_stretch_is_measured_against_the_tracker() {
+        let centre = Point3::new(3.0, 20.0, 0.0);
+        let tracker_from_recon =
+            Isometry3::new(Vector3::new(5.0, -3.0, 100.0), Vector3::new(0.2, 0.5, -0.3));
+        let elevation = |f: usize| 0.08 * f as f64;
+        let track: Vec<Isometry3<f64>> = (0..30)
+            .map(|f| Isometry3::translation(0.0, 0.0, 1.04 * elevation(f)))
+            .collect();
+        let mut poses: Vec<Isometry3<f64>> = (0..30)
+            .map(|f| tracker_from_recon * Isometry3::translation(0.0, 0.0, elevation(f)))
+            .collect();
+        let scale = track_scale(centre, &track, &poses);
+        assert!((scale - 1.0 / 1.04).abs() < 1e-9, "scale {scale}");
+        // The newest two frames' readings are not complete yet: what they say is not used.
+        poses[29] = Isometry3::translation(0.0, 0.0, 5.0) * poses[29];
+        poses[28] = Isometry3::translation(0.0, 0.0, -5.0) * poses[28];
+        assert!((track_scale(centre, &track, &poses) - scale).abs() < 1e-12);
+        assert_eq!(track_scale(centre, &track[..7], &poses[..7]), 1.0);
+        let still = vec![Isometry3::identity(); 30];
+        assert_eq!(track_scale(centre, &still, &poses), 1.0);
     }
 
     /// The line assumes steady motion, not stillness: a probe already moving before the first
