@@ -243,12 +243,10 @@ pub const TRACK_SCALE_FRAMES: usize = 20;
 /// used. 1 with fewer than eight frames or where the track moved less than 0.25 mm (standard
 /// deviation of its displacements: a still probe, or tremor); within 0.8–1.2.
 fn track_scale(centre: Point3<f64>, track: &[Isometry3<f64>], poses: &[Isometry3<f64>]) -> f64 {
-    let Some(newest) = track.len().checked_sub(3) else {
-        return 1.0;
-    };
     if track.len() < 8 {
         return 1.0;
     }
+    let newest = track.len() - 3;
     let oldest = newest.saturating_sub(TRACK_SCALE_FRAMES);
     let (track_to, poses_to) = (track[newest].inverse(), poses[newest].inverse());
     let pairs: Vec<(f64, f64)> = (oldest..=newest)
@@ -388,23 +386,20 @@ pub fn sweep_end_readings(
         if window.len() < 10 {
             return;
         }
+        let Some(at_frame) = local_polynomial_fit(
+            window.iter().map(|s| (time(s), (s.pose * centre).coords)),
+            times[f],
+            1,
+        ) else {
+            return;
+        };
+        // The line's variance at the frame, in samples' variances.
         let n = window.len() as f64;
         let mean_t = window.iter().map(|s| time(s) - times[f]).sum::<f64>() / n;
-        let mean_c = window
-            .iter()
-            .map(|s| (s.pose * centre).coords)
-            .sum::<Vector3<f64>>()
-            / n;
         let spread: f64 = window
             .iter()
             .map(|s| (time(s) - times[f] - mean_t).powi(2))
             .sum();
-        let slope = window
-            .iter()
-            .map(|s| ((s.pose * centre).coords - mean_c) * (time(s) - times[f] - mean_t))
-            .sum::<Vector3<f64>>()
-            / spread;
-        let at_frame = mean_c - slope * mean_t;
         let variance = 1.0 / n + mean_t * mean_t / spread;
         let rotation = poses[f].rotation;
         poses[f] = Isometry3::from_parts((at_frame - rotation * centre.coords).into(), rotation);
@@ -587,25 +582,15 @@ pub fn drift_methods(
             // Live, the tracker's positions are its recent samples carried along the track as
             // pushed, its stretch against the tracker taken out (the batch fits average the
             // jitter over the whole sweep themselves).
-            let carried = carried_tracker_poses(
-                &frame_times(session),
-                Point3::from(centre),
-                &pushed,
-                samples,
-                offset,
-                &p,
-            );
+            let times = frame_times(session);
+            let carried =
+                carried_tracker_poses(&times, Point3::from(centre), &pushed, samples, offset, &p);
             // The batch fits read the sweep's first and last frames through the samples before
             // and after the sweep (`sweep_end_readings`); the live one its first frame so, the
             // samples before it being there when it is pushed (unweighted: weighted, it did
             // worse).
-            let (ends, end_weights) = sweep_end_readings(
-                &frame_times(session),
-                Point3::from(centre),
-                samples,
-                offset,
-                &p,
-            );
+            let (ends, end_weights) =
+                sweep_end_readings(&times, Point3::from(centre), samples, offset, &p);
             let mut incremental = IncrementalSixDof::new(width, depth, SixDofCurves::Position);
             let published: Vec<Isometry3<f64>> = pushed
                 .iter()
