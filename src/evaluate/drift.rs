@@ -558,7 +558,6 @@ pub fn drift_methods(
     let six_dof = match inputs.tracker {
         Some((samples, offset)) => {
             let p = tracker_poses(session, samples, offset)?;
-            let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
             // The tracker measures orientation too (optically: no magnetic disturbance), and
             // turned halfway to the MT9-B's inclination (`drift::fusion`) it is what the sweep
             // is tracked with — tilt and yaw per pair, the distances through the RANSAC filter —
@@ -578,53 +577,18 @@ pub fn drift_methods(
                 })
                 .collect();
             let (pushed, _) = oriented(&live);
-            let pushed = poses(&pushed);
-            // Live, the tracker's positions are its recent samples carried along the track as
-            // pushed, its stretch against the tracker taken out (the batch fits average the
-            // jitter over the whole sweep themselves).
-            let times = frame_times(session);
-            let carried =
-                carried_tracker_poses(&times, Point3::from(centre), &pushed, samples, offset, &p);
-            // The batch fits read the sweep's first and last frames through the samples before
-            // and after the sweep (`sweep_end_readings`); the live one its first frame so, the
-            // samples before it being there when it is pushed (unweighted: weighted, it did
-            // worse).
-            let (ends, end_weights) =
-                sweep_end_readings(&times, Point3::from(centre), samples, offset, &p);
-            let mut incremental = IncrementalSixDof::new(width, depth, SixDofCurves::Position);
-            let published: Vec<Isometry3<f64>> = pushed
-                .iter()
-                .zip(&carried)
-                .enumerate()
-                .map(|(f, (s, p))| incremental.push(*s, if f == 0 { ends[0] } else { *p }))
-                .collect();
-            Some([
-                (
-                    "six_dof",
-                    correct_six_dof_weighted(
-                        &sensorless,
-                        &ends,
-                        &end_weights,
-                        width,
-                        depth,
-                        SixDofCurves::PositionAndOrientation,
-                    )?
-                    .poses,
-                ),
-                (
-                    "six_dof_filtered",
-                    correct_six_dof_weighted(
-                        &poses(&by_sensors),
-                        &ends,
-                        &end_weights,
-                        width,
-                        depth,
-                        SixDofCurves::Position,
-                    )?
-                    .poses,
-                ),
-                ("six_dof_incremental", published),
-            ])
+            Some(six_dof_methods(
+                &SixDofTracks {
+                    times: &frame_times(session),
+                    sensorless: &sensorless,
+                    by_sensors: &poses(&by_sensors),
+                    pushed: &poses(&pushed),
+                    samples,
+                    tracker_offset_s: offset,
+                    tracker: &p,
+                },
+                centre,
+            )?)
         }
         None => None,
     };
@@ -639,6 +603,74 @@ pub fn drift_methods(
         poses: methods,
         heading_disturbed: disturbed,
     })
+}
+
+/// What the 6-DOF methods correct, and with what ([`six_dof_methods`]).
+pub struct SixDofTracks<'a> {
+    /// The frames' times on the host clock (s).
+    pub times: &'a [f64],
+    /// The images alone, every frame as it finally stands.
+    pub sensorless: &'a [Isometry3<f64>],
+    /// The sweep tracked with the sensors' orientations, every frame as it finally stands.
+    pub by_sensors: &'a [Isometry3<f64>],
+    /// The same, every frame as it was pushed (what went out live).
+    pub pushed: &'a [Isometry3<f64>],
+    /// The tracker's samples (sorted by time) and its offset (added to their stamps).
+    pub samples: &'a [TrackerSample],
+    pub tracker_offset_s: f64,
+    /// The tracker's pose at every frame ([`tracker_poses`]).
+    pub tracker: &'a [Isometry3<f64>],
+}
+
+/// The 6-DOF methods of [`drift_methods`], in the order of [`METHODS`]: the images alone
+/// corrected batch (the paper's `six_dof`), the sweep tracked with the sensors' orientations
+/// corrected batch in position (`six_dof_filtered`) and live, each frame as first published
+/// (`six_dof_incremental`).
+///
+/// The batch fits read the sweep's first and last frames through the samples before and after
+/// the sweep ([`sweep_end_readings`]), weighted; the live one its first frame so, the samples
+/// before it being there when it is pushed (unweighted: weighted, it did worse), and every later
+/// frame from the tracker's recent samples carried along the track as pushed, its stretch
+/// against the tracker taken out ([`carried_tracker_poses`]; the batch fits average the jitter
+/// over the whole sweep themselves).
+pub fn six_dof_methods(
+    tracks: &SixDofTracks<'_>,
+    centre: Vector3<f64>,
+) -> Result<[MethodPoses; 3], CorrectionError> {
+    let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
+    let centre = Point3::from(centre);
+    let (times, samples, offset) = (tracks.times, tracks.samples, tracks.tracker_offset_s);
+    let carried = carried_tracker_poses(
+        times,
+        centre,
+        tracks.pushed,
+        samples,
+        offset,
+        tracks.tracker,
+    );
+    let (ends, end_weights) = sweep_end_readings(times, centre, samples, offset, tracks.tracker);
+    let mut incremental = IncrementalSixDof::new(width, depth, SixDofCurves::Position);
+    let published: Vec<Isometry3<f64>> = tracks
+        .pushed
+        .iter()
+        .zip(&carried)
+        .enumerate()
+        .map(|(f, (s, p))| incremental.push(*s, if f == 0 { ends[0] } else { *p }))
+        .collect();
+    let batch = |track: &[Isometry3<f64>], curves| {
+        correct_six_dof_weighted(track, &ends, &end_weights, width, depth, curves).map(|c| c.poses)
+    };
+    Ok([
+        (
+            "six_dof",
+            batch(tracks.sensorless, SixDofCurves::PositionAndOrientation)?,
+        ),
+        (
+            "six_dof_filtered",
+            batch(tracks.by_sensors, SixDofCurves::Position)?,
+        ),
+        ("six_dof_incremental", published),
+    ])
 }
 
 /// Every method's poses (one per frame, any reference frame) against the true poses, per part
@@ -1048,6 +1080,64 @@ mod tests {
         let (ends, weights) = sweep_end_readings(&times, centre, &during, -latency, &parabola);
         assert_eq!(ends, parabola);
         assert!(weights.iter().all(|&w| w == 1.0), "{weights:?}");
+    }
+
+    /// The 6-DOF methods take the sweep's ends from the samples around it: a sweep from
+    /// stillness at 2.5 mm/s that stops dead, its track 3 % long, an exact tracker 20 ms late.
+    /// The parabola's readings alone leave the batch fit's ends off; with the sweep's ends read
+    /// through the samples before and after it, both batch fits put them where the probe was,
+    /// and the live fit its first frame.
+    #[test]
+    fn the_six_dof_methods_read_the_sweeps_ends_through_the_samples_around_it() {
+        use crate::drift::correct_six_dof;
+        let elevation = |t: f64| 2.5 * (t - 1.0).clamp(0.0, 1.0);
+        let tracker_from_recon =
+            Isometry3::new(Vector3::new(5.0, -3.0, 100.0), Vector3::new(0.2, 0.5, -0.3));
+        let truth = |t: f64| tracker_from_recon * Isometry3::translation(0.0, 0.0, elevation(t));
+        let centre = Vector3::new(3.0, 20.0, 0.0);
+        let times: Vec<f64> = (0..31).map(|f| 1.0 + f as f64 / 30.0).collect();
+        let track: Vec<Isometry3<f64>> = times
+            .iter()
+            .map(|&t| Isometry3::translation(0.0, 0.0, 1.03 * elevation(t)))
+            .collect();
+        let latency = 0.02;
+        let samples = tracker_samples(&truth, 133, latency, 0.0, 1);
+        let parabola = parabola_at(&times, &samples, latency);
+        let methods = six_dof_methods(
+            &SixDofTracks {
+                times: &times,
+                sensorless: &track,
+                by_sensors: &track,
+                pushed: &track,
+                samples: &samples,
+                tracker_offset_s: -latency,
+                tracker: &parabola,
+            },
+            centre,
+        )
+        .unwrap();
+        let c = Point3::from(centre);
+        let off = |poses: &[Isometry3<f64>], f: usize| (poses[f] * c - truth(times[f]) * c).norm();
+        let ends_off = |poses: &[Isometry3<f64>]| off(poses, 0).max(off(poses, 30));
+        let (width, depth) = (2.0 * centre.x, 2.0 * centre.y);
+        let by_parabola = correct_six_dof(&track, &parabola, width, depth, SixDofCurves::Position)
+            .unwrap()
+            .poses;
+        assert!(
+            ends_off(&by_parabola) > 0.004,
+            "the parabola alone: ends {} mm off",
+            ends_off(&by_parabola)
+        );
+        for (name, poses) in &methods[..2] {
+            assert!(
+                ends_off(poses) < 1e-6,
+                "{name}: ends {} mm off",
+                ends_off(poses)
+            );
+        }
+        let (name, live) = &methods[2];
+        assert_eq!(*name, "six_dof_incremental");
+        assert!(off(&parabola, 0) > 0.008 && off(live, 0) < 1e-9);
     }
 
     fn part(errors: &[(&'static str, f64, f64)]) -> DriftPart {
