@@ -223,7 +223,7 @@ impl Scenario {
     /// `phantom_from_bscan` at time `t` after the start.
     pub fn pose(&self, t: f64) -> nalgebra::Isometry3<f64> {
         self.trajectory
-            .pose(t, Vector3::from(self.start_mm), self.centre())
+            .pose(t, Vector3::from(self.start_mm), self.centre(), self.seed)
     }
 
     /// The true sensor orientation q_GS at time `t`: M = R_GS · R_SB is the B-scan's orientation

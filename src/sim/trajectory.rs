@@ -193,8 +193,16 @@ impl TrajectorySpec {
 
     /// `phantom_from_bscan` at time `t` (s) for a frame whose centre is `centre` (B-scan mm)
     /// and whose origin starts at `start` (phantom mm).
-    pub fn pose(&self, t: f64, start: Vector3<f64>, centre: Vector3<f64>) -> Isometry3<f64> {
-        let (offset, rot) = self.motion(t);
+    /// `seed` (the scenario's) sets where in their cycles the hand's tremor and the probe's
+    /// pressure are: a different hand each seed.
+    pub fn pose(
+        &self,
+        t: f64,
+        start: Vector3<f64>,
+        centre: Vector3<f64>,
+        seed: u64,
+    ) -> Isometry3<f64> {
+        let (offset, rot) = self.motion(t, seed);
         // Rotate about the frame centre, then translate.
         let about_centre = Isometry3::from_parts(Translation3::from(centre), rot)
             * Isometry3::translation(-centre.x, -centre.y, -centre.z);
@@ -203,7 +211,7 @@ impl TrajectorySpec {
     }
 
     /// Translation (phantom axes = B-scan axes at rest) and rotation at `t`.
-    fn motion(&self, t: f64) -> (Vector3<f64>, UnitQuaternion<f64>) {
+    fn motion(&self, t: f64, seed: u64) -> (Vector3<f64>, UnitQuaternion<f64>) {
         match self {
             TrajectorySpec::Sweep {
                 legs_mm,
@@ -245,14 +253,15 @@ impl TrajectorySpec {
                     left -= step;
                 }
                 let frac = if total > 0.0 { travelled / total } else { 0.0 };
+                let phase = hand_phases(seed);
                 let tremor = |freq: f64, phase: f64| (TAU * freq * t + phase).sin();
                 let offset = Vector3::new(
-                    tremor_mm * tremor(9.0, 0.3),
-                    pressure_mm * tremor(1.5, 1.1),
-                    z + tremor_mm * tremor(10.3, 2.0),
+                    tremor_mm * tremor(9.0, phase[0]),
+                    pressure_mm * tremor(1.5, phase[1]),
+                    z + tremor_mm * tremor(10.3, phase[2]),
                 );
                 let d = |i: usize| {
-                    (rotation_deg[i] * frac + tremor_deg * tremor(8.1 + i as f64, i as f64))
+                    (rotation_deg[i] * frac + tremor_deg * tremor(8.1 + i as f64, phase[3 + i]))
                         .to_radians()
                 };
                 (offset, rotation(d(0), d(1), d(2)))
@@ -305,6 +314,22 @@ impl TrajectorySpec {
     }
 }
 
+/// Where the hand's tremor (lateral, elevational, about the three axes) and the probe's pressure
+/// start in their cycles, radians, drawn from the scenario's seed (SplitMix64). Why: with one
+/// phase for every seed, every sweep's first frame carried the same tremor (+0.018 mm
+/// elevational), and any reading of a sweep's ends was off the same way on every data set.
+fn hand_phases(seed: u64) -> [f64; 6] {
+    let mut state = seed ^ 0x6a09_e667_f3bc_c908;
+    std::array::from_fn(|_| {
+        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        TAU * (z >> 11) as f64 / (1u64 << 53) as f64
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -328,12 +353,46 @@ mod tests {
         }
     }
 
+    /// Each seed is another hand: the tremor at a sweep's first frame differs from seed to seed
+    /// (over 200 seeds its elevational part spreads over the whole ± amplitude, about zero), and
+    /// one seed gives the same motion every time.
+    #[test]
+    fn the_hands_tremor_starts_where_the_seed_says() {
+        let t = TrajectorySpec::Sweep {
+            legs_mm: vec![4.0],
+            speed_mm_s: 2.5,
+            speed_variation: 0.2,
+            rotation_deg: [0.8, 0.4, 0.2],
+            tremor_mm: 0.02,
+            tremor_deg: 0.1,
+            pressure_mm: 0.05,
+            pauses: vec![],
+        };
+        let at_start = |seed: u64| t.pose(0.0, Vector3::zeros(), Vector3::zeros(), seed);
+        assert_eq!(at_start(7), at_start(7));
+        let z: Vec<f64> = (0..200).map(|seed| at_start(seed).translation.z).collect();
+        let mean = z.iter().sum::<f64>() / z.len() as f64;
+        let (low, high) = z
+            .iter()
+            .fold((f64::MAX, f64::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+        assert!(mean.abs() < 0.004, "mean {mean} mm");
+        assert!(low < -0.018 && high > 0.018, "{low} .. {high} mm");
+        let tilts: Vec<f64> = (0..3)
+            .map(|seed| {
+                at_start(seed)
+                    .rotation
+                    .angle_to(&at_start(seed + 100).rotation)
+            })
+            .collect();
+        assert!(tilts.iter().all(|&a| a > 1e-4), "{tilts:?}");
+    }
+
     #[test]
     fn sweep_with_a_direction_change_goes_out_and_back() {
         let t = sweep(vec![10.0, -4.0], 5.0, 0.0, vec![]);
         assert!((t.duration_s() - 2.8).abs() < 1e-12);
         let z = |time: f64| {
-            t.pose(time, Vector3::zeros(), Vector3::new(19.0, 20.0, 0.0))
+            t.pose(time, Vector3::zeros(), Vector3::new(19.0, 20.0, 0.0), 0)
                 .translation
                 .vector
                 .z
@@ -357,7 +416,7 @@ mod tests {
         assert!(t.check().is_ok());
         assert!((t.duration_s() - 4.7).abs() < 1e-12);
         let z = |time: f64| {
-            t.pose(time, Vector3::zeros(), Vector3::zeros())
+            t.pose(time, Vector3::zeros(), Vector3::zeros(), 0)
                 .translation
                 .vector
                 .z
@@ -386,14 +445,14 @@ mod tests {
         let m = TrajectorySpec::mechanism(1.0);
         assert!((m.duration_s() - 77.0).abs() < 1e-12);
         let centre = Vector3::new(19.0, 20.0, 0.0);
-        let pose = m.pose(0.5, Vector3::zeros(), centre);
+        let pose = m.pose(0.5, Vector3::zeros(), centre, 0);
         // The centre does not move; the first orientation is tilt −16.4°, yaw −5.5°.
         assert!(
             (pose * nalgebra::Point3::from(centre) - nalgebra::Point3::from(centre)).norm() < 1e-9
         );
         let expected = rotation((-16.4f64).to_radians(), (-5.5f64).to_radians(), 0.0);
         assert!(pose.rotation.angle_to(&expected) < 1e-12);
-        let last = m.pose(76.5, Vector3::zeros(), centre);
+        let last = m.pose(76.5, Vector3::zeros(), centre, 0);
         assert!(
             last.rotation
                 .angle_to(&rotation(2.2f64.to_radians(), 5.5f64.to_radians(), 0.0))
