@@ -207,7 +207,7 @@ impl Scenario {
     }
 
     pub fn frames(&self) -> usize {
-        (self.trajectory.duration_s() * self.fps).floor() as usize + 1
+        (self.trajectory.duration_s(self.seed) * self.fps).floor() as usize + 1
     }
 
     /// The frame centre c = (width/2, depth/2, 0), B-scan mm.

@@ -79,19 +79,24 @@ pub struct Pause {
 /// The sweep's speed variation runs at this frequency.
 const SPEED_VARIATION_HZ: f64 = 0.4;
 
-/// Distance travelled after `moving_s` of motion: ∫ v(1 + a sin(2π f τ)) dτ.
-fn travelled_mm(speed_mm_s: f64, variation: f64, moving_s: f64) -> f64 {
+/// A hand's sweep (one with speed variation) ends with the probe held at least this long after
+/// its path is done (s): the operator stops, then stops recording. (While every seed's
+/// variation started at the same phase, every such sweep was done about this much early.)
+const STILL_END_S: f64 = 0.1;
+
+/// Distance travelled after `moving_s` of motion: ∫ v(1 + a sin(2π f τ + φ)) dτ.
+fn travelled_mm(speed_mm_s: f64, variation: f64, phase: f64, moving_s: f64) -> f64 {
     let w = TAU * SPEED_VARIATION_HZ;
-    speed_mm_s * (moving_s + variation * (1.0 - (w * moving_s).cos()) / w)
+    speed_mm_s * (moving_s + variation * (phase.cos() - (w * moving_s + phase).cos()) / w)
 }
 
 /// The motion time at which `travelled_mm` reaches `at_mm` (it increases: the speed stays above
 /// 0.1 v since the variation is below 0.9), by bisection.
-fn moving_time_at(speed_mm_s: f64, variation: f64, at_mm: f64) -> f64 {
+fn moving_time_at(speed_mm_s: f64, variation: f64, phase: f64, at_mm: f64) -> f64 {
     let (mut lo, mut hi) = (0.0, at_mm / (speed_mm_s * (1.0 - variation)).max(1e-9));
     for _ in 0..64 {
         let mid = 0.5 * (lo + hi);
-        if travelled_mm(speed_mm_s, variation, mid) < at_mm {
+        if travelled_mm(speed_mm_s, variation, phase, mid) < at_mm {
             lo = mid;
         } else {
             hi = mid;
@@ -111,16 +116,26 @@ impl TrajectorySpec {
         }
     }
 
-    pub fn duration_s(&self) -> f64 {
+    /// How long the motion lasts with the scenario's `seed`. A sweep: its legs at the mean
+    /// speed and its holds; with speed variation, also at least [`STILL_END_S`] past where its
+    /// path is done (later where the seed's variation runs slow).
+    pub fn duration_s(&self, seed: u64) -> f64 {
         match self {
             TrajectorySpec::Sweep {
                 legs_mm,
                 speed_mm_s,
+                speed_variation,
                 pauses,
                 ..
             } => {
-                legs_mm.iter().map(|l| l.abs()).sum::<f64>() / speed_mm_s.max(1e-9)
-                    + pauses.iter().map(|p| p.hold_s).sum::<f64>()
+                let total = legs_mm.iter().map(|l| l.abs()).sum::<f64>();
+                let mut moving = total / speed_mm_s.max(1e-9);
+                if *speed_variation > 0.0 {
+                    let phase = speed_phase(seed);
+                    let done = moving_time_at(*speed_mm_s, *speed_variation, phase, total);
+                    moving = moving.max(done + STILL_END_S);
+                }
+                moving + pauses.iter().map(|p| p.hold_s).sum::<f64>()
             }
             TrajectorySpec::Mechanism {
                 tilts_deg,
@@ -230,7 +245,12 @@ impl TrajectorySpec {
                 let mut starts: Vec<(f64, f64)> = pauses
                     .iter()
                     .map(|p| {
-                        let at = moving_time_at(*speed_mm_s, *speed_variation, p.at_mm);
+                        let at = moving_time_at(
+                            *speed_mm_s,
+                            *speed_variation,
+                            speed_phase(seed),
+                            p.at_mm,
+                        );
                         (at, p.hold_s)
                     })
                     .collect();
@@ -242,7 +262,8 @@ impl TrajectorySpec {
                     moving = (t - held - hold).max(at);
                     held += hold;
                 }
-                let travelled = travelled_mm(*speed_mm_s, *speed_variation, moving);
+                let travelled =
+                    travelled_mm(*speed_mm_s, *speed_variation, speed_phase(seed), moving);
                 let total: f64 = legs_mm.iter().map(|l| l.abs()).sum();
                 let travelled = travelled.clamp(0.0, total);
                 let mut z = 0.0;
@@ -314,11 +335,12 @@ impl TrajectorySpec {
     }
 }
 
-/// Where the hand's tremor (lateral, elevational, about the three axes) and the probe's pressure
-/// start in their cycles, radians, drawn from the scenario's seed (SplitMix64). Why: with one
-/// phase for every seed, every sweep's first frame carried the same tremor (+0.018 mm
-/// elevational), and any reading of a sweep's ends was off the same way on every data set.
-fn hand_phases(seed: u64) -> [f64; 6] {
+/// Where the hand's tremor (lateral, elevational, about the three axes), the probe's pressure
+/// and the sweep's speed variation start in their cycles, radians, drawn from the scenario's
+/// seed (SplitMix64). Why: with one phase for every seed, every sweep's first frame carried the
+/// same tremor (+0.018 mm elevational) and every sweep sped up from its start, and any reading
+/// of a sweep's ends was off the same way on every data set.
+fn hand_phases(seed: u64) -> [f64; 7] {
     let mut state = seed ^ 0x6a09_e667_f3bc_c908;
     std::array::from_fn(|_| {
         state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
@@ -328,6 +350,11 @@ fn hand_phases(seed: u64) -> [f64; 6] {
         z ^= z >> 31;
         TAU * (z >> 11) as f64 / (1u64 << 53) as f64
     })
+}
+
+/// Where the sweep's speed variation starts in its cycle ([`hand_phases`]).
+fn speed_phase(seed: u64) -> f64 {
+    hand_phases(seed)[6]
 }
 
 #[cfg(test)]
@@ -390,7 +417,7 @@ mod tests {
     #[test]
     fn sweep_with_a_direction_change_goes_out_and_back() {
         let t = sweep(vec![10.0, -4.0], 5.0, 0.0, vec![]);
-        assert!((t.duration_s() - 2.8).abs() < 1e-12);
+        assert!((t.duration_s(0) - 2.8).abs() < 1e-12);
         let z = |time: f64| {
             t.pose(time, Vector3::zeros(), Vector3::new(19.0, 20.0, 0.0), 0)
                 .translation
@@ -402,6 +429,8 @@ mod tests {
         assert!((z(2.8) - 6.0).abs() < 1e-9);
     }
 
+    /// Over seeds whose speed variation starts slow or fast, the probe holds where it says, for
+    /// as long, has gone the whole path by the end and is held there for the last 0.1 s.
     #[test]
     fn a_pause_holds_the_probe_where_it_says_and_for_as_long() {
         let t = sweep(
@@ -414,20 +443,29 @@ mod tests {
             }],
         );
         assert!(t.check().is_ok());
-        assert!((t.duration_s() - 4.7).abs() < 1e-12);
-        let z = |time: f64| {
-            t.pose(time, Vector3::zeros(), Vector3::zeros(), 0)
-                .translation
-                .vector
-                .z
-        };
-        let start = moving_time_at(2.0, 0.4, 5.0);
-        assert!((z(start) - 5.0).abs() < 1e-9);
-        assert!((z(start + 0.35) - 5.0).abs() < 1e-9);
-        assert!((z(start + 0.7) - 5.0).abs() < 1e-9);
-        assert!(z(start + 0.75) > 5.0 && z(start - 0.05) < 5.0);
-        // Past the turn, and the whole path done by the end.
-        assert!((z(t.duration_s()) - 4.0).abs() < 1e-9);
+        let mut later = 0;
+        for seed in 0..8 {
+            let duration = t.duration_s(seed);
+            // 8 mm at 2 mm/s and the hold, or longer where the seed's variation runs slow.
+            assert!(duration >= 4.7 - 1e-12, "seed {seed}: {duration} s");
+            later += usize::from(duration > 4.7 + 1e-6);
+            let z = |time: f64| {
+                t.pose(time, Vector3::zeros(), Vector3::zeros(), seed)
+                    .translation
+                    .vector
+                    .z
+            };
+            let start = moving_time_at(2.0, 0.4, speed_phase(seed), 5.0);
+            assert!((z(start) - 5.0).abs() < 1e-9);
+            assert!((z(start + 0.35) - 5.0).abs() < 1e-9);
+            assert!((z(start + 0.7) - 5.0).abs() < 1e-9);
+            assert!(z(start + 0.75) > 5.0 && z(start - 0.05) < 5.0);
+            // Past the turn, the whole path done and held by the end.
+            for before in [0.0, STILL_END_S] {
+                assert!((z(duration - before) - 4.0).abs() < 1e-9, "seed {seed}");
+            }
+        }
+        assert!((1..8).contains(&later), "{later} of 8 seeds run longer");
         let bad = sweep(
             vec![6.0],
             2.0,
@@ -443,7 +481,7 @@ mod tests {
     #[test]
     fn rotations_are_about_the_frame_centre_and_the_mechanism_has_77_orientations() {
         let m = TrajectorySpec::mechanism(1.0);
-        assert!((m.duration_s() - 77.0).abs() < 1e-12);
+        assert!((m.duration_s(0) - 77.0).abs() < 1e-12);
         let centre = Vector3::new(19.0, 20.0, 0.0);
         let pose = m.pose(0.5, Vector3::zeros(), centre, 0);
         // The centre does not move; the first orientation is tilt −16.4°, yaw −5.5°.
