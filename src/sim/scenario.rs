@@ -206,8 +206,13 @@ impl Scenario {
         serde_json::from_value(meta.scenario).map_err(|e| invalid("scenario", e.to_string()))
     }
 
+    /// How long the probe moves (s): the trajectory's with this scenario's seed.
+    pub fn duration_s(&self) -> f64 {
+        self.trajectory.duration_s(self.seed)
+    }
+
     pub fn frames(&self) -> usize {
-        (self.trajectory.duration_s(self.seed) * self.fps).floor() as usize + 1
+        (self.duration_s() * self.fps).floor() as usize + 1
     }
 
     /// The frame centre c = (width/2, depth/2, 0), B-scan mm.

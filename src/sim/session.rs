@@ -200,8 +200,7 @@ fn write_sensor(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> {
         s.seed ^ 0x05B_05B,
         &mut recorder,
     );
-    let end =
-        origin + Duration::from_secs_f64(s.trajectory.duration_s(s.seed) + RUN_OUT.as_secs_f64());
+    let end = origin + Duration::from_secs_f64(s.duration_s() + RUN_OUT.as_secs_f64());
     link.run_until(end, &mut recorder, |_| {});
     link.close("end of simulation", &mut recorder);
     recorder.finish()?;
@@ -233,7 +232,7 @@ fn write_tracker(s: &Scenario, dir: &SessionDir) -> Result<usize, SessionError> 
     let mut rng = rand_pcg::Pcg64::seed_from_u64(s.seed ^ 0x7AC4_E400);
     let error = TrackerError::new(spec, &mut rng);
     let lead_in = LEAD_IN.as_secs_f64();
-    let span = lead_in + s.trajectory.duration_s(s.seed) + RUN_OUT.as_secs_f64();
+    let span = lead_in + s.duration_s() + RUN_OUT.as_secs_f64();
     let n = (span * spec.rate_hz).floor() as u64 + 1;
     for k in 0..n {
         let t = k as f64 / spec.rate_hz - lead_in;

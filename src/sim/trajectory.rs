@@ -208,8 +208,9 @@ impl TrajectorySpec {
 
     /// `phantom_from_bscan` at time `t` (s) for a frame whose centre is `centre` (B-scan mm)
     /// and whose origin starts at `start` (phantom mm).
-    /// `seed` (the scenario's) sets where in their cycles the hand's tremor and the probe's
-    /// pressure are: a different hand each seed.
+    /// `seed` (the scenario's) sets where in their cycles the hand's tremor, the probe's
+    /// pressure and the sweep's speed variation are ([`hand_phases`]): a different hand each
+    /// seed.
     pub fn pose(
         &self,
         t: f64,
@@ -238,6 +239,7 @@ impl TrajectorySpec {
                 pressure_mm,
                 pauses,
             } => {
+                let phase = hand_phases(seed);
                 // The motion clock stands still during a pause: the time moved so far is t less
                 // the holds begun, a hold under way counted up to now.
                 let mut moving = t;
@@ -248,7 +250,7 @@ impl TrajectorySpec {
                         let at = moving_time_at(
                             *speed_mm_s,
                             *speed_variation,
-                            speed_phase(seed),
+                            phase[SPEED_PHASE],
                             p.at_mm,
                         );
                         (at, p.hold_s)
@@ -263,7 +265,7 @@ impl TrajectorySpec {
                     held += hold;
                 }
                 let travelled =
-                    travelled_mm(*speed_mm_s, *speed_variation, speed_phase(seed), moving);
+                    travelled_mm(*speed_mm_s, *speed_variation, phase[SPEED_PHASE], moving);
                 let total: f64 = legs_mm.iter().map(|l| l.abs()).sum();
                 let travelled = travelled.clamp(0.0, total);
                 let mut z = 0.0;
@@ -274,7 +276,6 @@ impl TrajectorySpec {
                     left -= step;
                 }
                 let frac = if total > 0.0 { travelled / total } else { 0.0 };
-                let phase = hand_phases(seed);
                 let tremor = |freq: f64, phase: f64| (TAU * freq * t + phase).sin();
                 let offset = Vector3::new(
                     tremor_mm * tremor(9.0, phase[0]),
@@ -352,9 +353,12 @@ fn hand_phases(seed: u64) -> [f64; 7] {
     })
 }
 
+/// The speed variation's place in [`hand_phases`] (the tremor's and the pressure's before it).
+const SPEED_PHASE: usize = 6;
+
 /// Where the sweep's speed variation starts in its cycle ([`hand_phases`]).
 fn speed_phase(seed: u64) -> f64 {
-    hand_phases(seed)[6]
+    hand_phases(seed)[SPEED_PHASE]
 }
 
 #[cfg(test)]
@@ -404,14 +408,14 @@ mod tests {
             .fold((f64::MAX, f64::MIN), |(l, h), &v| (l.min(v), h.max(v)));
         assert!(mean.abs() < 0.004, "mean {mean} mm");
         assert!(low < -0.018 && high > 0.018, "{low} .. {high} mm");
-        let tilts: Vec<f64> = (0..3)
+        let turns: Vec<f64> = (0..3)
             .map(|seed| {
                 at_start(seed)
                     .rotation
                     .angle_to(&at_start(seed + 100).rotation)
             })
             .collect();
-        assert!(tilts.iter().all(|&a| a > 1e-4), "{tilts:?}");
+        assert!(turns.iter().all(|&a| a > 1e-4), "{turns:?}");
     }
 
     #[test]
