@@ -360,12 +360,13 @@ const PARABOLA_VARIANCE: f64 = 0.36;
 /// Why: the corrected sweep's ends are a polynomial's ends, where one reading moves the fit
 /// most, and the parabola there is half stillness, half motion (a sweep that starts at speed v
 /// is read 3hv/32 ahead for a half-window h). The tracker streams before the operator records
-/// and after the sweep: a straight line through its samples of the [`SWEEP_END_SPAN_S`] before
-/// the first frame (after the last), at the frame's time, sees no motion of the sweep's and
-/// averages some thirty samples; its variance in samples' variances is 1/n + (t_f − t̄)²/Σ(t −
-/// t̄)², and the frame's weight [`PARABOLA_VARIANCE`] over that (2.7 for thirty samples, at
-/// least 1). The position is the frame centre's; the rotation stays the parabola's. Where
-/// fewer than ten samples are there, the frame keeps its pose and weight 1.
+/// and after the sweep: its samples of the [`SWEEP_END_SPAN_S`] before the first frame (after
+/// the last) see no motion of the sweep's and average some thirty samples
+/// ([`still_or_moving_reading`]: their mean where the probe was still, the line through them
+/// where it moved). The frame's weight is [`PARABOLA_VARIANCE`] over the reading's variance in
+/// samples' variances along the sweep (at least 1: about 11 for thirty still samples, 2.9 by the
+/// line). The position is the frame centre's; the rotation stays the parabola's. Where fewer
+/// than ten samples are there, the frame keeps its pose and weight 1.
 pub fn sweep_end_readings(
     times: &[f64],
     centre: Point3<f64>,
@@ -386,30 +387,81 @@ pub fn sweep_end_readings(
         if window.len() < 10 {
             return;
         }
-        let Some(at_frame) = local_polynomial_fit(
-            window.iter().map(|s| (time(s), (s.pose * centre).coords)),
-            times[f],
-            1,
-        ) else {
+        // In the frame's axes: along the sweep (z), across it and axially.
+        let rotation = poses[f].rotation;
+        let Some((in_frame, variance)) = still_or_moving_reading(window.iter().map(|s| {
+            (
+                time(s) - times[f],
+                rotation.inverse() * (s.pose * centre).coords,
+            )
+        })) else {
             return;
         };
-        // The line's variance at the frame, in samples' variances.
-        let n = window.len() as f64;
-        let mean_t = window.iter().map(|s| time(s) - times[f]).sum::<f64>() / n;
-        let spread: f64 = window
-            .iter()
-            .map(|s| (time(s) - times[f] - mean_t).powi(2))
-            .sum();
-        let variance = 1.0 / n + mean_t * mean_t / spread;
-        let rotation = poses[f].rotation;
+        let at_frame = rotation * in_frame;
         poses[f] = Isometry3::from_parts((at_frame - rotation * centre.coords).into(), rotation);
-        weights[f] = (PARABOLA_VARIANCE / variance).max(1.0);
+        // The weight is the elevation's: the reading is there for the sweep's length.
+        weights[f] = (PARABOLA_VARIANCE / variance.z).max(1.0);
     };
     read(0, first - SWEEP_END_SPAN_S, first);
     let end = times.len() - 1;
     read(end, last, last + SWEEP_END_SPAN_S);
     (poses, weights)
 }
+
+/// A position at time 0 from samples `(t, position)` taken on one side of it, while the probe
+/// was still or moving steadily: per component, the samples' mean where they show no motion,
+/// the line through them where they do; with each component's variance in samples' variances.
+///
+/// The line reads 0 without bias either way, but extrapolated past the samples' span it keeps
+/// four times the variance of their mean (1/n + t̄²/Σ(t − t̄)², t̄ half the span away): the mean
+/// is the better reading where the probe was still, as a sweep detected by stillness starts and
+/// ends, and a biased one where it moved. So a component takes the line only where its slope
+/// is significant — beyond [`MOVING_T_SQUARED`] times its variance from the line's residuals.
+/// Over half a second of the simulated tracker (thirty samples, 0.046 mm of jitter per axis)
+/// that is 0.15 mm/s: a probe creeping slower than that reads up to about 0.04 mm behind, twice
+/// the line's own standard deviation, where a still one reads with half of it. Each component
+/// on its own: the probe's pressure moves it axially over half a second (1.5 Hz) while it stays
+/// where it is along the sweep. `None` with fewer than three samples or all at one time.
+fn still_or_moving_reading<I>(samples: I) -> Option<(Vector3<f64>, Vector3<f64>)>
+where
+    I: Iterator<Item = (f64, Vector3<f64>)> + Clone,
+{
+    let (mut n, mut sum_t, mut sum_p) = (0usize, 0.0, Vector3::zeros());
+    for (t, p) in samples.clone() {
+        n += 1;
+        sum_t += t;
+        sum_p += p;
+    }
+    if n < 3 {
+        return None;
+    }
+    let (mean_t, mean_p) = (sum_t / n as f64, sum_p / n as f64);
+    let (mut spread, mut moment) = (0.0, Vector3::zeros());
+    for (t, p) in samples.clone() {
+        spread += (t - mean_t).powi(2);
+        moment += (t - mean_t) * (p - mean_p);
+    }
+    if spread <= 0.0 {
+        return None;
+    }
+    let slope = moment / spread;
+    let residual = samples
+        .map(|(t, p)| (p - mean_p - slope * (t - mean_t)).map(|r| r * r))
+        .fold(Vector3::zeros(), |sum, r| sum + r);
+    let (mut reading, mut variance) = (mean_p, Vector3::repeat(1.0 / n as f64));
+    for k in 0..3 {
+        let slope_variance = residual[k] / (n - 2) as f64 / spread;
+        if slope[k] * slope[k] > MOVING_T_SQUARED * slope_variance {
+            reading[k] -= slope[k] * mean_t;
+            variance[k] += mean_t * mean_t / spread;
+        }
+    }
+    Some((reading, variance))
+}
+
+/// A slope is motion beyond this many times its variance (the square of Student's t, exceeded
+/// with probability 0.01 by a still probe's samples).
+const MOVING_T_SQUARED: f64 = 6.63;
 
 /// What the correction uses besides the images: the MT9-B's stream with its calibration, and the
 /// tracker's samples with their offset when the session has a tracker.
@@ -977,8 +1029,9 @@ mod tests {
 
     /// A sweep that starts at 2.5 mm/s from stillness and stops dead, the tracker 20 ms late,
     /// streaming 0.7 s before and 0.5 s after: the parabola reads the first frame ahead of where
-    /// the probe is and the last behind; the line through the samples before (after) does not,
-    /// and keeps less of the jitter — about the weight it is given.
+    /// the probe is and the last behind; the samples before (after) do not, and being the
+    /// probe's stillness, their mean keeps less of the jitter than the line through them would
+    /// (a quarter: its variance 1/n against the line's 4/n) — about the weight it is given.
     #[test]
     fn the_sweeps_ends_are_read_through_the_samples_before_and_after_it() {
         let elevation = |t: f64| 2.5 * (t - 1.0).clamp(0.0, 1.0);
@@ -1004,11 +1057,11 @@ mod tests {
         let (parabola, ends, weights) = readings(1, 0.0);
         for end in 0..2 {
             assert!(parabola[end] > 0.008, "the parabola off by {parabola:?} mm");
-            assert!(ends[end] < 1e-9, "the line off by {ends:?} mm");
+            assert!(ends[end] < 1e-9, "the ends off by {ends:?} mm");
         }
-        // 31 samples before, 31 after: the line's end keeps 4/31 of a sample's variance.
+        // 31 samples before, 31 after: their mean keeps 1/31 of a sample's variance.
         for w in weights {
-            assert!((2.5..3.0).contains(&w), "weights {weights:?}");
+            assert!((10.0..12.0).contains(&w), "weights {weights:?}");
         }
         let draws = 200;
         let (mut p2, mut e2) = ([0.0; 2], [0.0; 2]);
@@ -1019,11 +1072,49 @@ mod tests {
                 e2[end] += ends[end].powi(2) / draws as f64;
             }
         }
+        // 3D: the parabola keeps about 0.36 of a sample's variance, the mean 1/31.
         for end in 0..2 {
             assert!(
-                e2[end] < p2[end] / 2.0,
-                "mean square errors: parabola {p2:?}, line {e2:?}"
+                e2[end] < p2[end] / 6.0,
+                "mean square errors: parabola {p2:?}, ends {e2:?}"
             );
+        }
+    }
+
+    /// A sweep recorded with the probe already moving (2.5 mm/s along the sweep, steadily,
+    /// before its first frame) and pushed axially (1 mm/s), the tracker with its jitter: the
+    /// samples' mean would read frame 0 0.6 mm behind; the line through them reads it where the
+    /// probe is on average, at the line's weight, every draw. With only the axial motion, the
+    /// elevation is still and keeps the mean's weight but where a still probe's slope passes
+    /// the 1 % test by chance.
+    #[test]
+    fn a_probe_moving_before_the_sweep_is_read_by_the_line_through_the_samples() {
+        let centre = Point3::new(3.0, 20.0, 0.0);
+        let times: Vec<f64> = (0..31).map(|f| 1.0 + f as f64 / 30.0).collect();
+        let latency = 0.02;
+        let draws = 200;
+        for along in [2.5, 0.0] {
+            let truth = move |t: f64| Isometry3::translation(0.0, t.min(1.0), along * (t - 1.0));
+            let (mut mean_error, mut by_line) = (Vector3::zeros(), 0);
+            for seed in 0..draws {
+                let samples = tracker_samples(&truth, 133, latency, 0.046, 300 + seed);
+                let parabola = parabola_at(&times, &samples, latency);
+                let (ends, weights) =
+                    sweep_end_readings(&times, centre, &samples, -latency, &parabola);
+                mean_error += (ends[0] * centre - truth(times[0]) * centre) / draws as f64;
+                if weights[0] < 3.0 {
+                    by_line += 1;
+                }
+            }
+            assert!(
+                mean_error.norm() < 0.005,
+                "{along} mm/s: frame 0 read {mean_error:?} mm off on average"
+            );
+            if along > 0.0 {
+                assert_eq!(by_line, draws, "{along} mm/s: read by the line");
+            } else {
+                assert!(by_line <= 8, "still: {by_line} of {draws} read by the line");
+            }
         }
     }
 
