@@ -415,8 +415,9 @@ pub fn sweep_end_readings(
 /// The line reads the position at 0 without bias either way, but extrapolated past the
 /// samples' span it keeps four times the variance of their mean (1/n + t̄²/Σ(t − t̄)², t̄ half
 /// the span away): the mean is the better reading where the probe was still, as a sweep
-/// detected by stillness starts and ends, and a biased one where it moved. So a component takes the line only where its slope
-/// is significant — beyond [`MOVING_T_SQUARED`] times its variance from the line's residuals.
+/// detected by stillness starts and ends, and a biased one where it moved. So a component
+/// takes the line only where its slope is significant — beyond [`MOVING_T_SQUARED`] times its
+/// variance from the line's residuals.
 /// Over half a second of the simulated tracker (thirty samples, 0.046 mm of jitter per axis)
 /// that is 0.15 mm/s: a probe creeping slower than that reads up to about 0.04 mm behind, twice
 /// the line's own standard deviation, where a still one reads with half of it. Each component
